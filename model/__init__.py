@@ -1,0 +1,1 @@
+"""Seurat model: network, windows, training, the synthetic world and shipped weights."""

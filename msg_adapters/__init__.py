@@ -1,0 +1,1 @@
+"""ROS messages <-> numpy. Importable without a running ROS graph (works on rosbags messages too)."""

@@ -1,0 +1,30 @@
+"""ament_python package: `ros2 run seurat_ros lifter` after `colcon build`; `pip install -e .` for development."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "seurat_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=["seurat_ros", "seurat_ros.*", "msg_adapters", "msg_adapters.*", "model", "model.*"]),
+    package_data={"model": ["weights/*.pt", "weights/*.json", "weights/*.md"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/launch", glob("launch/*.py")),
+    ],
+    install_requires=["setuptools", "numpy"],
+    zip_safe=False,
+    maintainer="seurat_ros maintainers",
+    maintainer_email="maintainers@seurat-ros.invalid",
+    description="Seurat depth-from-point-tracks lifter for ROS 2",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "lifter = seurat_ros.node:main",
+            "seurat = seurat_ros.cli:main",
+        ],
+    },
+)

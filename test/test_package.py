@@ -1,0 +1,34 @@
+"""The package skeleton: package.xml format 3 / ament_python, console scripts, CLI dispatch."""
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_package_xml_is_format3_ament_python():
+    root = ET.parse(ROOT / "package.xml").getroot()
+    assert root.get("format") == "3"
+    assert root.findtext("name") == "seurat_ros"
+    deps = {e.text for e in root.findall("exec_depend")}
+    assert {"rclpy", "sensor_msgs", "std_msgs"} <= deps
+    assert root.find("export/build_type").text == "ament_python"
+    assert (ROOT / "resource" / "seurat_ros").exists()
+
+
+def test_console_scripts_installed():
+    bindir = Path(sys.executable).parent
+    assert (bindir / "seurat").exists()
+    assert (bindir / "lifter").exists()
+
+
+def test_cli_help_lists_contract_commands():
+    out = subprocess.run([sys.executable, "-m", "seurat_ros.cli", "--help"], capture_output=True, text=True, check=True)
+    for cmd in ("replay", "eval", "synth", "bench", "train", "perf"):
+        assert cmd in out.stdout
+
+
+def test_cli_unknown_command_fails():
+    res = subprocess.run([sys.executable, "-m", "seurat_ros.cli", "frobnicate"], capture_output=True, text=True)
+    assert res.returncode != 0

@@ -1,0 +1,337 @@
+"""Baselines for `seurat bench`: per-frame depth of every query track from what a real system has.
+
+Every method is a function `Scene -> (T, N) float64 depth` (metres, NaN before the track starts)
+that uses only the tracker output (`scene.query`, `scene.support`), the monocular depth maps
+(`scene.mono_depth`) and the intrinsics — except `oracle`, the upper bound with true depth.
+3D tracks come out the same way for every method, the model included:
+`xyz = lift(scene.query.uv, depth, scene.K)`.
+
+Methods (paper Sec. 4 / supplementary):
+- `constant`   ratio 1: the mono depth at the query frame, held;
+- `per_frame`  per-frame lift: mono depth sampled bilinearly at the tracked uv at every frame
+               (held at the last valid value while occluded or outside the image);
+- `per_frame_smooth`  the per-frame lift smoothed in time with a Gaussian (Table 8);
+- `density`    the hand-crafted Eq. 4 baseline (Table 6): per window the k nearest supporting
+               tracks fixed at the window's first frame, a Gaussian kernel density per frame,
+               depth ratio = sqrt(density ratio), chained over windows like Eq. 9, metric scale
+               from the mono depth at the query frame;
+- `oracle`     the true depth of each point (what TAPVid-3D calls oracle depth).
+
+`register_method(name, fn)` adds a method (the model registers "seurat" and its ablations from
+its own module); `METHODS` maps names to functions.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from model.scene import Scene
+
+Method = Callable[[Scene], np.ndarray]
+METHODS: dict[str, Method] = {}
+
+
+def register_method(name: str, fn: Method, *, replace: bool = True) -> Method:
+    """Add `fn` (Scene -> (T, N) depth) to `METHODS` under `name`; returns `fn`."""
+    if not name or not isinstance(name, str):
+        raise ValueError("method name must be a non-empty string")
+    if not replace and name in METHODS:
+        raise ValueError(f"method {name!r} is already registered")
+    METHODS[name] = fn
+    return fn
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def lift(uv: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(T, N, 3) optical-frame points from pixels uv (T, N, 2) and depth z (T, N); NaN propagates."""
+    uv = np.asarray(uv, dtype=np.float64)
+    z = np.asarray(depth, dtype=np.float64)
+    K = np.asarray(K, dtype=np.float64)
+    if uv.shape[:-1] != z.shape or uv.shape[-1] != 2:
+        raise ValueError(f"uv {uv.shape} and depth {z.shape} do not match")
+    x = (uv[..., 0] - K[0, 2]) / K[0, 0] * z
+    y = (uv[..., 1] - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=-1)
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples of `image` (H, W) at uv (N, 2) (OpenCV pixel centres).
+
+    Returns (values (N,) float64, valid (N,) bool). Positions inside the image span
+    [-0.5, W-0.5] x [-0.5, H-0.5] are clamped to the outermost pixel centres; outside, NaN, or
+    where a contributing pixel is not a finite positive depth, valid is False and the value NaN.
+    """
+    image = np.asarray(image)
+    H, W = image.shape
+    uv = np.asarray(uv, dtype=np.float64)
+    u, v = uv[:, 0], uv[:, 1]
+    with np.errstate(invalid="ignore"):
+        inside = np.isfinite(u) & np.isfinite(v) & (u >= -0.5) & (u <= W - 0.5) & (v >= -0.5) & (v <= H - 0.5)
+    uc = np.clip(np.where(inside, u, 0.0), 0.0, W - 1.0)
+    vc = np.clip(np.where(inside, v, 0.0), 0.0, H - 1.0)
+    u0 = np.minimum(np.floor(uc).astype(np.int64), max(W - 2, 0))
+    v0 = np.minimum(np.floor(vc).astype(np.int64), max(H - 2, 0))
+    u1 = np.minimum(u0 + 1, W - 1)
+    v1 = np.minimum(v0 + 1, H - 1)
+    a, b = uc - u0, vc - v0
+    img = image.astype(np.float64)
+    c00, c01, c10, c11 = img[v0, u0], img[v0, u1], img[v1, u0], img[v1, u1]
+    val = (1 - b) * ((1 - a) * c00 + a * c01) + b * ((1 - a) * c10 + a * c11)
+    with np.errstate(invalid="ignore"):
+        good = np.isfinite(c00) & np.isfinite(c01) & np.isfinite(c10) & np.isfinite(c11)
+        good &= (c00 > 0) & (c01 > 0) & (c10 > 0) & (c11 > 0)
+    valid = inside & good
+    return np.where(valid, val, np.nan), valid
+
+
+def track_start(scene: Scene) -> np.ndarray:
+    """(N,) int: the frame each query track starts at (its query frame)."""
+    return np.asarray(scene.query_first, dtype=np.int64)
+
+
+def started_mask(num_frames: int, start: np.ndarray) -> np.ndarray:
+    """(T, N) bool: t >= start[n]."""
+    return np.arange(num_frames)[:, None] >= np.asarray(start)[None, :]
+
+
+def _require_mono(scene: Scene) -> np.ndarray:
+    if scene.mono_depth is None:
+        raise ValueError("this baseline needs scene.mono_depth (render the scene with mono depth)")
+    md = np.asarray(scene.mono_depth)
+    if md.ndim != 3 or md.shape[0] != scene.num_frames:
+        raise ValueError(f"mono_depth must be (T, H, W) with T={scene.num_frames}, got {md.shape}")
+    return md
+
+
+def sample_mono_tracks(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Mono depth at the tracked uv of every query at every frame: (depth (T, N), valid (T, N)).
+
+    valid: the track is alive, tracker-visible, inside the image and the depth finite > 0.
+    """
+    md = _require_mono(scene)
+    T, N = scene.query.vis.shape
+    d = np.full((T, N), np.nan)
+    ok = np.zeros((T, N), bool)
+    for t in range(T):
+        vals, valid = sample_bilinear(md[t], scene.query.uv[t])
+        d[t], ok[t] = vals, valid & scene.query.vis[t] & scene.query.alive[t]
+    return d, ok
+
+
+def hold_last_valid(values: np.ndarray, valid: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """(T, N): values where valid, else the last valid value since the track's start.
+
+    Before the first valid frame of a track (from its start) the first valid value is used
+    (held backwards); a track with no valid frame at all is NaN; before start NaN.
+    """
+    T, N = values.shape
+    t = np.arange(T)[:, None]
+    idx = np.where(valid, t, -1)  # (T, N)
+    last = np.maximum.accumulate(idx, axis=0)  # last valid frame index so far
+    first_valid = np.where(valid.any(axis=0), np.argmax(valid, axis=0), -1)  # (N,)
+    src = np.where(last >= 0, last, first_valid[None, :])
+    out = np.where(src >= 0, np.take_along_axis(values, np.maximum(src, 0), axis=0), np.nan)
+    return np.where(started_mask(T, start), out, np.nan)
+
+
+def gaussian_smooth_tracks(depth: np.ndarray, start: np.ndarray, sigma: float, iters: int = 1) -> np.ndarray:
+    """Gaussian temporal smoothing of each track (T, N) over its defined frames (t >= start).
+
+    Truncated at 3 sigma and renormalised where the kernel runs past the track's ends, so a
+    constant track stays constant. `iters` applies the smoothing repeatedly (paper Table 8).
+    """
+    if sigma <= 0 or iters <= 0:
+        return depth.copy()
+    T = depth.shape[0]
+    r = int(np.ceil(3 * sigma))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)  # (2r+1,)
+    defined = started_mask(T, start) & np.isfinite(depth)
+    out = np.where(defined, depth, 0.0)
+    w = defined.astype(np.float64)
+    for _ in range(iters):
+        num = np.zeros_like(out)
+        den = np.zeros_like(out)
+        for j, kj in enumerate(k):
+            s = j - r  # output t takes input t + s
+            lo, hi = max(0, -s), min(T, T - s)
+            if lo >= hi:
+                continue
+            num[lo:hi] += kj * (out * w)[lo + s:hi + s]
+            den[lo:hi] += kj * w[lo + s:hi + s]
+        out = np.where(defined, num / np.maximum(den, 1e-300), 0.0)
+    return np.where(defined, out, np.nan)
+
+
+def window_starts(num_frames: int, window: int, stride: int) -> list[int]:
+    """Start frames of the sliding windows covering [0, T): 0, S, 2S, ... (the last may be short)."""
+    if window < 2 or stride < 1 or stride >= window:
+        raise ValueError(f"need window >= 2 and 1 <= stride < window, got {window}, {stride}")
+    starts = [0]
+    while starts[-1] + window < num_frames:
+        starts.append(starts[-1] + stride)
+    return starts
+
+
+def _density_log_ratio(
+    q_uv: np.ndarray,
+    nb_uv: np.ndarray,
+    h2: float,
+) -> np.ndarray:
+    """(L,) log depth ratio to the first frame from a Gaussian kernel density of fixed neighbours.
+
+    q_uv (L, 2) the query, nb_uv (L, k, 2) its neighbours over the window's frames,
+    h2 the squared bandwidth. rho_t = mean_j exp(-|q_t - p_jt|^2 / (2 h2)); log r_t = 0.5 log(rho_t/rho_0).
+    """
+    d2 = np.sum(np.square(nb_uv - q_uv[:, None, :]), axis=-1)  # (L, k)
+    # log-mean-exp for stability
+    e = -d2 / (2.0 * h2)
+    m = e.max(axis=1, keepdims=True)
+    log_rho = m[:, 0] + np.log(np.mean(np.exp(e - m), axis=1))  # (L,)
+    return 0.5 * (log_rho - log_rho[0])
+
+
+def calibrated_bandwidth2(d2: np.ndarray, iters: int = 40) -> float:
+    """Squared bandwidth h^2 at which the Gaussian kernel density of neighbours at squared
+    distances d2 (k,) scales like the area to first order: d log rho / d log c = -2 at c = 1
+    for a uniform contraction c of the neighbourhood, i.e. sum w d2 / (h^2 sum w) = 2 with
+    w = exp(-d2 / (2 h^2)). Found by bisection on log h (the left side decreases with h)."""
+    d2 = np.asarray(d2, dtype=np.float64)
+
+    def excess(log_h2: float) -> float:
+        h2 = np.exp(log_h2)
+        e = -d2 / (2 * h2)
+        w = np.exp(e - e.max())
+        return float(np.sum(w * d2) / (h2 * np.sum(w))) - 2.0
+
+    lo, hi = np.log(d2.min() / 100.0), np.log(d2.max() * 100.0)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if excess(mid) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(0.5 * (lo + hi)))
+
+
+def density_log_depth(
+    scene: Scene,
+    window: int = 8,
+    stride: int = 4,
+    k: int = 8,
+    bandwidth: float = 1.0,
+) -> np.ndarray:
+    """(T, N) log depth ratio of each query to its start frame by the hand-crafted Eq. 4 baseline.
+
+    Per window w (frames a..e with a = max(window start, track start)): the k supporting tracks
+    nearest to the query at frame a among those alive over the whole window are fixed; the
+    bandwidth is `bandwidth` x the one at which a small uniform contraction of the
+    neighbourhood changes the density like the area, 1/c^2 (`calibrated_bandwidth2`; a fixed
+    bandwidth would bias the ratio towards 1). The per-window log ratios are
+    chained as in Eq. 9 (each frame takes its value from the last window containing it). A
+    window with fewer than 3 usable neighbours predicts no depth change. NaN before start.
+    """
+    T, N = scene.query.vis.shape
+    start = track_start(scene)
+    q_uv = np.asarray(scene.query.uv, dtype=np.float64)  # (T, N, 2)
+    s_uv = np.asarray(scene.support.uv, dtype=np.float64)  # (T, M, 2)
+    s_alive = np.asarray(scene.support.alive, bool) & np.all(np.isfinite(s_uv), axis=-1)  # (T, M)
+    out = np.full((T, N), np.nan)
+    for ws in window_starts(T, window, stride):
+        we = min(ws + window, T)  # exclusive end
+        cand_cache: dict[int, np.ndarray] = {}
+        for n in range(N):
+            a = max(ws, int(start[n]))
+            if a >= we:
+                continue
+            # chaining (Eq. 9): the window's frame a carries the value of the previous window
+            base = 0.0 if a == int(start[n]) or not np.isfinite(out[a, n]) else float(out[a, n])
+            qu = q_uv[a:we, n]  # (L, 2)
+            if not np.all(np.isfinite(qu)):
+                qu = _fill_forward(qu)
+            if a not in cand_cache:
+                cand_cache[a] = np.flatnonzero(np.all(s_alive[a:we], axis=0))  # (C,)
+            cand = cand_cache[a]
+            lr = np.zeros(we - a)
+            if cand.size >= 3:
+                d2_0 = np.sum(np.square(s_uv[a, cand] - qu[0]), axis=-1)  # (C,)
+                d2_0 = np.where(d2_0 > 1e-12, d2_0, np.inf)  # a neighbour at the query itself is no neighbour
+                kk = min(k, int(np.isfinite(d2_0).sum()))
+                if kk >= 3:
+                    near = np.argsort(d2_0, kind="stable")[:kk]  # (k,)
+                    h2 = bandwidth**2 * calibrated_bandwidth2(d2_0[near])
+                    lr = _density_log_ratio(qu, s_uv[a:we][:, cand[near]], max(h2, 1e-6))
+            out[a:we, n] = base + lr
+    return out
+
+
+def _fill_forward(x: np.ndarray) -> np.ndarray:
+    """(L, 2) positions with NaN rows replaced by the previous finite row (or the next one first)."""
+    ok = np.all(np.isfinite(x), axis=-1)
+    if not ok.any():
+        return np.zeros_like(x)
+    idx = np.where(ok, np.arange(len(x)), -1)
+    idx = np.maximum.accumulate(idx)
+    idx = np.where(idx >= 0, idx, int(np.argmax(ok)))
+    return x[idx]
+
+
+def mono_at_start(scene: Scene) -> np.ndarray:
+    """(N,) mono depth of each query at its start frame (the first valid sample held backwards)."""
+    d, ok = sample_mono_tracks(scene)
+    held = hold_last_valid(d, ok, track_start(scene))  # (T, N)
+    start = track_start(scene)
+    return held[start, np.arange(held.shape[1])]
+
+
+# ----------------------------------------------------------------------------------------------
+# methods
+
+
+def constant_depth(scene: Scene) -> np.ndarray:
+    """Ratio 1: the mono depth at the query frame held over the whole track."""
+    T = scene.num_frames
+    start = track_start(scene)
+    return np.where(started_mask(T, start), mono_at_start(scene)[None, :], np.nan)
+
+
+def per_frame_depth(scene: Scene) -> np.ndarray:
+    """Per-frame lift: mono depth at the tracked uv each frame, held while occluded / outside."""
+    d, ok = sample_mono_tracks(scene)
+    return hold_last_valid(d, ok, track_start(scene))
+
+
+def per_frame_smooth_depth(scene: Scene, sigma: float = 2.0, iters: int = 1) -> np.ndarray:
+    """Per-frame lift with Gaussian temporal smoothing (sigma in frames)."""
+    return gaussian_smooth_tracks(per_frame_depth(scene), track_start(scene), sigma, iters)
+
+
+def density_depth(scene: Scene, window: int = 8, stride: int = 4, k: int = 8) -> np.ndarray:
+    """Hand-crafted Eq. 4 depth ratios, metric scale from the mono depth at the query frame."""
+    log_r = density_log_depth(scene, window=window, stride=stride, k=k)
+    return mono_at_start(scene)[None, :] * np.exp(log_r)
+
+
+def oracle_depth(scene: Scene) -> np.ndarray:
+    """True depth of each query point (upper bound), NaN before the track starts."""
+    T = scene.num_frames
+    return np.where(started_mask(T, track_start(scene)), np.asarray(scene.query_depth, np.float64), np.nan)
+
+
+def depth_to_ratio(depth: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """(T, N) ratio d(t) / d(start) (CONTRACT: 1 at the first frame); NaN before start."""
+    n = np.arange(depth.shape[1])
+    d0 = depth[np.asarray(start), n]  # (N,)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = depth / np.where(d0 > 0, d0, np.nan)[None, :]
+    return np.where(started_mask(depth.shape[0], start), r, np.nan)
+
+
+register_method("constant", constant_depth)
+register_method("per_frame", per_frame_depth)
+register_method("per_frame_smooth", per_frame_smooth_depth)
+register_method("density", density_depth)
+register_method("oracle", oracle_depth)

@@ -1,7 +1,278 @@
-"""The `lifter` node (placeholder until the pipeline lands)."""
+"""The `lifter` node (CONTRACT §1): a thin rclpy shell over `LifterPipeline`.
+
+    ros2 run seurat_ros lifter --ros-args -r __ns:=/cam -p window:=8 -p device:=cuda
+
+In (relative names): camera_info, tracks, support_tracks, image, depth.
+Out: depth_ratios, points (only while depth is received), /diagnostics at ~1 Hz.
+The model runs on the pipeline's worker thread; subscription callbacks only convert and queue.
+SIGINT / SIGTERM: pending frames are flushed (or reported), then the node exits 0.
+"""
+from __future__ import annotations
+
+import signal
 import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+NODE_NAME = "lifter"
+EXIT_BAD_PARAMETER = 2
 
 
-def main(argv=None) -> int:
-    print("lifter: not implemented yet", file=sys.stderr)
-    return 1
+class StartupError(Exception):
+    """A one-line reason why the node cannot start (printed as `lifter: error: ...`)."""
+
+
+@dataclass(frozen=True)
+class NodeParams:
+    window: int
+    stride: int
+    support_grid: int
+    iterations: int
+    device: str
+    checkpoint: str
+    metric: str
+    qos_reliability: str
+    qos_depth: int
+    max_tracks: int
+    max_pending: int
+    queue_size: int
+    use_image_support: bool
+    diagnostics_period: float
+
+
+# name -> (default, description, (lo, hi) | choices | None)
+PARAMETERS: dict[str, tuple[Any, str, Any]] = {
+    "window": (8, "frames per sliding window (W)", (2, 64)),
+    "stride": (4, "frames between window starts (S), 1..window", (1, 64)),
+    "support_grid": (24, "supporting grid size (grid x grid tracks)", (1, 128)),
+    "iterations": (4, "iterative refinement steps of the model", (1, 16)),
+    "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
+    "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
+    "metric": ("causal", "metric depth from `depth`: causal piecewise median scale matching, or none", ("causal", "none")),
+    "qos_reliability": ("best_effort", "reliability of the input subscriptions (sensor-data QoS by default)",
+                        ("best_effort", "reliable")),
+    "qos_depth": (10, "history depth of the input subscriptions", (1, 1000)),
+    "max_tracks": (4096, "query tracks per frame; larger clouds are skipped", (1, 1 << 20)),
+    "max_pending": (8, "incomplete frames held while waiting for their messages", (1, 1024)),
+    "queue_size": (16, "frames queued for the model; beyond, the oldest are dropped", (1, 4096)),
+    "use_image_support": (True, "track a supporting grid on `image` when `support_tracks` is not published", None),
+    "diagnostics_period": (1.0, "seconds between /diagnostics messages", (0.05, 60.0)),
+}
+
+
+def _descriptor(name: str, default: Any, text: str, spec: Any) -> Any:
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    d = ParameterDescriptor(name=name, description=text, read_only=True)
+    if isinstance(default, bool):
+        return d
+    if isinstance(default, int) and spec is not None:
+        d.integer_range = [IntegerRange(from_value=int(spec[0]), to_value=int(spec[1]), step=1)]
+    elif isinstance(default, float) and spec is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec[0]), to_value=float(spec[1]), step=0.0)]
+    elif isinstance(default, str) and spec is not None:
+        d.additional_constraints = "one of: " + ", ".join(spec)
+    return d
+
+
+def declare_parameters(node: Any) -> NodeParams:
+    """Declare every parameter (descriptions, ranges) and read them; StartupError on a bad value."""
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
+    values: dict[str, Any] = {}
+    for name, (default, text, spec) in PARAMETERS.items():
+        try:
+            p = node.declare_parameter(name, default, _descriptor(name, default, text, spec))
+        except InvalidParameterTypeException as exc:
+            raise StartupError(f"parameter '{name}' must be of type {type(default).__name__} ({exc})") from None
+        except InvalidParameterValueException:
+            raise StartupError(f"parameter '{name}' is out of range {spec[0]}..{spec[1]}") from None
+        v = p.value
+        if isinstance(default, float) and isinstance(v, int):
+            v = float(v)
+        if isinstance(default, str) and isinstance(spec, tuple) and v not in spec:
+            raise StartupError(f"parameter '{name}'='{v}' must be one of: {', '.join(spec)}")
+        values[name] = v
+    if values["stride"] > values["window"]:
+        raise StartupError(f"parameter 'stride'={values['stride']} must not exceed 'window'={values['window']}")
+    return NodeParams(**values)
+
+
+def _qos(params: NodeParams) -> Any:
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+    if params.qos_reliability == "best_effort":
+        q = qos_profile_sensor_data
+        return QoSProfile(history=q.history, depth=params.qos_depth, reliability=q.reliability,
+                          durability=q.durability)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=params.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def build_lifter(params: NodeParams) -> Any:
+    """StreamingLifter over the checkpoint's WindowPredictor; StartupError with a one-line reason."""
+    try:
+        from model.windows import StreamingLifter, WindowPredictor
+    except ImportError as exc:
+        raise StartupError(f"the model is not available in this build ({exc})") from None
+    if params.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise StartupError("device 'cuda' requested but torch sees no CUDA device")
+    try:
+        predictor = WindowPredictor.from_checkpoint(params.checkpoint or None, device=params.device)
+    except FileNotFoundError as exc:
+        raise StartupError(f"checkpoint not found: {exc.filename or params.checkpoint}") from None
+    except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
+        raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
+    if hasattr(predictor, "iters"):
+        predictor.iters = params.iterations
+    return StreamingLifter(predictor, window=params.window, stride=params.stride, grid=params.support_grid,
+                           metric=params.metric)
+
+
+class LifterNode:
+    """Subscriptions, publishers, diagnostics timer around a `LifterPipeline`."""
+
+    def __init__(self, node: Any, params: NodeParams, lifter: Any) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+        import msg_adapters as ma
+        from seurat_ros.pipeline import LifterPipeline, PipelineConfig
+
+        self.node = node
+        self.params = params
+        self._factory = ma.rclpy_factory()
+        self._ma = ma
+        self._last_depth = -1.0
+        cfg = PipelineConfig(window=params.window, stride=params.stride, support_grid=params.support_grid,
+                             max_tracks=params.max_tracks, max_pending=params.max_pending,
+                             queue_size=params.queue_size, use_image_support=params.use_image_support,
+                             blocking=False)
+        self.pipeline = LifterPipeline(lifter, cfg, self._on_output, self._log)
+        out_qos = QoSProfile(depth=max(50, 4 * params.window), reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_ratios = node.create_publisher(PointCloud2, "depth_ratios", out_qos)
+        self.pub_points = node.create_publisher(PointCloud2, "points", out_qos)
+        self.pub_diag = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        qos = _qos(params)
+        types = {"camera_info": CameraInfo, "tracks": PointCloud2, "support_tracks": PointCloud2, "image": Image,
+                 "depth": Image}
+        self.subs = [node.create_subscription(t, name, self._callback(name), qos) for name, t in types.items()]
+        self.timer = node.create_timer(params.diagnostics_period, self.publish_diagnostics)
+
+    def _callback(self, topic: str):
+        def cb(msg: Any) -> None:
+            if topic == "depth":
+                self._last_depth = time.monotonic()
+            self.pipeline.on_message(topic, msg)
+        return cb
+
+    def _log(self, level: str, text: str) -> None:
+        lg = self.node.get_logger()
+        {"debug": lg.debug, "info": lg.info, "warn": lg.warning, "error": lg.error}.get(level, lg.info)(text)
+
+    def _on_output(self, out: Any, frame_id: str) -> None:
+        header = self._factory.header(int(out.stamp_ns), frame_id)
+        self.pub_ratios.publish(self._ma.make_ratio_cloud(self._factory, header, out.ids, out.uv, out.ratio,
+                                                          out.visible))
+        if getattr(out, "xyz", None) is not None:
+            self.pub_points.publish(self._ma.make_points_cloud(self._factory, header, out.ids, out.xyz, out.visible))
+
+    def publish_diagnostics(self) -> None:
+        from seurat_ros.diagnostics import diagnostic_array
+
+        stamp = self.node.get_clock().now().to_msg()
+        self.pub_diag.publish(diagnostic_array(self.pipeline.stats(), stamp, name=f"{self.node.get_fully_qualified_name()}: lifter"))
+
+    def shutdown(self) -> str:
+        """Flush the pipeline, publish what it yields, and return a one-line summary."""
+        from rclpy.duration import Duration
+
+        for s in self.subs:
+            self.node.destroy_subscription(s)
+        self.subs = []
+        t0 = time.monotonic()
+        report = self.pipeline.close(flush=True, timeout=60.0)
+        for pub in (self.pub_ratios, self.pub_points):
+            try:
+                pub.wait_for_all_acked(Duration(seconds=1.0))
+            except Exception:  # noqa: BLE001 - best effort on the way out
+                pass
+        self.publish_diagnostics()
+        st = self.pipeline.stats()
+        return (f"frames in {st.frames_in}, out {st.frames_out} ({report.flushed} flushed in "
+                f"{time.monotonic() - t0:.2f} s), dropped {st.dropped_work}, skipped {st.skipped_total}, "
+                f"not output {report.pending_dropped}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv if argv is None else argv)
+    try:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+        from rclpy.utilities import remove_ros_args
+    except ImportError as exc:
+        print(f"lifter: error: rclpy is not available ({exc})", file=sys.stderr)
+        return 1
+    extra = remove_ros_args(argv)[1:]
+    if extra:
+        print(f"lifter: error: unexpected argument '{extra[0]}' (parameters go after --ros-args -p NAME:=VALUE)",
+              file=sys.stderr)
+        return EXIT_BAD_PARAMETER
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
+        print(f"lifter: error: cannot start ROS: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
+              file=sys.stderr)
+        return EXIT_BAD_PARAMETER
+    node = None
+    shell = None
+    try:
+        node = rclpy.create_node(NODE_NAME)
+        params = declare_parameters(node)
+        lifter = build_lifter(params)
+        shell = LifterNode(node, params, lifter)
+        node.get_logger().info(
+            f"lifter ready: window {params.window}, stride {params.stride}, device {params.device}, "
+            f"inputs {params.qos_reliability}; listening on {node.get_namespace().rstrip('/')}/tracks")
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        summary = shell.shutdown()
+        node.get_logger().info(f"lifter stopped: {summary}")
+        return 0
+    except StartupError as exc:
+        print(f"lifter: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_PARAMETER
+    except KeyboardInterrupt:
+        if shell is not None:
+            shell.shutdown()
+        return 0
+    finally:
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:  # noqa: BLE001
+                pass
+        try:
+            rclpy.try_shutdown()
+        except Exception:  # noqa: BLE001
+            pass
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

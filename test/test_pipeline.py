@@ -1,0 +1,179 @@
+"""LifterPipeline: frame synchroniser, validation, LK supporting tracks, worker and drops."""
+from __future__ import annotations
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+import msg_adapters as ma
+from seurat_ros import diagnostics as dg
+from seurat_ros.lk_support import LKSupportTracker, grid_seeds, lk_forward_backward
+from seurat_ros.pipeline import FrameSync, PipelineConfig
+
+try:
+    import torch
+
+    torch.set_num_threads(1)
+except ImportError:  # pragma: no cover
+    pass
+
+F = ma.ROSBAGS
+H, W = 64, 80
+K = np.array([[60.0, 0, W / 2 - 0.5], [0, 60.0, H / 2 - 0.5], [0, 0, 1]])
+
+
+# ----------------------------------------------------------------------------------- FrameSync
+def _add(sync: FrameSync, topic: str, stamp: int, payload=object()):
+    return sync.add(topic, stamp, payload, now=0.0)
+
+
+def test_sync_releases_in_stamp_order_after_all_parts():
+    s = FrameSync(max_pending=4)
+    assert _add(s, "camera_info", 10)[1] == []
+    assert _add(s, "tracks", 10)[1] == []           # first frame waits for a newer stamp
+    assert _add(s, "depth", 10)[1] == []
+    st, rel, drop = _add(s, "camera_info", 20)
+    assert st == "ok" and [r.stamp for r in rel] == [10] and drop == []
+    assert set(rel[0].parts) == {"camera_info", "tracks", "depth"}
+    # depth is in use now: frame 20 waits for it
+    assert _add(s, "tracks", 20)[1] == []
+    assert [r.stamp for r in _add(s, "depth", 20)[1]] == [20]
+
+
+def test_sync_out_of_order_and_duplicates_are_reported():
+    s = FrameSync(max_pending=4)
+    _add(s, "camera_info", 1)
+    _add(s, "tracks", 1)
+    _add(s, "camera_info", 2)
+    assert s.last_released == 1
+    assert _add(s, "camera_info", 2)[0] == "duplicate"   # pending, topic already there
+    _add(s, "tracks", 2)
+    assert s.last_released == 2                          # after the first frame: released when complete
+    assert _add(s, "tracks", 2)[0] == "duplicate"        # already released
+    assert _add(s, "tracks", 0)[0] == "out_of_order"     # never seen, older than released
+
+
+def test_sync_newer_stamp_on_a_topic_settles_a_missing_part():
+    s = FrameSync(max_pending=8)
+    for t in (1, 2):
+        for top in ("camera_info", "tracks", "depth"):
+            _add(s, top, t)
+    assert s.last_released == 2
+    # frame 3 has no depth, but depth already delivered frame 4: frame 3 goes without it
+    _add(s, "camera_info", 3)
+    _add(s, "depth", 4)
+    st, rel, _ = _add(s, "tracks", 3)
+    assert [r.stamp for r in rel] == [3] and "depth" not in rel[0].parts
+    # frames 4 and 5 without tracks, and tracks delivered frame 6: both dropped; 6 waits for camera_info
+    _add(s, "camera_info", 5)
+    _add(s, "depth", 5)
+    _add(s, "camera_info", 4)
+    st, rel, drop = _add(s, "tracks", 6)
+    assert rel == [] and [d.stamp for d in drop] == [4, 5]
+    assert list(s.pending) == [6]
+    st, rel, drop = _add(s, "camera_info", 6)
+    assert rel == [] and list(s.pending) == [6]         # depth is in use and has not reached 6 yet
+    st, rel, drop = _add(s, "depth", 6)
+    assert [r.stamp for r in rel] == [6] and set(rel[0].parts) == {"camera_info", "tracks", "depth"}
+
+
+def test_sync_bounds_pending_frames():
+    s = FrameSync(max_pending=3)
+    dropped = []
+    for t in range(10):
+        _, _, d = _add(s, "camera_info", t)   # never any tracks
+        dropped += [x.stamp for x in d]
+    assert len(s.pending) <= 3
+    assert dropped == list(range(len(dropped))) and len(dropped) >= 6
+
+
+def test_sync_optional_topic_that_stops_is_no_longer_waited_for():
+    s = FrameSync(max_pending=3)
+    released = []
+    for t in range(12):
+        _add(s, "camera_info", t)
+        released += [r.stamp for r in _add(s, "tracks", t)[1]]
+        if t < 4:
+            released += [r.stamp for r in _add(s, "depth", t)[1]]
+    assert released == sorted(released) and len(set(released)) == len(released)
+    assert released[-1] >= 10  # after the depth stream stopped, frames flow again without it
+
+
+# ------------------------------------------------------------------------------------------ LK
+def _texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur((rng.random((h, w)) * 255).astype(np.uint8), (0, 0), 1.5)
+
+
+def test_lk_forward_backward_recovers_a_translation():
+    base = _texture(160, 160)
+    prev, cur = base[20:120, 20:120], base[22:122, 17:117]  # content moves by (+3, -2) px
+    pts = grid_seeds(100, 100, 8)
+    new, ok = lk_forward_backward(np.ascontiguousarray(prev), np.ascontiguousarray(cur), pts, 15, 3, 1.0)
+    assert ok.mean() > 0.9
+    err = np.abs(new[ok] - (pts[ok] + np.array([3.0, -2.0])))
+    assert np.median(err) < 0.1
+
+
+def test_lk_support_tracker_generations_and_visibility():
+    base = _texture(200, 200, seed=1)
+    tr = LKSupportTracker(grid=6, window=8, stride=4)
+    frames = []
+    for k in range(12):
+        img = np.ascontiguousarray(base[40 + k:140 + k, 40 + 2 * k:140 + 2 * k])  # moves (-2, -1) px / frame
+        frames.append(tr.step(img))
+    # seeded at frames 0, 4, 8; each generation lives window + stride - 1 = 11 frames
+    assert frames[0].ids.tolist() == list(range(36))
+    assert len(frames[4].ids) == 72 and len(frames[8].ids) == 108
+    last = frames[10]
+    assert 0 in last.ids and len(last.ids) == 108
+    assert len(frames[11].ids) == 72 and 0 not in frames[11].ids  # generation 0 has ended
+    g0 = frames[10]
+    sel = g0.ids < 36
+    seeds = grid_seeds(100, 100, 6)
+    expect = seeds + np.array([-20.0, -10.0])
+    inside = (expect[:, 0] > 5) & (expect[:, 1] > 5)
+    vis = g0.vis[sel]
+    assert vis[inside].mean() > 0.8
+    assert np.median(np.abs(g0.uv[sel][inside & vis] - expect[inside & vis])) < 0.3
+    # points that left the image are reported occluded
+    assert not vis[expect[:, 0] < -1].any()
+
+
+def test_lk_support_flat_image_is_not_visible():
+    tr = LKSupportTracker(grid=4, window=4, stride=2)
+    flat = np.full((50, 50), 128, np.uint8)
+    tr.step(flat)
+    out = tr.step(flat.copy())
+    # LK cannot lock onto a textureless image: no false visible tracks beyond the seeds
+    assert out.vis[out.ids < 16].sum() <= 16
+
+
+def test_config_validation():
+    PipelineConfig().validate()
+    for bad in (dict(window=1), dict(window=65), dict(stride=9), dict(stride=0), dict(max_tracks=0),
+                dict(queue_size=0)):
+        with pytest.raises(ValueError):
+            PipelineConfig(**bad).validate()
+
+
+def test_counters_snapshot_is_consistent():
+    c = dg.PipelineCounters()
+
+    def hammer():
+        for _ in range(1000):
+            c.skip("x")
+            c.add("frames_in")
+
+    ts = [threading.Thread(target=hammer) for _ in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    s = c.snapshot()
+    assert s.skipped["x"] == 4000 and s.frames_in == 4000 and s.skipped_total == 4000
+    kv = dict(s.key_values())
+    assert kv["skipped/x"] == "4000" and kv["frames_in"] == "4000"

@@ -1,0 +1,185 @@
+"""`seurat eval`: bag reading, frame / track alignment, scoring, bad input; `seurat bench` end to end."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from msg_adapters import ROSBAGS, make_camera_info, make_points_cloud, make_ratio_cloud
+from seurat_ros.bagio import BagWriter
+from seurat_ros.cli import main
+from seurat_ros.commands import eval as E
+from seurat_ros.errors import SeuratError
+
+F, W, H = 100.0, 64, 48
+K = np.array([[F, 0, 31.5], [0, F, 23.5], [0, 0, 1]])
+T0 = 1_700_000_000_000_000_000
+DT = 33_333_333
+PC2 = "sensor_msgs/msg/PointCloud2"
+
+
+def truth(T: int = 10, N: int = 5, seed: int = 0):
+    """(xyz (T, N, 3), vis (T, N), first (N,)): points moving in depth, some starting late / occluded."""
+    rng = np.random.default_rng(seed)
+    xyz = np.empty((T, N, 3))
+    xyz[..., :2] = rng.uniform(-0.5, 0.5, (1, N, 2)) + 0.01 * np.arange(T)[:, None, None]
+    xyz[..., 2] = rng.uniform(3, 5, (1, N)) + 0.05 * np.arange(T)[:, None] * rng.uniform(-1, 1, (1, N))
+    first = np.zeros(N, int)
+    first[1] = 3
+    vis = np.arange(T)[:, None] >= first[None, :]
+    vis[5:7, 2] = False
+    return xyz, vis, first
+
+
+def write_bag(path, frames: dict[str, list], K=K, camera=True):
+    """frames[topic] = [(stamp, ids, payload, vis)], payload xyz (n, 3) or (uv (n, 2), ratio (n,))."""
+    with BagWriter(path) as bw:
+        if camera:
+            bw.add_topic("/camera_info", "sensor_msgs/msg/CameraInfo")
+            hdr = ROSBAGS.header(T0, "cam")
+            bw.write("/camera_info", make_camera_info(ROSBAGS, hdr, K, W, H), T0)
+        for topic, items in frames.items():
+            bw.add_topic(topic, PC2)
+            for st, ids, payload, vis in items:
+                hdr = ROSBAGS.header(st, "cam")
+                if isinstance(payload, tuple):
+                    msg = make_ratio_cloud(ROSBAGS, hdr, ids, payload[0], payload[1], vis)
+                else:
+                    msg = make_points_cloud(ROSBAGS, hdr, ids, payload, vis)
+                bw.write(topic, msg, st)
+
+
+def gt_items(xyz, vis, first, ids=None):
+    T, N = vis.shape
+    ids = np.arange(10, 10 + N, dtype=np.uint32) if ids is None else ids
+    out = []
+    for t in range(T):
+        alive = t >= first
+        out.append((T0 + t * DT, ids[alive], xyz[t, alive], vis[t, alive]))
+    return out
+
+
+def project(xyz):
+    return np.stack([xyz[..., 0] / xyz[..., 2] * F + K[0, 2], xyz[..., 1] / xyz[..., 2] * F + K[1, 2]], -1)
+
+
+def ratio_items(xyz, vis, first):
+    T, N = vis.shape
+    ids = np.arange(10, 10 + N, dtype=np.uint32)
+    z0 = xyz[first, np.arange(N), 2]
+    out = []
+    for t in range(T):
+        alive = t >= first
+        uv = project(xyz[t, alive])
+        out.append((T0 + t * DT, ids[alive], (uv, xyz[t, alive, 2] / z0[alive]), vis[t, alive]))
+    return out
+
+
+@pytest.fixture()
+def gt_bag(tmp_path):
+    xyz, vis, first = truth()
+    p = tmp_path / "gt"
+    write_bag(p, {"/gt/points": gt_items(xyz, vis, first)})
+    return p, (xyz, vis, first)
+
+
+def test_truth_against_itself_scores_perfectly(tmp_path, gt_bag, capsys):
+    gt_path, (xyz, vis, first) = gt_bag
+    pred = tmp_path / "pred.mcap"
+    write_bag(pred, {"/points": gt_items(xyz, vis, first), "/depth_ratios": ratio_items(xyz, vis, first)}, camera=False)
+    js = tmp_path / "out" / "eval.json"
+    assert main(["eval", str(pred), "--gt", str(gt_path), "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert "points/median" in out and "ratios/per_trajectory" in out and "APD" in out
+    res = json.loads(js.read_text())
+    for s in ("none", "per_trajectory", "median", "scale_and_shift"):
+        assert res["points"][s]["apd"] == pytest.approx(1.0)
+        assert res["points"][s]["aj"] == pytest.approx(1.0)
+        assert res["points"][s]["oa"] == pytest.approx(1.0)
+    assert res["points"]["none"]["tc"] == pytest.approx(0.0, abs=1e-6)
+    assert res["ratios"]["apd"] == pytest.approx(1.0)
+    assert res["ratios"]["aj"] == pytest.approx(1.0)
+    assert res["info"] == {"frames": 10, "tracks": 5, "gt_visible_points": int(vis.sum())}
+
+
+def test_scaled_points_need_scaling_and_missing_tracks_count_as_occluded(tmp_path, gt_bag):
+    gt_path, (xyz, vis, first) = gt_bag
+    items = gt_items(2.0 * xyz, vis, first)
+    st, ids, p, v = items[4]
+    items[4] = (st, ids[1:], p[1:], v[1:])  # track 10 missing at frame 4
+    pred = tmp_path / "pred"
+    write_bag(pred, {"/points": items}, camera=False)
+    res = E.evaluate_bags(str(pred), str(gt_path))
+    assert "ratios" not in res
+    n = int(vis.sum())
+    assert res["points"]["none"]["apd"] == 0.0
+    assert res["points"]["median"]["apd"] == pytest.approx((n - 1) / n)
+    assert res["points"]["median"]["oa"] == pytest.approx(1 - 1 / (vis.size - 3))  # 3 frames before track 11 starts
+    assert res["points"]["scale_and_shift"]["apd"] == pytest.approx((n - 1) / n)
+
+
+def test_gt_to_arrays_by_hand():
+    cf = E.CloudFrames(
+        stamps=np.array([20, 10]),
+        ids=[np.array([7, 3], np.uint32), np.array([3], np.uint32)],
+        vis=[np.array([True, False]), np.array([True])],
+        xyz=[np.array([[0, 0, 2.0], [1, 1, 3.0]]), np.array([[1, 1, 4.0]])],
+        topic="/gt/points",
+    )
+    g = E.gt_to_arrays(cf)
+    assert g.stamps.tolist() == [10, 20]
+    assert g.ids.tolist() == [3, 7]
+    assert g.query_frame.tolist() == [0, 1]
+    assert g.vis.tolist() == [[True, False], [False, True]]
+    assert g.xyz[0, 0, 2] == 4.0 and g.xyz[1, 0, 2] == 3.0 and np.isnan(g.xyz[0, 1]).all()
+    pred = E.CloudFrames(stamps=np.array([10, 20]), ids=[np.array([3, 99], np.uint32), np.array([7], np.uint32)],
+                         vis=[np.array([True, True]), np.array([True])],
+                         xyz=[np.array([[1, 1, 4.0], [5, 5, 5.0]]), np.array([[0, 0, 2.0]])], topic="/points")
+    xyz, v, unknown = E.pred_to_arrays(g, pred, "xyz")
+    assert unknown == 1
+    assert v.tolist() == [[True, False], [False, True]]
+    with pytest.raises(SeuratError, match="do not match"):
+        E.match_frames(g.stamps, E.CloudFrames(stamps=np.array([10, 30]), ids=[], vis=[]))
+
+
+def _run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "seurat_ros.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_bad_input_gives_a_one_line_reason(tmp_path, gt_bag):
+    gt_path, (xyz, vis, first) = gt_bag
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a bag at all")
+    r = _run_cli("eval", str(junk), "--gt", str(gt_path))
+    assert r.returncode == 1 and "error" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # prediction without /points or /depth_ratios
+    empty = tmp_path / "empty"
+    write_bag(empty, {"/other": gt_items(xyz, vis, first)}, camera=False)
+    with pytest.raises(SeuratError, match="missing topic"):
+        E.evaluate_bags(str(empty), str(gt_path))
+    # ground truth without /gt/points
+    with pytest.raises(SeuratError, match="missing topic /gt/points"):
+        E.evaluate_bags(str(gt_path), str(empty))
+    # stamps of OUT and IN differ
+    shifted = [(st + 1, i, p, v) for st, i, p, v in gt_items(xyz, vis, first)]
+    bad = tmp_path / "shifted"
+    write_bag(bad, {"/points": shifted}, camera=False)
+    r = _run_cli("eval", str(bad), "--gt", str(gt_path))
+    assert r.returncode == 1 and "do not match" in r.stderr
+    # a frame missing from the prediction
+    short = tmp_path / "short"
+    write_bag(short, {"/points": gt_items(xyz, vis, first)[:-1]}, camera=False)
+    with pytest.raises(SeuratError, match="1 ground-truth frames missing"):
+        E.evaluate_bags(str(short), str(gt_path))
+    # missing bag
+    r = _run_cli("eval", str(tmp_path / "nope"), "--gt", str(gt_path))
+    assert r.returncode == 1 and "no such file" in r.stderr
+
+
+def test_table_format_has_the_columns():
+    txt = E.format_table({"points/median": {"apd": 0.5, "aj": 0.25, "oa": 1.0, "tc": 0.01, "absrel": 0.1, "delta1": float("nan")}})
+    head, row = txt.splitlines()
+    for c in ("APD", "3D-AJ", "OA", "TC", "AbsRel", "δ1"):
+        assert c in head
+    assert "50.00" in row and "25.00" in row and "n/a" in row

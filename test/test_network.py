@@ -1,0 +1,164 @@
+"""SeuratNet: shapes, frame-0 zero, query independence, invariances, bf16, checkpoints."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from model.network import PRESETS, ModelConfig, SeuratNet, load_model
+
+torch.set_num_threads(1)
+
+
+def _net(two_branch: bool = True, seed: int = 0) -> SeuratNet:
+    torch.manual_seed(seed)
+    net = SeuratNet(ModelConfig(hidden=32, layers=2, heads=4, iters=3, two_branch=two_branch)).eval()
+    # the heads start at zero (a residual refinement); randomise them so outputs are non-trivial
+    for m in net.modules():
+        if isinstance(m, torch.nn.Linear) and m.out_features <= 2:
+            torch.nn.init.normal_(m.weight, std=0.3)
+            torch.nn.init.normal_(m.bias, std=0.1)
+    return net
+
+
+def _inputs(b=2, n=5, m=16, w=8, hw=(96.0, 128.0), seed=1):
+    g = torch.Generator().manual_seed(seed)
+    h, wd = hw
+    base = torch.rand(b, n + m, 1, 2, generator=g) * torch.tensor([wd, h])
+    uv = base + torch.cumsum(torch.randn(b, n + m, w, 2, generator=g), dim=2)   # (B, N+M, W, 2)
+    vis = torch.rand(b, n + m, w, generator=g) > 0.2
+    image_hw = torch.tensor([[h, wd]]).repeat(b, 1)
+    return uv[:, :n], vis[:, :n], uv[:, n:], vis[:, n:], image_hw
+
+
+def test_shapes_and_frame0_zero():
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs()
+    with torch.no_grad():
+        out = net(q_uv, q_vis, s_uv, s_vis, hw)
+    assert out["q_log_ratio"].shape == (2, 5, 8)
+    assert out["s_log_ratio"].shape == (2, 16, 8)
+    assert out["q_uv"].shape == (2, 5, 8, 2) and out["s_uv"].shape == (2, 16, 8, 2)
+    assert len(out["q_log_ratio_iters"]) == 3 and len(out["s_log_ratio_iters"]) == 3
+    assert torch.all(out["q_log_ratio"][..., 0] == 0) and torch.all(out["s_log_ratio"][..., 0] == 0)
+    assert out["q_log_ratio"][..., 1:].abs().max() > 1e-3          # not a trivial output
+    assert out["q_log_ratio"].dtype == torch.float32
+
+
+def test_queries_are_independent():
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1, n=6)
+    with torch.no_grad():
+        full = net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
+        sub = net(q_uv[:, 2:4], q_vis[:, 2:4], s_uv, s_vis, hw)["q_log_ratio"]
+        one = net(q_uv[:, 3:4], q_vis[:, 3:4], s_uv, s_vis, hw)["q_log_ratio"]
+        # other queries replaced by different ones
+        q2 = q_uv.clone()
+        q2[:, 0] += 17.0
+        changed = net(q2, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
+    torch.testing.assert_close(sub, full[:, 2:4], atol=1e-5, rtol=0)
+    torch.testing.assert_close(one, full[:, 3:4], atol=1e-5, rtol=0)
+    torch.testing.assert_close(changed[:, 1:], full[:, 1:], atol=1e-5, rtol=0)
+    assert (changed[:, 0] - full[:, 0]).abs().max() > 1e-4        # a query does depend on itself
+
+
+def test_supports_do_matter():
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1)
+    with torch.no_grad():
+        a = net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
+        b = net(q_uv, q_vis, s_uv * 0.9, s_vis, hw)["q_log_ratio"]
+    assert (a - b).abs().max() > 1e-4
+
+
+def test_one_branch_ablation_mixes_queries():
+    net = _net(two_branch=False)
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1, n=6)
+    with torch.no_grad():
+        out = net(q_uv, q_vis, s_uv, s_vis, hw)
+        sub = net(q_uv[:, :1], q_vis[:, :1], s_uv, s_vis, hw)["q_log_ratio"]
+    assert out["q_log_ratio"].shape == (1, 6, 8) and out["s_log_ratio"].shape == (1, 16, 8)
+    assert torch.all(out["q_log_ratio"][..., 0] == 0)
+    assert (sub - out["q_log_ratio"][:, :1]).abs().max() > 1e-6   # one encoder: queries interact
+
+
+def test_invariant_to_window_start_in_time():
+    """The network sees no absolute frame number: the same motion cut from a different start
+    of a longer sequence gives the same prediction."""
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1, w=8)
+    pad = lambda x, k: torch.cat([x[:, :, :1].repeat_interleave(k, 2), x], dim=2)  # noqa: E731
+    long_q, long_qv, long_s, long_sv = pad(q_uv, 5), pad(q_vis, 5), pad(s_uv, 5), pad(s_vis, 5)
+    with torch.no_grad():
+        a = net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
+        b = net(long_q[:, :, 5:], long_qv[:, :, 5:], long_s[:, :, 5:], long_sv[:, :, 5:], hw)["q_log_ratio"]
+    torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+
+
+def test_invariant_to_image_scale():
+    """Scaling the image and the positions with it (pixel-edge coordinates) leaves ratios unchanged."""
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1)
+    sc = 2.5
+    f = lambda uv: (uv + 0.5) * sc - 0.5  # noqa: E731
+    with torch.no_grad():
+        a = net(q_uv, q_vis, s_uv, s_vis, hw)
+        b = net(f(q_uv), q_vis, f(s_uv), s_vis, hw * sc)
+    torch.testing.assert_close(a["q_log_ratio"], b["q_log_ratio"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(f(a["q_uv"]), b["q_uv"], atol=0.05, rtol=1e-4)
+
+
+def test_bf16_autocast_runs_and_is_close():
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1)
+    with torch.no_grad():
+        ref = net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
+    assert out.dtype == torch.float32 and torch.isfinite(out).all()
+    assert (out - ref).abs().max() < 0.05 * ref.abs().max() + 1e-3
+
+
+def test_full_size_constructible_and_config_roundtrip():
+    full = PRESETS["full"]
+    assert (full.layers, full.hidden, full.heads) == (2, 384, 8)
+    net = SeuratNet(full)
+    assert sum(p.numel() for p in net.parameters()) > 5_000_000
+    assert ModelConfig.from_dict(full.to_dict()) == full
+    with pytest.raises(ValueError):
+        ModelConfig.from_dict({**full.to_dict(), "bogus": 1})
+    with pytest.raises(ValueError):
+        SeuratNet(dataclasses.replace(full, heads=7))
+
+
+def test_bad_inputs_raise_clear_errors():
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1)
+    with pytest.raises(ValueError, match="q_uv"):
+        net(q_uv[..., 0], q_vis, s_uv, s_vis, hw)
+    with pytest.raises(ValueError, match="q_vis"):
+        net(q_uv, q_vis[:, :, :3], s_uv, s_vis, hw)
+    bad = q_uv.clone()
+    bad[0, 0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        net(bad, q_vis, s_uv, s_vis, hw)
+    with pytest.raises(ValueError, match="supporting"):
+        net(q_uv, q_vis, s_uv[:, :0], s_vis[:, :0], hw)
+
+
+def test_load_model_roundtrip(tmp_path):
+    net = _net()
+    path = tmp_path / "m.pt"
+    torch.save({"model": net.state_dict(), "config": net.cfg.to_dict()}, path)
+    net2, cfg = load_model(path)
+    assert cfg == net.cfg and not net2.training
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1)
+    with torch.no_grad():
+        torch.testing.assert_close(net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"],
+                                   net2(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"])
+    with pytest.raises(FileNotFoundError):
+        load_model(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError):
+        load_model(tmp_path / "junk.pt")

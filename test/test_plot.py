@@ -1,0 +1,104 @@
+"""Plotting module (PNG / MP4 writers) and, once the bag tools exist, `seurat plot`."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from seurat_ros.errors import SeuratError
+from seurat_ros.plotting import (
+    RatioVideoWriter, colorbar_strip, lookup_positions, plot_bar_chart, plot_depth_over_time, plot_tracks_3d,
+    ratio_colors,
+)
+
+
+def _png_ok(path) -> np.ndarray:
+    img = cv2.imread(str(path))
+    assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    assert img.std() > 5          # something was drawn
+    return img
+
+
+def test_ratio_colors_diverge_around_one():
+    r = np.array([0.25, 0.5, 0.8, 1.0, 1.25, 2.0, 4.0, np.nan, -1.0])
+    bgr = ratio_colors(r, max_ratio=2.0).astype(int)
+    blue, red = bgr[:, 0], bgr[:, 2]
+    # approaching (<1) is blue-dominant, receding (>1) red-dominant, 1 is neutral
+    assert (blue[:3] > red[:3]).all() and (red[4:7] > blue[4:7]).all()
+    assert abs(blue[3] - red[3]) < 40
+    # blue minus red falls as the ratio grows, saturating at 1/max_ratio and max_ratio
+    diff = blue[:7] - red[:7]
+    assert (np.diff(diff[1:6]) < 0).all()
+    assert np.array_equal(bgr[0], bgr[1]) and np.array_equal(bgr[5], bgr[6])
+    assert (bgr[7] == 128).all() and (bgr[8] == 128).all()
+
+
+def test_colorbar_strip_runs_red_to_blue():
+    strip = colorbar_strip(200).astype(int)
+    col = strip[40:160, 15]
+    assert col[0, 2] > col[0, 0] and col[-1, 0] > col[-1, 2]
+
+
+def test_lookup_positions():
+    known = np.array([7, 3, 9], np.uint32)
+    uv = np.array([[7, 7], [3, 3], [9, 9]], np.float32)
+    pos = lookup_positions(np.array([3, 4, 9], np.uint32), known, uv)
+    assert pos[0].tolist() == [3, 3] and np.isnan(pos[1]).all() and pos[2].tolist() == [9, 9]
+    assert np.isnan(lookup_positions(np.array([1], np.uint32), known[:0], uv[:0])).all()
+
+
+def test_pngs_are_written(tmp_path):
+    t = np.arange(20)
+    curves = {i: {"ours": (t, 1 + 0.02 * i * t), "truth": (t, 1 + 0.021 * i * t),
+                  "per-frame lift": (t, np.where(t % 5 == 0, np.nan, 1 + 0.02 * i * t))} for i in range(4)}
+    p = plot_depth_over_time(tmp_path / "sub" / "depth.png", curves)
+    _png_ok(p)
+    tracks = {i: (t, np.stack([np.sin(t / 4 + i), 0.01 * t, 2 + i + 0.05 * t], 1)) for i in range(5)}
+    tracks[99] = (t, np.full((20, 3), np.nan))       # nothing finite: skipped, not a crash
+    for mode in ("track", "time"):
+        _png_ok(plot_tracks_3d(tmp_path / f"3d_{mode}.png", tracks, color_by=mode))
+    _png_ok(plot_bar_chart(tmp_path / "bars.png", {"a": {"APD": 0.5, "AbsRel": 0.1}, "b": {"APD": 0.3}},
+                           ["APD", "AbsRel"], higher_is_better={"APD": True, "AbsRel": False}))
+    assert sorted(x.name for x in tmp_path.rglob("*") if x.is_file()) == \
+        ["3d_time.png", "3d_track.png", "bars.png", "depth.png"]      # no temporaries left
+
+
+def test_plot_inputs_checked(tmp_path):
+    with pytest.raises(SeuratError):
+        plot_depth_over_time(tmp_path / "x.png", {})
+    with pytest.raises(SeuratError):
+        plot_tracks_3d(tmp_path / "x.png", {1: (np.arange(3), np.full((3, 3), np.nan))})
+    with pytest.raises(SeuratError):
+        plot_tracks_3d(tmp_path / "x.png", {1: (np.arange(3), np.ones((3, 3)))}, color_by="speed")
+    assert not list(tmp_path.iterdir())
+
+
+def test_ratio_video(tmp_path):
+    path = tmp_path / "v.mp4"
+    ids = np.arange(30, dtype=np.uint32)
+    with RatioVideoWriter(path, 10.0, (160, 120)) as w:
+        for k in range(12):
+            uv = np.stack([np.linspace(5, 150, 30) + k, np.full(30, 60.0)], 1)
+            img = np.full((120, 160, 3), 90, np.uint8)
+            w.add(img, ids[k % 3:], uv[k % 3:], np.exp(np.linspace(-1, 1, 30))[k % 3:], np.ones(30 - k % 3, bool))
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        n += 1
+        assert frame.shape[0] == 120 and frame.shape[1] > 160      # frame + legend strip
+    assert n == 12
+    # leftmost dots approach (blue), rightmost recede (red)
+    first = cv2.VideoCapture(str(path)).read()[1].astype(int)
+    assert first[60, 6, 0] > first[60, 6, 2] and first[60, 149, 2] > first[60, 149, 0]
+
+
+def test_ratio_video_not_left_behind_on_error(tmp_path):
+    path = tmp_path / "v.mp4"
+    with pytest.raises(RuntimeError):
+        with RatioVideoWriter(path, 10.0, (64, 48)) as w:
+            w.add(np.zeros((48, 64, 3), np.uint8), np.zeros(0, np.uint32), np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool))
+            raise RuntimeError("boom")
+    assert not list(tmp_path.iterdir())

@@ -1,0 +1,408 @@
+"""Training loop of the Seurat window model (paper Sec. 3.4, Eq. 8; supplement).
+
+* loss: window-wise L1 on log depth ratios of query and supporting points (masked), summed over
+  refinement iterations with weight gamma^(iters-1-i) (CoTracker), plus the auxiliary L1 loss on
+  the positions of truly occluded points (normalised image units);
+* AdamW (lr 5e-4, wd 1e-5), linear warm-up then linear decay to 0 at the last step, grad clipping;
+* DistributedDataParallel when launched by torchrun (gloo on CPU, nccl on CUDA);
+* resumable checkpoints (only tensors and plain python types: `torch.load(weights_only=True)`),
+  JSONL loss log, PNG training curve, validation on the VALIDATION split, best checkpoint kept.
+
+Shapes: B batch, N queries, M supports, W window.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+
+from model.data import DataConfig, WindowStream, collate, fixed_windows
+from model.network import ModelConfig, SeuratNet
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 3000
+    batch: int = 1                 # per process
+    lr: float = 5e-4
+    weight_decay: float = 1e-5
+    warmup: int = 1000
+    clip: float = 1.0
+    gamma: float = 0.8             # iteration weight decay (CoTracker)
+    aux_weight: float = 0.1        # weight of the occluded-position loss
+    pos_scale: float = 10.0        # positions are compared in units of S/pos_scale (S longer side)
+    bf16: bool = False
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 250
+    val_every: int = 250
+    val_scenes: int = 16
+    val_per_scene: int = 2
+    keep_steps: list[int] = field(default_factory=list)   # also save step_<k>.pt at these steps
+    threads: int = 2
+    workers: int = 0               # DataLoader worker processes per rank
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# --------------------------------------------------------------------------------------------
+# loss
+
+
+def gather_ref(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """x (B, K, W), ref (B, K) long -> (B, K, 1) value of x at each track's reference frame."""
+    return torch.gather(x, 2, ref.unsqueeze(-1))
+
+
+def ratio_l1(pred: torch.Tensor, tgt: torch.Tensor, ref: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Masked L1 of log ratios relative to each track's reference frame.
+
+    pred, tgt (B, K, W), ref (B, K), mask (B, K, W) -> (sum of |error|, number of entries)
+    """
+    e = (pred - gather_ref(pred, ref)) - (tgt - gather_ref(tgt, ref))
+    m = mask.to(e.dtype)
+    return (e.abs() * m).sum(), m.sum()
+
+
+def position_l1(pred_p: torch.Tensor, gt_uv: torch.Tensor, occ: torch.Tensor, image_hw: torch.Tensor,
+                scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Auxiliary loss on occluded positions. pred_p (B, K, W, 2) normalised, gt_uv (B, K, W, 2) px."""
+    from model.network import normalise_positions
+
+    gt = normalise_positions(gt_uv, image_hw)
+    e = (pred_p - gt).abs().sum(-1) * scale                         # (B, K, W)
+    m = occ.to(e.dtype)
+    return (e * m).sum(), m.sum()
+
+
+def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss of one batch and its parts (last iteration) for logging."""
+    n_it = len(out["q_log_ratio_iters"])
+    total = torch.zeros((), device=batch["s_uv"].device)
+    parts: dict[str, float] = {}
+    for i in range(n_it):
+        wgt = cfg.gamma ** (n_it - 1 - i)
+        sq, cq = ratio_l1(out["q_log_ratio_iters"][i], batch["q_lr"], batch["q_ref"], batch["q_mask"])
+        ss, cs = ratio_l1(out["s_log_ratio_iters"][i], batch["s_lr"], batch["s_ref"], batch["s_mask"])
+        pq, npq = position_l1(out["q_pos_iters"][i], batch["q_gt_uv"], batch["q_occ"], batch["image_hw"], cfg.pos_scale)
+        ps, nps = position_l1(out["s_pos_iters"][i], batch["s_gt_uv"], batch["s_occ"], batch["image_hw"], cfg.pos_scale)
+        lq = sq / cq.clamp(min=1)
+        ls = ss / cs.clamp(min=1)
+        lp = (pq + ps) / (npq + nps).clamp(min=1)
+        total = total + wgt * (lq + ls + cfg.aux_weight * lp)
+        if i == n_it - 1:
+            parts = {"loss_q": float(lq.detach()), "loss_s": float(ls.detach()), "loss_pos": float(lp.detach())}
+    parts["loss"] = float(total.detach())
+    return total, parts
+
+
+# --------------------------------------------------------------------------------------------
+# schedule / optimiser
+
+
+def lr_lambda(warmup: int, steps: int) -> Callable[[int], float]:
+    """Linear warm-up over `warmup` steps, then linear decay to 0 at step `steps`."""
+    warmup = max(0, min(int(warmup), int(steps) - 1))
+
+    def f(step: int) -> float:
+        if warmup > 0 and step < warmup:
+            return (step + 1) / warmup
+        rest = max(1, steps - warmup)
+        return max(0.0, 1.0 - (step - warmup) / rest)
+
+    return f
+
+
+def make_optim(model: nn.Module, cfg: TrainConfig):
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if p.ndim < 2 or "norm" in name else decay).append(p)
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg.warmup, cfg.steps))
+    return opt, sched
+
+
+# --------------------------------------------------------------------------------------------
+# one step / validation
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def forward_batch(model: nn.Module, batch: dict[str, torch.Tensor], bf16: bool, iters: int | None = None):
+    dev = batch["s_uv"].device.type
+    with torch.autocast(dev, dtype=torch.bfloat16, enabled=bf16):
+        return model(batch["q_uv"], batch["q_vis"], batch["s_uv"], batch["s_vis"], batch["image_hw"], iters=iters)
+
+
+def train_step(model: nn.Module, opt, sched, batch: dict[str, torch.Tensor], cfg: TrainConfig) -> dict[str, float]:
+    model.train()
+    out = forward_batch(model, batch, cfg.bf16)
+    loss, parts = window_loss(out, batch, cfg)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+    if torch.isfinite(gn):
+        opt.step()
+    else:
+        parts["skipped"] = 1.0
+    sched.step()
+    parts["grad_norm"] = float(gn)
+    parts["lr"] = float(opt.param_groups[0]["lr"])
+    return parts
+
+
+@torch.no_grad()
+def validate(model: nn.Module, windows: list[dict[str, torch.Tensor]], device: torch.device, bf16: bool) -> dict[str, float]:
+    """Window log-ratio L1 of the model vs. the constant-depth baseline (log ratio 0)."""
+    model.eval()
+    acc = {"q": [0.0, 0.0, 0.0], "s": [0.0, 0.0, 0.0]}     # model err, const err, count
+    for w in windows:
+        b = to_device(collate([w]), device)
+        out = forward_batch(model, b, bf16)
+        for k in ("q", "s"):
+            e, c = ratio_l1(out[f"{k}_log_ratio"].float(), b[f"{k}_lr"], b[f"{k}_ref"], b[f"{k}_mask"])
+            e0, _ = ratio_l1(torch.zeros_like(b[f"{k}_lr"]), b[f"{k}_lr"], b[f"{k}_ref"], b[f"{k}_mask"])
+            acc[k][0] += float(e)
+            acc[k][1] += float(e0)
+            acc[k][2] += float(c)
+    res = {}
+    for k in ("q", "s"):
+        c = max(acc[k][2], 1.0)
+        res[f"val_{k}_l1"] = acc[k][0] / c
+        res[f"const_{k}_l1"] = acc[k][1] / c
+    res["val_gain"] = res["const_q_l1"] / max(res["val_q_l1"], 1e-12)
+    return res
+
+
+# --------------------------------------------------------------------------------------------
+# checkpoints
+
+
+def rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"key": torch.from_numpy(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached": float(np_state[4])},
+        "python": str(random.getstate()),
+    }
+
+
+def set_rng_state(st: dict[str, Any]) -> None:
+    torch.set_rng_state(st["torch"])
+    n = st["numpy"]
+    np.random.set_state(("MT19937", n["key"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+
+
+def unwrap(model: nn.Module) -> SeuratNet:
+    return model.module if hasattr(model, "module") else model
+
+
+def save_checkpoint(path: Path, model: nn.Module, opt, sched, step: int, mcfg: ModelConfig,
+                    dcfg: DataConfig, tcfg: TrainConfig, extra: dict[str, Any] | None = None,
+                    weights_only: bool = False) -> None:
+    """Atomic write of a checkpoint of plain types + tensors (readable with weights_only=True)."""
+    ck: dict[str, Any] = {
+        "model": {k: v.detach().cpu() for k, v in unwrap(model).state_dict().items()},
+        "config": mcfg.to_dict(), "data": dcfg.to_dict(), "train": tcfg.to_dict(),
+        "step": int(step), "extra": dict(extra or {}),
+    }
+    if not weights_only:
+        ck.update(optim=opt.state_dict(), sched=sched.state_dict(), rng=rng_state())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(ck, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+# --------------------------------------------------------------------------------------------
+# logging / curve
+
+
+def append_jsonl(path: Path, row: dict[str, Any]) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def plot_curve(log: Path, png: Path) -> None:
+    """Training loss (smoothed) and validation L1 vs. the constant-depth baseline."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_jsonl(log)
+    tr = [(r["step"], r["loss"]) for r in rows if r.get("kind") == "train"]
+    va = [r for r in rows if r.get("kind") == "val"]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    if tr:
+        s, l = map(np.asarray, zip(*tr))
+        k = max(1, len(l) // 50)
+        sm = np.convolve(l, np.ones(k) / k, mode="valid")
+        ax[0].plot(s, l, alpha=0.3, label="loss")
+        ax[0].plot(s[k - 1:], sm, label=f"mean of {k}")
+        ax[0].set_yscale("log")
+    ax[0].set_xlabel("step")
+    ax[0].set_title("training loss")
+    ax[0].legend()
+    if va:
+        s = [r["step"] for r in va]
+        ax[1].plot(s, [r["val_q_l1"] for r in va], "o-", label="model (queries)")
+        ax[1].plot(s, [r["val_s_l1"] for r in va], "s-", label="model (supports)")
+        ax[1].plot(s, [r["const_q_l1"] for r in va], "--", label="constant depth (queries)")
+        ax[1].legend()
+    ax[1].set_xlabel("step")
+    ax[1].set_title("validation window |log ratio| L1")
+    fig.tight_layout()
+    tmp = png.with_name(png.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, png)
+
+
+# --------------------------------------------------------------------------------------------
+# the run
+
+
+def dist_env() -> tuple[int, int, int]:
+    """(rank, world size, local rank) from torchrun's environment (1 process otherwise)."""
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, resume: bool = False,
+          device: str = "cpu", make_scene: Callable | None = None, train_seeds: np.ndarray | None = None,
+          val_seeds: np.ndarray | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) into directory `out`. Returns a summary dict.
+
+    make_scene / train_seeds / val_seeds default to the synthetic world's fast path and its
+    TRAIN / VALIDATION splits.
+    """
+    from model.data import scene_factory, split_seeds
+
+    rank, world, local = dist_env()
+    ddp = world > 1
+    dev = torch.device(device if device != "cuda" else f"cuda:{local}")
+    if ddp and not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    torch.set_num_threads(max(1, tcfg.threads))
+    torch.manual_seed(tcfg.seed + rank)
+    np.random.seed((tcfg.seed + rank) % 2**32)
+    out = Path(out)
+    main_proc = rank == 0
+    if main_proc:
+        out.mkdir(parents=True, exist_ok=True)
+    make = make_scene or scene_factory(dcfg)
+    if train_seeds is None:
+        train_seeds = split_seeds("train", 100_000)
+    if val_seeds is None:
+        val_seeds = split_seeds("val", tcfg.val_scenes)
+
+    model: nn.Module = SeuratNet(mcfg).to(dev)
+    opt, sched = make_optim(model, tcfg)
+    step, best = 0, math.inf
+    last = out / "last.pt"
+    if resume and last.exists():
+        ck = load_checkpoint(last)
+        if ck["config"] != mcfg.to_dict():
+            raise ValueError(f"--resume: model config in {last} differs from the requested one")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optim"])
+        sched.load_state_dict(ck["sched"])
+        step = int(ck["step"])
+        best = float(ck["extra"].get("best", math.inf))
+        set_rng_state(ck["rng"])
+    if ddp:
+        model = nn.parallel.DistributedDataParallel(model, device_ids=[local] if dev.type == "cuda" else None)
+
+    # the stream is seeded by the step we start from, so a resumed run sees fresh windows
+    ds = WindowStream(dcfg, train_seeds, make, rng_seed=tcfg.seed * 1_000_003 + step, rank=rank, world=world)
+    loader = torch.utils.data.DataLoader(ds, batch_size=tcfg.batch, collate_fn=collate,
+                                         num_workers=tcfg.workers, persistent_workers=tcfg.workers > 0)
+    val_windows = fixed_windows(dcfg, val_seeds, make, per_scene=tcfg.val_per_scene) if main_proc and tcfg.val_every > 0 else []
+    log = out / "log.jsonl"
+    if main_proc and not resume and log.exists():
+        log.unlink()
+    if main_proc:
+        (out / "config.json").write_text(json.dumps({"model": mcfg.to_dict(), "data": dcfg.to_dict(),
+                                                     "train": tcfg.to_dict(), "world": world}, indent=2))
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=tcfg.steps, initial=step, disable=not (progress and main_proc), desc="train", dynamic_ncols=True)
+    t0 = time.time()
+    t_last = time.time()
+    it = iter(loader)
+    last_val: dict[str, float] = {}
+    while step < tcfg.steps:
+        batch = to_device(next(it), dev)
+        parts = train_step(model, opt, sched, batch, tcfg)
+        step += 1
+        bar.update(1)
+        if main_proc and (step % tcfg.log_every == 0 or step == tcfg.steps):
+            now = time.time()
+            row = {"kind": "train", "step": step, **parts,
+                   "sec_per_step": (now - t_last) / tcfg.log_every, "elapsed": now - t0}
+            t_last = now
+            append_jsonl(log, row)
+            bar.set_postfix(loss=f"{parts['loss']:.4f}", lq=f"{parts['loss_q']:.4f}")
+        do_val = tcfg.val_every > 0 and (step % tcfg.val_every == 0 or step == tcfg.steps)
+        do_ck = step % tcfg.ckpt_every == 0 or step == tcfg.steps or step in tcfg.keep_steps
+        if main_proc and do_val:
+            last_val = validate(unwrap(model), val_windows, dev, tcfg.bf16)
+            append_jsonl(log, {"kind": "val", "step": step, **last_val, "elapsed": time.time() - t0})
+            bar.write(f"step {step}: val |log ratio| L1 queries {last_val['val_q_l1']:.4f} "
+                      f"(constant depth {last_val['const_q_l1']:.4f}, x{last_val['val_gain']:.2f}), "
+                      f"supports {last_val['val_s_l1']:.4f}")
+            if last_val["val_q_l1"] < best:
+                best = last_val["val_q_l1"]
+                save_checkpoint(out / "best.pt", model, opt, sched, step, mcfg, dcfg, tcfg,
+                                extra={"best": best, **last_val}, weights_only=True)
+        if main_proc and do_ck:
+            extra = {"best": best, **last_val}
+            save_checkpoint(last, model, opt, sched, step, mcfg, dcfg, tcfg, extra=extra)
+            if step in tcfg.keep_steps:
+                save_checkpoint(out / f"step_{step}.pt", model, opt, sched, step, mcfg, dcfg, tcfg,
+                                extra=extra, weights_only=True)
+            try:
+                plot_curve(log, out / "curve.png")
+            except Exception as exc:  # noqa: BLE001 - a plotting failure must not stop training
+                bar.write(f"curve not written: {exc}")
+    bar.close()
+    if ddp:
+        dist.barrier()
+    with torch.no_grad():
+        checksum = float(sum(p.double().abs().sum() for p in unwrap(model).parameters()))
+    summary = {"step": step, "best": best, "elapsed": time.time() - t0, "param_checksum": checksum, **last_val}
+    if main_proc:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,133 @@
+"""`seurat train` — train the Seurat window model on synthetic scenes.
+
+Single process:  seurat train --out runs/NAME --steps N --batch B --config cpu --bf16
+Several:         torchrun --nproc_per_node K -m seurat_ros.cli train --out runs/NAME ...
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from seurat_ros.errors import SeuratError
+
+MAX_TOKENS = 4_000_000   # batch * (queries + supports) * window: beyond this a step cannot fit
+
+
+def _positive(name: str):
+    def conv(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {s!r}") from exc
+        if v <= 0:
+            raise argparse.ArgumentTypeError(f"{name} must be positive, got {v}")
+        return v
+    return conv
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="run directory (checkpoints, log.jsonl, curve.png)")
+    p.add_argument("--steps", type=_positive("--steps"), default=3000)
+    p.add_argument("--batch", type=_positive("--batch"), default=1, help="windows per step per process")
+    p.add_argument("--config", default="cpu", help="model preset: cpu | tiny | full, or a JSON file of ModelConfig")
+    br = p.add_mutually_exclusive_group()
+    br.add_argument("--two-branch", dest="two_branch", action="store_true", default=None)
+    br.add_argument("--one-branch", dest="two_branch", action="store_false",
+                    help="ablation: one encoder over query and supporting tracks together")
+    wg = p.add_mutually_exclusive_group()
+    wg.add_argument("--window", type=_positive("--window"), default=8)
+    wg.add_argument("--whole-sequence", action="store_true",
+                    help="ablation: no sliding windows, the window is the whole sequence")
+    p.add_argument("--iters", type=_positive("--iters"), default=None, help="refinement iterations (default: preset)")
+    p.add_argument("--frames", type=_positive("--frames"), default=32, help="frames per synthetic scene")
+    p.add_argument("--queries", type=_positive("--queries"), default=128, help="query tracks per window")
+    p.add_argument("--grid", type=_positive("--grid"), default=16, help="supporting grid side per window")
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-5)
+    p.add_argument("--warmup", type=int, default=1000)
+    p.add_argument("--clip", type=float, default=1.0)
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (AMX on CPU)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--ckpt-every", type=_positive("--ckpt-every"), default=250)
+    p.add_argument("--val-every", type=int, default=250, help="0 disables validation")
+    p.add_argument("--val-scenes", type=_positive("--val-scenes"), default=16)
+    p.add_argument("--keep-steps", default="", help="comma list of steps saved as step_<k>.pt (ablations)")
+    p.add_argument("--threads", type=_positive("--threads"), default=2)
+    p.add_argument("--workers", type=int, default=0, help="data worker processes per rank")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _model_config(args):
+    import json
+
+    from model.network import PRESETS, ModelConfig
+
+    if args.config in PRESETS:
+        d = PRESETS[args.config].to_dict()
+    else:
+        path = Path(args.config)
+        if not path.is_file():
+            raise SeuratError(f"--config {args.config!r} is neither a preset ({', '.join(PRESETS)}) nor a file")
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise SeuratError(f"cannot read --config {path}: {exc}") from exc
+        d = d.get("model", d)
+    if args.two_branch is not None:
+        d["two_branch"] = bool(args.two_branch)
+    if args.iters is not None:
+        d["iters"] = int(args.iters)
+    d["window"] = args.frames if args.whole_sequence else args.window
+    try:
+        return ModelConfig.from_dict(d)
+    except (TypeError, ValueError) as exc:
+        raise SeuratError(f"bad model config: {exc}") from exc
+
+
+def run(args) -> int:
+    import torch
+
+    from model.data import DataConfig
+    from model.train import TrainConfig, train
+
+    mcfg = _model_config(args)
+    window = 0 if args.whole_sequence else args.window
+    if window > args.frames:
+        raise SeuratError(f"--window {window} is longer than --frames {args.frames}")
+    w = args.frames if window == 0 else window
+    tokens = args.batch * (args.queries + args.grid * args.grid) * w
+    if tokens > MAX_TOKENS:
+        raise SeuratError(f"a step of {tokens} tokens (batch x tracks x frames) is over the limit {MAX_TOKENS}")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SeuratError("--device cuda: no CUDA device available")
+    if not (args.lr > 0 and args.clip > 0 and args.weight_decay >= 0 and args.warmup >= 0):
+        raise SeuratError("--lr and --clip must be positive, --weight-decay and --warmup non-negative")
+    try:
+        keep = [int(x) for x in args.keep_steps.split(",") if x.strip()]
+    except ValueError as exc:
+        raise SeuratError(f"--keep-steps must be a comma list of integers: {args.keep_steps!r}") from exc
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise SeuratError(f"--out {out} exists and is not a directory")
+    if args.resume and not (out / "last.pt").is_file():
+        raise SeuratError(f"--resume: {out / 'last.pt'} does not exist")
+    if not args.resume and (out / "last.pt").exists():
+        raise SeuratError(f"{out} already holds a run; use --resume or another --out")
+    dcfg = DataConfig(window=window, num_frames=args.frames, num_queries=args.queries, grid=args.grid)
+    tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, weight_decay=args.weight_decay,
+                       warmup=args.warmup, clip=args.clip, bf16=args.bf16, seed=args.seed,
+                       ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,
+                       keep_steps=keep, threads=args.threads, workers=max(0, args.workers))
+    try:
+        summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
+                        progress=not args.no_progress)
+    except ValueError as exc:
+        raise SeuratError(str(exc)) from exc
+    if summary.get("val_q_l1") is not None and "const_q_l1" in summary:
+        print(f"done: {summary['step']} steps in {summary['elapsed']:.0f} s; validation |log ratio| L1 "
+              f"{summary['val_q_l1']:.4f} vs constant depth {summary['const_q_l1']:.4f}")
+    else:
+        print(f"done: {summary['step']} steps in {summary['elapsed']:.0f} s")
+    return 0

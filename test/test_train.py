@@ -1,0 +1,155 @@
+"""Training data windows, the loss, the training loop (resume, checkpoints) and DDP on gloo."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _toy_scenes import toy_scene  # noqa: E402
+
+from model.data import DataConfig, collate, fill_occluded, make_window  # noqa: E402
+from model.network import ModelConfig, SeuratNet, load_model  # noqa: E402
+from model.train import TrainConfig, load_checkpoint, make_optim, train, train_step, window_loss  # noqa: E402
+
+torch.set_num_threads(1)
+TINY = ModelConfig(hidden=32, layers=1, heads=2, iters=2, window=8)
+DCFG = DataConfig(window=8, num_frames=16, num_queries=16, grid=6, pool=2, refresh=4)
+
+
+def test_fill_occluded_last_visible_and_first_before_start():
+    uv = np.array([[[1, 1]], [[2, 2]], [[3, 3]], [[4, 4]], [[5, 5]]], np.float32)   # (T=5, K=1, 2)
+    vis = np.array([[False], [True], [False], [True], [False]])
+    out = fill_occluded(uv, vis)
+    np.testing.assert_array_equal(out[:, 0, 0], [2, 2, 2, 4, 4])
+    uv[2, 0] = np.nan                                           # NaN where occluded is fine
+    np.testing.assert_array_equal(fill_occluded(uv, vis)[:, 0, 0], [2, 2, 2, 4, 4])
+    never = fill_occluded(np.full((3, 1, 2), np.nan, np.float32), np.zeros((3, 1), bool))
+    assert np.isfinite(never).all()
+
+
+def test_window_targets_match_true_depth():
+    sc = toy_scene(3)
+    rng = np.random.default_rng(0)
+    s = 5
+    w = make_window(sc, s, DCFG, rng, use_tracker=False)
+    assert w["q_uv"].shape == (16, 8, 2) and w["s_uv"].shape == (36, 8, 2)
+    assert torch.isfinite(w["q_uv"]).all() and torch.isfinite(w["s_uv"]).all()
+    assert w["s_vis"][:, 0].all()                                # supports chosen visible at frame 0
+    # each query target (relative to its reference frame) equals the true log depth ratio
+    qd = torch.from_numpy(sc.query_depth[s:s + 8].T.copy())     # (all N, W)
+    for i in range(16):
+        ref = int(w["q_ref"][i])
+        m = w["q_mask"][i]
+        assert not m[:ref].any() and m[ref]
+        rel = w["q_lr"][i] - w["q_lr"][i, ref]
+        # find the scene track: the one whose log-depth differences match
+        cand = torch.log(qd / qd[:, ref:ref + 1])
+        err = (cand[:, m] - rel[m]).abs().max(dim=1).values.min()
+        assert err < 1e-4
+    assert w["s_lr"][:, 0].abs().max() == 0
+
+
+def test_late_starting_query_is_scored_from_its_first_frame():
+    sc = toy_scene(4)
+    sc.query_first[:] = 7                                        # all queries start at frame 7
+    for t in range(7):
+        sc.query_gt.vis[t] = False
+        sc.query.vis[t] = False
+    w = make_window(sc, 4, DCFG, np.random.default_rng(1), use_tracker=False)
+    assert torch.all(w["q_ref"] == 3)
+    assert not w["q_vis"][:, :3].any() and not w["q_mask"][:, :3].any()
+    # before the first frame the input position is the first visible position
+    torch.testing.assert_close(w["q_uv"][:, 0], w["q_uv"][:, 3], atol=3.0, rtol=0)
+
+
+def test_loss_decreases_on_a_fixed_batch():
+    torch.manual_seed(0)
+    sc = toy_scene(5)
+    rng = np.random.default_rng(2)
+    batch = collate([make_window(sc, s, DCFG, rng, use_tracker=False) for s in (0, 4, 8)])
+    net = SeuratNet(TINY)
+    cfg = TrainConfig(steps=40, warmup=4, lr=2e-3)
+    opt, sched = make_optim(net, cfg)
+    first = window_loss(net(batch["q_uv"], batch["q_vis"], batch["s_uv"], batch["s_vis"], batch["image_hw"]), batch, cfg)[1]
+    for _ in range(40):
+        parts = train_step(net, opt, sched, batch, cfg)
+    assert parts["loss"] < 0.7 * first["loss"], (first, parts)
+    assert parts["lr"] == pytest.approx(0.0)                    # linear decay reaches 0 at the last step
+
+
+def _toy_make(seed: int):
+    return toy_scene(int(seed), num_frames=16, num_queries=32, num_support=300)
+
+
+def test_train_resume_checkpoints(tmp_path):
+    tc = TrainConfig(steps=6, batch=2, warmup=2, log_every=2, ckpt_every=3, val_every=3, val_scenes=2,
+                     val_per_scene=1, keep_steps=[3], threads=1, bf16=True)
+    seeds = np.arange(10, 20)
+    vseeds = np.arange(100, 102)
+    out = tmp_path / "run"
+    # a first job stops at step 3 (as if interrupted), the second resumes it to step 6
+    s1 = train(out, TINY, DCFG, TrainConfig(**{**tc.to_dict(), "steps": 3}), make_scene=_toy_make,
+               train_seeds=seeds, val_seeds=vseeds, progress=False)
+    assert s1["step"] == 3
+    ck = load_checkpoint(out / "last.pt")                       # weights_only=True
+    assert ck["step"] == 3 and "optim" in ck and "rng" in ck
+    s2 = train(out, TINY, DCFG, tc, resume=True, make_scene=_toy_make, train_seeds=seeds,
+               val_seeds=vseeds, progress=False)
+    assert s2["step"] == 6
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in rows if r["kind"] == "train"]
+    assert steps == [2, 3, 4, 6]                                # resumed at 3, not from 0
+    assert any(r["kind"] == "val" and r["step"] == 6 for r in rows)
+    assert (out / "curve.png").stat().st_size > 1000
+    assert (out / "step_3.pt").exists() and (out / "best.pt").exists()
+    net, cfg = load_model(out / "best.pt")
+    assert cfg == TINY
+    assert load_checkpoint(out / "last.pt")["step"] == 6
+
+
+DDP_SCRIPT = textwrap.dedent("""
+    import sys, json, os
+    sys.path.insert(0, {testdir!r})
+    import numpy as np, torch
+    from _toy_scenes import toy_scene
+    from model.data import DataConfig
+    from model.network import ModelConfig
+    from model.train import TrainConfig, train, load_checkpoint
+    def make(seed):
+        return toy_scene(int(seed), num_frames=16, num_queries=32, num_support=300)
+    cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2, window=8)
+    d = DataConfig(window=8, num_frames=16, num_queries=16, grid=6, pool=2, refresh=4)
+    t = TrainConfig(steps=4, batch=1, warmup=1, log_every=2, ckpt_every=4, val_every=0, threads=1)
+    out = {out!r}
+    s = train(out, cfg, d, t, make_scene=make, train_seeds=np.arange(20), val_seeds=np.arange(2), progress=False)
+    import torch.distributed as dist
+    print(json.dumps({{"rank": dist.get_rank(), "world": dist.get_world_size(), "step": s["step"],
+                      "checksum": s["param_checksum"]}}))
+    dist.destroy_process_group()
+""")
+
+
+def test_ddp_two_processes_gloo(tmp_path):
+    script = tmp_path / "ddp.py"
+    out = tmp_path / "ddp_run"
+    script.write_text(DDP_SCRIPT.format(testdir=str(Path(__file__).resolve().parent), out=str(out)))
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                        "--master_port", str(29500 + os.getpid() % 1000), str(script)],
+                       capture_output=True, text=True, timeout=180, env=env,
+                       cwd=str(Path(__file__).resolve().parents[1]))
+    assert r.returncode == 0, r.stderr[-3000:]
+    rows = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+    assert sorted(x["rank"] for x in rows) == [0, 1]
+    assert all(x["world"] == 2 and x["step"] == 4 for x in rows)
+    assert rows[0]["checksum"] == rows[1]["checksum"]           # gradients were all-reduced
+    ck = load_checkpoint(out / "last.pt")
+    assert ck["step"] == 4 and json.loads((out / "config.json").read_text())["world"] == 2

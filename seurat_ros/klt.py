@@ -87,10 +87,12 @@ def good_features(gray: np.ndarray, max_count: int, exclude_uv: np.ndarray | Non
     return pts.reshape(-1, 2).astype(np.float32)
 
 
-def grid_points(height: int, width: int, spacing: float) -> np.ndarray:
-    """(G, 2) float32 cell centres of a regular grid with `spacing` pixels, centred in the image."""
-    nx = max(int(width // spacing), 1)
-    ny = max(int(height // spacing), 1)
+def grid_points(height: int, width: int, spacing: float, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """(G, 2) float32 cell centres of a regular grid, centred in the image: cells of about
+    `spacing` pixels, or exactly `shape` = (columns, rows) cells when given."""
+    nx, ny = shape if shape is not None else (max(int(width // spacing), 1), max(int(height // spacing), 1))
+    if nx <= 0 or ny <= 0:
+        raise ValueError(f"bad grid shape {nx}x{ny}")
     xs = (np.arange(nx) + 0.5) * (width / nx) - 0.5
     ys = (np.arange(ny) + 0.5) * (height / ny) - 0.5
     gx, gy = np.meshgrid(xs, ys)
@@ -148,7 +150,8 @@ class KLTTracker:
     """Online tracker of one point set (queries or support).
 
     mode "features": keep ~`count` Shi-Tomasi corners alive (at least `min_distance` apart).
-    mode "grid":     keep every cell of a grid with `spacing` pixels covered.
+    mode "grid":     keep every cell of a grid covered: cells of `spacing` pixels, or exactly
+                     `grid_shape` = (columns, rows) cells (then `spacing` is set from it).
     A point whose forward-backward check fails is occluded at that frame (position: the LK
     estimate); after more than `max_occluded` consecutive occluded frames, or when it leaves the
     image, the track ends and its trailing occluded frames are dropped. Tracks seen at fewer than
@@ -166,6 +169,7 @@ class KLTTracker:
     min_visible: int = 2
     respawn_fraction: float = 0.05   # features mode: spawn when more than this fraction is missing
     id_base: int = 0
+    grid_shape: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         if self.height <= 0 or self.width <= 0:
@@ -174,9 +178,15 @@ class KLTTracker:
             raise ValueError(f"unknown mode {self.mode!r}")
         if self.mode == "features" and self.count <= 0:
             raise ValueError("count must be positive")
+        if self.mode == "grid" and self.grid_shape is not None:
+            nx, ny = self.grid_shape
+            if nx <= 0 or ny <= 0 or nx > self.width or ny > self.height:
+                raise ValueError(f"grid {nx}x{ny} does not fit a {self.width}x{self.height} image")
+            self.spacing = min(self.width / nx, self.height / ny)
         if self.mode == "grid" and self.spacing < 2:
             raise ValueError("grid spacing must be at least 2 pixels")
-        self._grid = grid_points(self.height, self.width, self.spacing) if self.mode == "grid" else None
+        self._grid = (grid_points(self.height, self.width, self.spacing, self.grid_shape)
+                      if self.mode == "grid" else None)
         self._next_id = int(self.id_base)
         self._frame = -1
         self._grays: deque[np.ndarray] = deque(maxlen=self.max_occluded + 1)   # frames t-1, t-2, ...

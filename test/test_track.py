@@ -210,3 +210,148 @@ def test_intrinsics_from_fov_resize_and_yaml(tmp_path):
         load_camera_info_yaml(bad)
     with pytest.raises(SeuratError):
         load_camera_info_yaml(tmp_path / "nope.yaml")
+
+
+# ---- `seurat track` ---------------------------------------------------------------------------
+
+def _bag_frames(path):
+    """{topic: [(log_time, stamp, msg)]} of a bag."""
+    from msg_adapters import stamp_to_ns
+    from seurat_ros.bagio import open_bag
+
+    out: dict[str, list] = {}
+    with open_bag(path) as bag:
+        for topic, t, msg in bag.messages():
+            out.setdefault(topic, []).append((t, stamp_to_ns(msg.header.stamp), msg))
+    return out
+
+
+def _rgb_clip(n=8, du=2.0, dv=1.0):
+    return [np.repeat(g[:, :, None], 3, axis=2) for g in _translating(n, du, dv)]
+
+
+def test_track_video_writes_a_contract_bag(tmp_path, capsys):
+    from msg_adapters import camera_info_to_intrinsics, read_tracks
+    from seurat_ros.cli import main
+
+    video = tmp_path / "clip.mp4"
+    _write_video(video, _rgb_clip(10), fps=10.0)
+    out = tmp_path / "t.mcap"
+    assert main(["track", str(video), str(out), "--queries", "30", "--max-frames", "8", "--quiet"]) == 0
+    assert "wrote" in capsys.readouterr().out
+    got = _bag_frames(out)
+    assert set(got) == {"/image", "/camera_info", "/tracks", "/support_tracks"}
+    assert all(len(v) == 8 for v in got.values())
+    for topic, msgs in got.items():
+        stamps = [s for _, s, _ in msgs]
+        assert stamps == [VIDEO_EPOCH_NS + round(i * 1e8) for i in range(8)], topic
+        assert all(t == s for t, s, _ in msgs)                       # log time = stamp
+        assert all(m.header.frame_id == "camera_optical_frame" for _, _, m in msgs)
+    intr = camera_info_to_intrinsics(got["/camera_info"][0][2])
+    assert (intr.width, intr.height) == (W, H)
+    assert intr.fx == pytest.approx(fov_intrinsics(W, H, 60.0)[0, 0])
+    img = got["/image"][0][2]
+    assert img.encoding == "rgb8" and (img.width, img.height) == (W, H)
+    seen_first: dict[int, bool] = {}
+    motions = []
+    prev = None
+    for _, _, msg in got["/tracks"]:
+        tr = read_tracks(msg)
+        assert tr.ids.dtype == np.uint32 and len(np.unique(tr.ids)) == len(tr.ids)
+        assert msg.point_step == 16
+        for i, v in zip(tr.ids.tolist(), tr.vis.tolist()):
+            seen_first.setdefault(i, v)
+        if prev is not None:
+            common, a, b = np.intersect1d(prev.ids, tr.ids, return_indices=True)
+            motions.append(tr.uv[b] - prev.uv[a])
+        prev = tr
+    assert all(seen_first.values())                                   # every track starts visible
+    assert 20 <= len(seen_first) <= 60
+    med = np.median(np.concatenate(motions), axis=0)
+    assert np.allclose(med, [-2.0, -1.0], atol=0.3)                   # follows the clip's motion
+    sup = read_tracks(got["/support_tracks"][0][2])
+    assert len(sup.ids) > 40 and (sup.ids >= SUPPORT_ID_BASE).all()
+
+
+def test_track_grid_resize_and_camera_yaml(tmp_path):
+    from msg_adapters import camera_info_to_intrinsics, read_tracks
+    from seurat_ros.cli import main
+
+    video = tmp_path / "clip.mp4"
+    _write_video(video, _rgb_clip(6), fps=10.0)
+    yml = tmp_path / "cam.yaml"
+    yml.write_text(f"image_width: {W}\nimage_height: {H}\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+                   "  data: [100.0, 0.0, 63.5, 0.0, 100.0, 47.5, 0.0, 0.0, 1.0]\n")
+    out = tmp_path / "t_dir"
+    assert main(["track", str(video), str(out), "--grid", "5", "--resize", "64", "--camera-info", str(yml),
+                 "--quiet"]) == 0
+    got = _bag_frames(out)
+    intr = camera_info_to_intrinsics(got["/camera_info"][0][2])
+    assert (intr.width, intr.height) == (64, 48)
+    assert intr.fx == pytest.approx(50.0) and intr.cx == pytest.approx(31.5) and intr.cy == pytest.approx(23.5)
+    first = read_tracks(got["/tracks"][0][2])
+    assert 15 <= len(first.ids) <= 25                                  # a 5x5 grid, flat cells skipped
+    assert (first.uv[:, 0] < 64).all() and (first.uv[:, 1] < 48).all()
+
+
+def test_track_bag_input_keeps_stamps_intrinsics_and_depth(tmp_path):
+    import msg_adapters as ma
+    from seurat_ros.bagio import BagWriter
+    from seurat_ros.cli import main
+
+    inp = tmp_path / "in.mcap"
+    K = np.array([[90.0, 0, 60.0], [0, 95.0, 45.0], [0, 0, 1]])
+    stamps = [5_000_000_000 + 33_000_000 * i for i in range(7)]
+    f = ma.ROSBAGS
+    with BagWriter(inp) as bag:
+        for s, rgb in zip(stamps, _rgb_clip(7)):
+            hdr = f.header(s, "cam_opt")
+            bag.write("/camera_info", ma.make_camera_info(f, hdr, K, W, H), s)
+            bag.write("/image", ma.make_image(f, hdr, rgb, "bgr8"), s)
+            bag.write("/depth", ma.make_image(f, hdr, np.full((H, W), 2.5, np.float32), "32FC1"), s)
+    out = tmp_path / "out.mcap"
+    assert main(["track", str(inp), str(out), "--queries", "20", "--max-frames", "5", "--quiet"]) == 0
+    got = _bag_frames(out)
+    assert set(got) == {"/image", "/camera_info", "/tracks", "/support_tracks", "/depth"}
+    for msgs in got.values():
+        assert [s for _, s, _ in msgs] == stamps[:5]
+        assert all(m.header.frame_id == "cam_opt" for _, _, m in msgs)
+    assert np.allclose(ma.camera_info_to_intrinsics(got["/camera_info"][0][2]).K, K)
+    assert np.allclose(ma.depth_image_to_metres(got["/depth"][2][2]), 2.5)
+    rgb_in = _rgb_clip(7)[0]
+    assert np.array_equal(ma.image_to_rgb(got["/image"][0][2]), rgb_in)   # bgr8 in, rgb8 out, same pixels
+
+
+def test_track_bad_inputs_fail_with_one_line(tmp_path, capsys):
+    import msg_adapters as ma
+    from seurat_ros.bagio import BagWriter
+    from seurat_ros.cli import main
+
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"\x00\x01garbage" * 64)
+    nobag = tmp_path / "noimg.mcap"
+    f = ma.ROSBAGS
+    with BagWriter(nobag) as bag:
+        bag.write("/camera_info", ma.make_camera_info(f, f.header(1, "c"), np.eye(3) * 50 + np.diag([0, 0, -49]), 8, 8), 1)
+    empty = tmp_path / "empty.mp4"
+    empty.write_bytes(b"")
+    video = tmp_path / "ok.mp4"
+    _write_video(video, _rgb_clip(3))
+    cases = [
+        [str(tmp_path / "missing.mp4")],
+        [str(junk)],
+        [str(empty)],
+        [str(nobag)],
+        [str(video), "--max-frames", "0"],
+        [str(video), "--fov", "200"],
+        [str(video), "--queries", "0"],
+        [str(video), "--camera-info", str(tmp_path / "nope.yaml")],
+    ]
+    for extra in cases:
+        out = tmp_path / "o.mcap"
+        rc = main(["track", extra[0], str(out), *extra[1:], "--quiet"])
+        err = capsys.readouterr().err.strip()
+        assert rc == 1, extra
+        assert err.startswith("seurat track: error: ") and "\n" not in err, (extra, err)
+        assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["junk.mp4", "noimg.mcap", "empty.mp4", "ok.mp4"])

@@ -197,8 +197,14 @@ def _density_log_ratio(
 def calibrated_bandwidth2(d2: np.ndarray, iters: int = 40) -> float:
     """Squared bandwidth h^2 at which the Gaussian kernel density of neighbours at squared
     distances d2 (k,) scales like the area to first order: d log rho / d log c = -2 at c = 1
-    for a uniform contraction c of the neighbourhood, i.e. sum w d2 / (h^2 sum w) = 2 with
-    w = exp(-d2 / (2 h^2)). Found by bisection on log h (the left side decreases with h)."""
+    for a uniform contraction c of the neighbourhood, i.e. g(h^2) = sum w d2 / (h^2 sum w) = 2
+    with w = exp(-d2 / (2 h^2)).
+
+    g can have several roots when one neighbour sits much closer than the others (then a tiny
+    bandwidth around that one neighbour also solves it, and tracker jitter would dominate the
+    density); the largest root, the scale of the whole neighbourhood, is returned: a scan down
+    from large h^2 (where g < 2) brackets the first sign change, bisection refines it.
+    """
     d2 = np.asarray(d2, dtype=np.float64)
 
     def excess(log_h2: float) -> float:
@@ -207,7 +213,12 @@ def calibrated_bandwidth2(d2: np.ndarray, iters: int = 40) -> float:
         w = np.exp(e - e.max())
         return float(np.sum(w * d2) / (h2 * np.sum(w))) - 2.0
 
-    lo, hi = np.log(d2.min() / 100.0), np.log(d2.max() * 100.0)
+    grid = np.linspace(np.log(d2.max()), np.log(d2.min() / 4.0), 48)  # g(max d2) < 2 always
+    hi, lo = grid[0], grid[-1]
+    for a, b in zip(grid[:-1], grid[1:]):
+        if excess(b) > 0:
+            hi, lo = a, b
+            break
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
         if excess(mid) > 0:
@@ -223,6 +234,8 @@ def density_log_depth(
     stride: int = 4,
     k: int = 8,
     bandwidth: float = 1.0,
+    min_bandwidth_px: float = 1.0,
+    max_log_ratio: float = float(np.log(2.0)),
 ) -> np.ndarray:
     """(T, N) log depth ratio of each query to its start frame by the hand-crafted Eq. 4 baseline.
 
@@ -232,7 +245,10 @@ def density_log_depth(
     neighbourhood changes the density like the area, 1/c^2 (`calibrated_bandwidth2`; a fixed
     bandwidth would bias the ratio towards 1). The per-window log ratios are
     chained as in Eq. 9 (each frame takes its value from the last window containing it). A
-    window with fewer than 3 usable neighbours predicts no depth change. NaN before start.
+    window with fewer than 3 usable neighbours predicts no depth change. Safeguards against
+    tracker noise and neighbours that leave the surface: supporting tracks closer than
+    `min_bandwidth_px` to the query are not neighbours, the bandwidth is at least that, and a window's log ratio is clipped to +-`max_log_ratio` (a Gaussian
+    log-density falls without bound as neighbours move away). NaN before start.
     """
     T, N = scene.query.vis.shape
     start = track_start(scene)
@@ -258,12 +274,14 @@ def density_log_depth(
             lr = np.zeros(we - a)
             if cand.size >= 3:
                 d2_0 = np.sum(np.square(s_uv[a, cand] - qu[0]), axis=-1)  # (C,)
-                d2_0 = np.where(d2_0 > 1e-12, d2_0, np.inf)  # a neighbour at the query itself is no neighbour
+                # a supporting track (almost) at the query is the same point, not a neighbour
+                d2_0 = np.where(d2_0 >= min_bandwidth_px**2, d2_0, np.inf)
                 kk = min(k, int(np.isfinite(d2_0).sum()))
                 if kk >= 3:
                     near = np.argsort(d2_0, kind="stable")[:kk]  # (k,)
-                    h2 = bandwidth**2 * calibrated_bandwidth2(d2_0[near])
-                    lr = _density_log_ratio(qu, s_uv[a:we][:, cand[near]], max(h2, 1e-6))
+                    h2 = max(bandwidth**2 * calibrated_bandwidth2(d2_0[near]), min_bandwidth_px**2)
+                    lr = _density_log_ratio(qu, s_uv[a:we][:, cand[near]], h2)
+                    lr = np.clip(lr, -max_log_ratio, max_log_ratio)
             out[a:we, n] = base + lr
     return out
 

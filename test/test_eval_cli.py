@@ -183,3 +183,58 @@ def test_table_format_has_the_columns():
     for c in ("APD", "3D-AJ", "OA", "TC", "AbsRel", "δ1"):
         assert c in head
     assert "50.00" in row and "25.00" in row and "n/a" in row
+
+
+# ----------------------------------------------------------------------------------------------
+# bench logic on hand-built scenes (the synthetic world is exercised by the CLI test below)
+
+
+def test_run_bench_scores_the_oracle_perfectly_and_groups_by_family():
+    from model import baselines as Bl
+    from seurat_ros import bench as SB
+    from test_baselines import plane_scene
+
+    scenes = [plane_scene(seed=1), plane_scene(seed=2, speed=0.0), plane_scene(seed=3, mono_noise=0.05)]
+    scenes[1].family = "static"
+    methods = {m: Bl.METHODS[m] for m in ("oracle", "constant", "per_frame", "per_frame_smooth", "density")}
+    res = SB.run_bench(iter(scenes), methods, total=3, progress=False)
+    assert set(res["oracle"]) == {"dolly", "static", "all"}
+    assert res["oracle"]["all"]["_scenes"] == 3 and res["oracle"]["dolly"]["_scenes"] == 2
+    for s in SB.SCALINGS:
+        assert res["oracle"]["all"][s]["apd"] == pytest.approx(1.0)
+        assert res["oracle"]["all"][s]["aj"] == pytest.approx(1.0)
+    # constant depth on a receding plane is wrong; on the static plane it is right
+    assert res["constant"]["dolly"]["per_trajectory"]["apd"] < 0.5
+    assert res["constant"]["static"]["per_trajectory"]["apd"] == pytest.approx(1.0)
+    # smoothing helps the noisy per-frame lift on TC
+    assert res["per_frame_smooth"]["all"]["per_trajectory"]["tc"] < res["per_frame"]["all"]["per_trajectory"]["tc"]
+    txt = SB.format_tables(res)
+    assert "family dolly (2 scenes)" in txt and "average over all scenes (3 scenes)" in txt
+    assert "APD(traj)" in txt and "d1(s&s)" in txt
+    rows = SB.summary_rows(res)
+    assert rows["oracle"]["APD(traj)"] == pytest.approx(1.0)
+
+
+def test_prediction_bag_round_trips_through_eval(tmp_path):
+    from model import baselines as Bl
+    from seurat_ros.commands.bench import write_prediction_bag
+    from test_baselines import plane_scene
+
+    s = plane_scene(seed=4)
+    s.query_first = np.array([0, 2, 0, 0, 0, 0])
+    s.query_gt.vis[:2, 1] = False
+    pred = tmp_path / "pred"
+    n = write_prediction_bag(str(pred), s, Bl.oracle_depth(s))
+    assert n == 2 * s.num_frames
+    stamps = s.frame_stamps()
+    T, N = s.query.vis.shape
+    items = []
+    for t in range(T):
+        alive = t >= s.query_first
+        items.append((int(stamps[t]), s.query.ids[alive], s.query_xyz[t, alive], s.query_gt.vis[t, alive]))
+    gt = tmp_path / "gt"
+    write_bag(gt, {"/gt/points": items}, K=s.K)
+    res = E.evaluate_bags(str(pred), str(gt))
+    assert res["points"]["none"]["apd"] == pytest.approx(1.0)
+    assert res["ratios"]["apd"] == pytest.approx(1.0)
+    assert res["ratios"]["aj"] == pytest.approx(1.0)

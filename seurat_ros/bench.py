@@ -1,0 +1,132 @@
+"""`seurat bench` logic: every registered method over held-out synthetic scenes, scored.
+
+- `score_depth(scene, depth)`      metrics of one method's (T, N) depth on one scene, all scalings
+- `run_bench(scenes, methods)`     {method: {family | "all": {scaling: metrics}}} (mean over scenes)
+- `format_tables(results)`         the text tables (one per family and the average)
+- `summary_rows(results, family)`  the headline numbers per method (the bench columns)
+
+A method is `Scene -> (T, N) depth` (`model.baselines.METHODS`); its 3D tracks are
+`lift(tracker uv, depth, K)` and its visibility is the tracker's, for every method alike.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from model.baselines import lift, started_mask, track_start
+from model.scene import Scene
+from seurat_ros import metrics as M
+
+SCALINGS: tuple[str, ...] = ("per_trajectory", "median", "scale_and_shift")
+#: (column title, scaling, metric key, higher is better) of the headline table
+COLUMNS: tuple[tuple[str, str, str, bool], ...] = (
+    ("APD(traj)", "per_trajectory", "apd", True),
+    ("3D-AJ(traj)", "per_trajectory", "aj", True),
+    ("TC(traj)", "per_trajectory", "tc", False),
+    ("APD(med)", "median", "apd", True),
+    ("APD(s&s)", "scale_and_shift", "apd", True),
+    ("AbsRel(s&s)", "scale_and_shift", "absrel", False),
+    ("d1(s&s)", "scale_and_shift", "delta1", True),
+)
+
+
+def prediction_of(scene: Scene, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz (T, N, 3), visible (T, N)) of a method's depth: lifted tracker uv, tracker visibility."""
+    T, N = scene.query.vis.shape
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.shape != (T, N):
+        raise ValueError(f"a method must return depth of shape {(T, N)}, got {depth.shape}")
+    xyz = lift(scene.query.uv, depth, scene.K)
+    vis = np.asarray(scene.query.vis, bool) & started_mask(T, track_start(scene))
+    return xyz, vis
+
+
+def score_depth(scene: Scene, depth: np.ndarray, scalings: Sequence[str] = SCALINGS) -> dict[str, dict[str, float]]:
+    """{scaling: metrics} of one method's depth on one scene against the scene's truth."""
+    xyz, vis = prediction_of(scene, depth)
+    gt_vis = np.asarray(scene.query_gt.vis, bool)
+    return M.evaluate_all(xyz, vis, scene.query_xyz, gt_vis, track_start(scene), scene.K, tuple(scalings))
+
+
+def run_bench(
+    scenes: Iterable[Scene],
+    methods: Mapping[str, Callable[[Scene], np.ndarray]],
+    total: int | None = None,
+    progress: bool = True,
+) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+    """Score every method on every scene; means per camera family and over all scenes.
+
+    Returns results[method][family or "all"][scaling] = mean metrics, plus
+    results[method]["_scenes"] = number of scenes. Scenes are consumed one at a time (nothing
+    is kept but the scores).
+    """
+    per: dict[str, dict[str, list[dict[str, dict[str, float]]]]] = {m: {} for m in methods}
+    bar = tqdm(scenes, total=total, desc="bench", unit="scene", disable=not progress)
+    for scene in bar:
+        for name, fn in methods.items():
+            bar.set_postfix_str(f"{scene.family}/{name}")
+            scores = score_depth(scene, fn(scene))
+            per[name].setdefault(scene.family, []).append(scores)
+    results: dict = {}
+    for name, fams in per.items():
+        results[name] = {}
+        all_rows: list[dict[str, dict[str, float]]] = []
+        for fam, rows in sorted(fams.items()):
+            results[name][fam] = _mean_by_scaling(rows)
+            results[name][fam]["_scenes"] = len(rows)
+            all_rows += rows
+        results[name]["all"] = _mean_by_scaling(all_rows)
+        results[name]["all"]["_scenes"] = len(all_rows)
+    return results
+
+
+def _mean_by_scaling(rows: list[dict[str, dict[str, float]]]) -> dict:
+    if not rows:
+        return {}
+    return {s: M.mean_metrics([r[s] for r in rows]) for s in rows[0]}
+
+
+def families_of(results: Mapping) -> list[str]:
+    """Camera families present in `results`, sorted, then "all"."""
+    fams: set[str] = set()
+    for per_fam in results.values():
+        fams |= {f for f in per_fam if f != "all"}
+    return sorted(fams) + ["all"]
+
+
+def summary_rows(results: Mapping, family: str = "all") -> dict[str, dict[str, float]]:
+    """{method: {column title: value}} of the headline table for one family."""
+    out: dict[str, dict[str, float]] = {}
+    for name, per_fam in results.items():
+        if family not in per_fam:
+            continue
+        cell = per_fam[family]
+        out[name] = {title: float(cell.get(s, {}).get(k, np.nan)) for title, s, k, _ in COLUMNS}
+    return out
+
+
+def format_table(rows: Mapping[str, Mapping[str, float]], title: str) -> str:
+    """A fixed-width text table: one row per method, the bench columns."""
+    heads = [c[0] for c in COLUMNS]
+    namew = max([len("method")] + [len(n) for n in rows])
+    lines = [title, "  ".join(["method".ljust(namew)] + [h.rjust(11) for h in heads])]
+    for name, vals in rows.items():
+        cells = []
+        for (h, _, key, _) in COLUMNS:
+            v = vals.get(h, np.nan)
+            pct = key in ("apd", "aj", "delta1")
+            cells.append(("n/a" if not np.isfinite(v) else (f"{100 * v:.1f}" if pct else f"{v:.4f}")).rjust(11))
+        lines.append("  ".join([name.ljust(namew)] + cells))
+    return "\n".join(lines)
+
+
+def format_tables(results: Mapping) -> str:
+    """One table per camera family and the average over all scenes (APD, AJ, d1 in %)."""
+    blocks = []
+    for fam in families_of(results):
+        n = max((int(r.get(fam, {}).get("_scenes", 0)) for r in results.values()), default=0)
+        label = "average over all scenes" if fam == "all" else f"family {fam}"
+        blocks.append(format_table(summary_rows(results, fam), f"== {label} ({n} scenes) =="))
+    return "\n\n".join(blocks)

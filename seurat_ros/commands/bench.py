@@ -1,0 +1,199 @@
+"""`seurat bench` — accuracy of every registered method on held-out synthetic scenes (CONTRACT §3).
+
+Scenes: `scene_seeds("test", ...)` of the synthetic world, `--scenes` per camera family, rendered
+with monocular depth, tracker noise on (`--oracle-tracker` turns it off). Methods: the baselines
+of `model.baselines` and whatever else registered itself there (the model does so when
+`model.predict` is importable). Prints one table per family and the average, writes JSON and a
+PNG bar chart. `--method NAME --write-bag OUT --seed S` instead writes that method's prediction
+for one scene as a bag (/depth_ratios + /points) for `seurat eval`.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+from collections.abc import Iterator
+
+import numpy as np
+
+from seurat_ros.errors import SeuratError
+
+DEFAULT_FRAMES = 48
+DEFAULT_SCENES = 5
+MAX_FRAMES = 2000
+MAX_SCENES = 1000
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenes", type=int, default=DEFAULT_SCENES, metavar="N", help="test scenes per camera family (default %(default)s)")
+    p.add_argument("--frames", type=int, default=DEFAULT_FRAMES, metavar="T", help="frames per scene (default %(default)s)")
+    p.add_argument("--family", action="append", metavar="NAME", help="only this camera family (repeatable)")
+    p.add_argument("--method", action="append", metavar="NAME", help="only this method (repeatable)")
+    p.add_argument("--oracle-tracker", action="store_true", help="true 2D tracks instead of the noisy tracker")
+    p.add_argument("--json", default="out/bench.json", metavar="FILE", help="results as JSON (default %(default)s)")
+    p.add_argument("--png", default="out/bench.png", metavar="FILE", help="bar chart (default %(default)s)")
+    p.add_argument("--write-bag", metavar="OUT", help="with one --method and --seed: write its prediction bag")
+    p.add_argument("--seed", type=int, metavar="S", help="scene seed for --write-bag")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+# ----------------------------------------------------------------------------------------------
+# methods and scenes
+
+
+def load_methods() -> dict:
+    """The registry, after giving the model's module a chance to register itself."""
+    from model import baselines
+
+    try:
+        importlib.import_module("model.predict")
+    except ModuleNotFoundError as exc:
+        if exc.name != "model.predict":
+            raise
+    return dict(baselines.METHODS)
+
+
+def select_methods(methods: dict, names: list[str] | None) -> dict:
+    if not names:
+        return methods
+    unknown = [n for n in names if n not in methods]
+    if unknown:
+        raise SeuratError(f"unknown method {unknown[0]!r} (known: {', '.join(sorted(methods))})")
+    return {n: methods[n] for n in names}
+
+
+def _synth():
+    try:
+        return importlib.import_module("model.synth")
+    except ModuleNotFoundError as exc:
+        if exc.name == "model.synth":
+            raise SeuratError("the synthetic world (model.synth) is not available in this build") from None
+        raise
+
+
+def scene_config(frames: int, oracle_tracker: bool, family: str | None = None):
+    """A SceneConfig that renders mono depth, with the tracker noise on or off."""
+    synth = _synth()
+    kw = {"num_frames": int(frames), "tracker_noise": synth.TrackerNoise.oracle() if oracle_tracker else synth.TrackerNoise()}
+    names = set(getattr(synth.SceneConfig, "__dataclass_fields__", {}))
+    if "render" in names:
+        kw["render"] = True
+    for flag in ("mono_depth", "render_mono_depth"):
+        if flag in names:
+            kw[flag] = True
+    if family is not None and "family" in names:
+        kw["family"] = family
+    return synth.SceneConfig(**kw)
+
+
+def families() -> list[str]:
+    return list(_synth().CAMERA_FAMILIES)
+
+
+def bench_scene_list(n_per_family: int, fams: list[str]) -> list[tuple[str, int]]:
+    """(family, seed) of the held-out test scenes: `n_per_family` test seeds per family."""
+    synth = _synth()
+    seeds = [int(s) for s in synth.scene_seeds("test", n_per_family * len(fams))]
+    return [(fams[i % len(fams)], s) for i, s in enumerate(seeds)]
+
+
+def make_bench_scene(family: str, seed: int, frames: int, oracle_tracker: bool):
+    synth = _synth()
+    scene = synth.make_scene(int(seed), scene_config(frames, oracle_tracker, family))
+    if scene.mono_depth is None:
+        raise SeuratError("the synthetic world rendered no mono depth (needed by the baselines)")
+    return scene
+
+
+def iter_scenes(plan: list[tuple[str, int]], frames: int, oracle_tracker: bool) -> Iterator:
+    for fam, seed in plan:
+        yield make_bench_scene(fam, seed, frames, oracle_tracker)
+
+
+# ----------------------------------------------------------------------------------------------
+# writing a prediction bag
+
+
+def write_prediction_bag(out: str, scene, depth: np.ndarray, frame_id: str = "camera_optical_frame") -> int:
+    """/depth_ratios and /points of one method on one scene (stamps of the scene); returns messages written."""
+    from model.baselines import depth_to_ratio, lift, started_mask, track_start
+    from msg_adapters import ROSBAGS, make_points_cloud, make_ratio_cloud
+    from seurat_ros.bagio import BagWriter
+
+    T, N = scene.query.vis.shape
+    start = track_start(scene)
+    ratio = depth_to_ratio(depth, start)  # (T, N)
+    xyz = lift(scene.query.uv, depth, scene.K)  # (T, N, 3)
+    known = started_mask(T, start) & np.isfinite(ratio) & np.all(np.isfinite(xyz), -1)
+    stamps = scene.frame_stamps()
+    frame_id = str(scene.meta.get("frame_id", frame_id))
+    with BagWriter(out) as bw:
+        bw.add_topic("/depth_ratios", "sensor_msgs/msg/PointCloud2")
+        bw.add_topic("/points", "sensor_msgs/msg/PointCloud2")
+        for t in range(T):
+            sel = known[t]
+            hdr = ROSBAGS.header(int(stamps[t]), frame_id)
+            ids, vis = scene.query.ids[sel], scene.query.vis[t, sel]
+            bw.write("/depth_ratios", make_ratio_cloud(ROSBAGS, hdr, ids, scene.query.uv[t, sel], ratio[t, sel].astype(np.float32), vis), int(stamps[t]))
+            bw.write("/points", make_points_cloud(ROSBAGS, hdr, ids, xyz[t, sel].astype(np.float32), vis), int(stamps[t]))
+        return bw.count
+
+
+# ----------------------------------------------------------------------------------------------
+# command
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    if not 1 <= args.scenes <= MAX_SCENES:
+        raise SeuratError(f"--scenes must be in [1, {MAX_SCENES}], got {args.scenes}")
+    if not 3 <= args.frames <= MAX_FRAMES:
+        raise SeuratError(f"--frames must be in [3, {MAX_FRAMES}], got {args.frames}")
+    if args.write_bag is not None:
+        if not args.method or len(args.method) != 1:
+            raise SeuratError("--write-bag needs exactly one --method")
+        if args.seed is None:
+            raise SeuratError("--write-bag needs --seed")
+    elif args.seed is not None:
+        raise SeuratError("--seed is only used with --write-bag")
+
+
+def run(args: argparse.Namespace) -> int:
+    from seurat_ros import bench as B
+    from seurat_ros.commands.eval import write_json
+
+    _check_args(args)
+    methods = select_methods(load_methods(), args.method)
+    fams = families()
+    if args.family:
+        bad = [f for f in args.family if f not in fams]
+        if bad:
+            raise SeuratError(f"unknown camera family {bad[0]!r} (known: {', '.join(fams)})")
+        fams = list(args.family)
+
+    if args.write_bag is not None:
+        name = next(iter(methods))
+        synth = _synth()
+        scene = synth.make_scene(int(args.seed), scene_config(args.frames, args.oracle_tracker))
+        n = write_prediction_bag(args.write_bag, scene, methods[name](scene))
+        print(f"wrote {args.write_bag}: {name} on scene {args.seed} ({scene.family}), {scene.num_frames} frames, {n} messages")
+        return 0
+
+    plan = bench_scene_list(args.scenes, fams)
+    results = B.run_bench(iter_scenes(plan, args.frames, args.oracle_tracker), methods, total=len(plan),
+                          progress=not args.no_progress)
+    tracker = "oracle tracker" if args.oracle_tracker else "noisy tracker"
+    print(f"seurat bench: {len(plan)} test scenes, {args.frames} frames, {tracker}; APD, 3D-AJ, δ1 in %, TC in m")
+    print(B.format_tables(results))
+    meta = {"scenes": len(plan), "frames": args.frames, "oracle_tracker": bool(args.oracle_tracker),
+            "families": fams, "methods": list(methods), "plan": [[f, s] for f, s in plan]}
+    if args.json:
+        write_json(args.json, {"meta": meta, "results": results, "summary": B.summary_rows(results, "all")})
+        print(f"wrote {args.json}")
+    if args.png:
+        from seurat_ros.plotting import plot_bar_chart
+
+        cols = [c[0] for c in B.COLUMNS]
+        plot_bar_chart(args.png, B.summary_rows(results, "all"), cols, title=f"seurat bench ({len(plan)} scenes, {tracker})",
+                       higher_is_better={c[0]: c[3] for c in B.COLUMNS})
+        print(f"wrote {args.png}")
+    return 0
+

@@ -47,7 +47,7 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "window": (8, "frames per sliding window (W)", (2, 64)),
     "stride": (4, "frames between window starts (S), 1..window", (1, 64)),
     "support_grid": (24, "supporting grid size (grid x grid tracks)", (1, 128)),
-    "iterations": (4, "iterative refinement steps of the model", (1, 16)),
+    "iterations": (0, "iterative refinement steps of the model; 0: the checkpoint's own", (0, 16)),
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
     "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
     "metric": ("causal", "metric depth from `depth`: causal piecewise median scale matching, or none", ("causal", "none")),
@@ -127,7 +127,7 @@ def build_lifter(params: NodeParams) -> Any:
         raise StartupError(f"checkpoint not found: {exc.filename or params.checkpoint}") from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
-    if hasattr(predictor, "iters"):
+    if params.iterations > 0:
         predictor.iters = params.iterations
     return StreamingLifter(predictor, window=params.window, stride=params.stride, grid=params.support_grid,
                            metric=params.metric)

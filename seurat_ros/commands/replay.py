@@ -1,0 +1,160 @@
+"""`seurat replay IN OUT` (CONTRACT §3): the lifter's pipeline over a bag, exactly as the live node.
+
+The bag's messages go, in recorded order, through the same `LifterPipeline` the node uses, in
+blocking mode (no frame is dropped, so the result equals the node's whenever the node keeps up).
+OUT gets `/depth_ratios` and `/points` with the input stamps (as header stamps and log times).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from seurat_ros.errors import SeuratError
+
+#: pipeline input -> (option, default bag topic, required)
+INPUTS: dict[str, tuple[str, str, bool]] = {
+    "tracks": ("--tracks-topic", "/tracks", True),
+    "camera_info": ("--camera-info-topic", "/camera_info", True),
+    "support_tracks": ("--support-tracks-topic", "/support_tracks", False),
+    "image": ("--image-topic", "/image", False),
+    "depth": ("--depth-topic", "/depth", False),
+}
+OUT_RATIOS, OUT_POINTS = "/depth_ratios", "/points"
+CLOUD = "sensor_msgs/msg/PointCloud2"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", metavar="IN", help="input bag (rosbag2 directory or .mcap file)")
+    p.add_argument("output", metavar="OUT", help="output bag (OUT.mcap: single file; otherwise a rosbag2 directory)")
+    p.add_argument("--window", type=int, default=8, help="frames per sliding window (default 8)")
+    p.add_argument("--stride", type=int, default=4, help="frames between window starts (default 4)")
+    p.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped weights)")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device (default cpu)")
+    p.add_argument("--support-grid", type=int, default=24, help="supporting grid size (default 24)")
+    p.add_argument("--metric", default="causal", choices=("causal", "none"),
+                   help="metric depth from /depth: causal scale matching (default) or none")
+    p.add_argument("--max-tracks", type=int, default=4096, help="query tracks per frame (default 4096)")
+    p.add_argument("--no-image-support", action="store_true",
+                   help="do not track a supporting grid on the image when support tracks are absent")
+    for name, (opt, default, required) in INPUTS.items():
+        p.add_argument(opt, default=default, metavar="NAME",
+                       help=f"{'required' if required else 'optional'} input topic of `{name}` (default {default})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _pipeline_config(args: argparse.Namespace) -> Any:
+    from seurat_ros.pipeline import PipelineConfig
+
+    cfg = PipelineConfig(window=args.window, stride=args.stride, support_grid=args.support_grid,
+                         max_tracks=args.max_tracks, use_image_support=not args.no_image_support, blocking=True)
+    try:
+        cfg.validate()
+    except ValueError as exc:
+        raise SeuratError(str(exc)) from None
+    return cfg
+
+
+def build_lifter(args: argparse.Namespace) -> Any:
+    """StreamingLifter for the options, SeuratError with a one-line reason when unusable."""
+    from model.windows import StreamingLifter, WindowPredictor
+
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise SeuratError("--device cuda: torch sees no CUDA device")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        raise SeuratError(f"checkpoint {args.checkpoint}: no such file")
+    try:
+        predictor = WindowPredictor.from_checkpoint(args.checkpoint, device=args.device)
+    except SeuratError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error
+        raise SeuratError(f"cannot load checkpoint {args.checkpoint or '(shipped)'}: {type(exc).__name__}: {exc}") from None
+    return StreamingLifter(predictor, window=args.window, stride=args.stride, grid=args.support_grid,
+                           metric=args.metric)
+
+
+def replay(reader: Any, writer: Any, lifter: Any, cfg: Any, topics: dict[str, str], progress: bool = True,
+           log: Any = None) -> dict[str, Any]:
+    """Feed `reader`'s messages (topic names in `topics`: input -> bag topic) through a blocking
+    `LifterPipeline` and write the outputs with `writer`. Returns the summary counts."""
+    import msg_adapters as ma
+    from seurat_ros.pipeline import LifterPipeline
+    from tqdm import tqdm
+
+    errors: list[BaseException] = []
+    lock = threading.Lock()
+    written = {"ratios": 0, "points": 0}
+
+    def on_output(out: Any, frame_id: str) -> None:
+        try:
+            header = ma.ROSBAGS.header(int(out.stamp_ns), frame_id)
+            msg = ma.make_ratio_cloud(ma.ROSBAGS, header, out.ids, out.uv, out.ratio, out.visible)
+            with lock:
+                writer.write(OUT_RATIOS, msg, int(out.stamp_ns))
+                written["ratios"] += 1
+                if getattr(out, "xyz", None) is not None:
+                    writer.write(OUT_POINTS, ma.make_points_cloud(ma.ROSBAGS, header, out.ids, out.xyz, out.visible),
+                                 int(out.stamp_ns))
+                    written["points"] += 1
+        except BaseException as exc:  # noqa: BLE001 - surfaced after the run
+            errors.append(exc)
+            raise
+
+    writer.add_topic(OUT_RATIOS, CLOUD)
+    writer.add_topic(OUT_POINTS, CLOUD)
+    by_bag = {bag: name for name, bag in topics.items()}
+    total = sum(reader.topics[t].count for t in by_bag)
+    pipe = LifterPipeline(lifter, cfg, on_output, log or _quiet_log)
+    t0 = time.perf_counter()
+    ok = False
+    try:
+        with tqdm(total=total, unit="msg", desc="replay", disable=not progress, file=sys.stderr) as bar:
+            for topic, _t, msg in reader.messages(by_bag):
+                pipe.on_message(by_bag[topic], msg)
+                bar.update(1)
+                if errors:
+                    break
+        ok = not errors
+    finally:
+        report = pipe.close(flush=ok)
+    if errors:
+        exc = errors[0]
+        raise SeuratError(str(exc) if isinstance(exc, SeuratError) else f"writing the output failed: "
+                          f"{type(exc).__name__}: {exc}")
+    st = pipe.stats()
+    return {"frames_in": st.frames_in, "frames_out": st.frames_out, "skipped": st.skipped_total,
+            "skipped_by_reason": st.skipped, "points": written["points"], "not_output": report.pending_dropped,
+            "seconds": time.perf_counter() - t0, "support_source": st.support_source, "stats": st}
+
+
+def _quiet_log(level: str, text: str) -> None:
+    if level in ("warn", "error"):
+        print(f"seurat replay: {level}: {text}", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    from seurat_ros.bagio import BagWriter, open_bag
+
+    cfg = _pipeline_config(args)
+    src, out = Path(args.input), Path(args.output)
+    if src.resolve() == out.resolve():
+        raise SeuratError("IN and OUT are the same path")
+    with open_bag(src) as reader:
+        wanted = {name: getattr(args, opt.lstrip("-").replace("-", "_")) for name, (opt, _d, _r) in INPUTS.items()}
+        reader.require([wanted[n] for n, (_o, _d, req) in INPUTS.items() if req])
+        topics = {n: t for n, t in wanted.items() if t in reader.topics}
+        lifter = build_lifter(args)
+        with BagWriter(out) as writer:
+            summary = replay(reader, writer, lifter, cfg, topics, progress=not args.no_progress)
+    skipped = summary["skipped"]
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(summary["skipped_by_reason"].items()))
+    print(f"replay: {summary['frames_in']} frames in, {summary['frames_out']} frames out "
+          f"({summary['points']} with points), {skipped} skipped{f' ({reasons})' if reasons else ''}, "
+          f"support from {summary['support_source']}, {summary['seconds']:.2f} s -> {out}")
+    return 0

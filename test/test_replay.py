@@ -1,0 +1,132 @@
+"""`seurat replay IN OUT` (CONTRACT §3): outputs per input frame with the input stamps, readable by
+mcap_ros2; equal to the StreamingLifter run directly; bad input -> one line, non-zero, no OUT."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import ros_helpers as rh
+from seurat_ros import cli
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("replay")
+    scene = rh.small_scene(render=True)
+    ckpt = rh.tiny_checkpoint(d / "tiny.pt")
+    bag = rh.write_scene_input_bag(scene, d / "in_bag")
+    return {"dir": d, "scene": scene, "ckpt": ckpt, "bag": bag}
+
+
+def _replay(capsys, *args: str) -> tuple[int, str, str]:
+    rc = cli.main(["replay", *args, "--no-progress"])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_replay_writes_one_output_per_frame_with_input_stamps(data, capsys):
+    out = data["dir"] / "out.mcap"
+    rc, stdout, err = _replay(capsys, str(data["bag"]), str(out), "--checkpoint", str(data["ckpt"]))
+    assert rc == 0, err
+    assert "16 frames in, 16 frames out" in stdout
+    got = rh.read_output_bag(out)
+    scene = data["scene"]
+    stamps = [int(s) for s in scene.frame_stamps()]
+    assert sorted(got["/depth_ratios"]) == stamps
+    has_depth = scene.depth is not None
+    if has_depth:
+        assert sorted(got["/points"]) == stamps
+    else:  # points only while depth is received
+        assert "/points" not in got
+    for t, s in enumerate(stamps):
+        fid, arr = got["/depth_ratios"][s]
+        assert fid == "camera_optical"
+        assert arr.dtype.names[:5] == ("track_id", "u", "v", "ratio", "visible")
+        assert np.all(np.isfinite(arr["ratio"])) and np.all(arr["ratio"] > 0)
+        if t == 0:  # every track is a query from the first frame it appears in: ratio 1 there
+            np.testing.assert_allclose(arr["ratio"], 1.0, atol=1e-6)
+        if has_depth:
+            _, pts = got["/points"][s]
+            assert np.array_equal(pts["track_id"], arr["track_id"])
+            assert np.isfinite(pts["z"][arr["visible"] == 1]).mean() > 0.5
+
+
+def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
+    from model.windows import FrameInput, StreamingLifter, WindowPredictor
+
+    import msg_adapters as ma
+
+    out = data["dir"] / "out_dir"
+    rc, _, err = _replay(capsys, str(data["bag"]), str(out), "--checkpoint", str(data["ckpt"]))
+    assert rc == 0, err
+    got = rh.read_output_bag(out)["/depth_ratios"]
+    scene = data["scene"]
+    lifter = StreamingLifter(WindowPredictor.from_checkpoint(str(data["ckpt"])), 8, 4, 24, "causal")
+    direct = []
+    for t in range(scene.num_frames):
+        msgs = dict(rh.scene_frame_messages(ma.ROSBAGS, scene, t))
+        q, s = ma.read_tracks(msgs["tracks"]), ma.read_tracks(msgs["support_tracks"])
+        direct += lifter.push(FrameInput(int(scene.frame_stamps()[t]), scene.K, scene.height, scene.width,
+                                         q.ids, q.uv, q.vis, s.ids, s.uv, s.vis,
+                                         ma.depth_image_to_metres(msgs["depth"]) if "depth" in msgs else None))
+    direct += lifter.flush()
+    assert [o.stamp_ns for o in direct] == sorted(got)
+    for o in direct:
+        arr = got[o.stamp_ns][1]
+        assert np.array_equal(arr["track_id"], o.ids)
+        np.testing.assert_allclose(arr["ratio"], o.ratio, rtol=0, atol=1e-6)
+
+
+def test_replay_image_only_bag_uses_lk_support(data, capsys):
+    if data["scene"].images is None:
+        pytest.skip("the synthetic world renders no images in this build")
+    bag = rh.write_scene_input_bag(data["scene"], data["dir"] / "in_img.mcap", support=False, image=True)
+    out = data["dir"] / "out_img.mcap"
+    rc, stdout, err = _replay(capsys, str(bag), str(out), "--checkpoint", str(data["ckpt"]))
+    assert rc == 0, err
+    assert "support from image" in stdout
+    assert len(rh.read_output_bag(out)["/depth_ratios"]) == data["scene"].num_frames
+
+
+def test_replay_renamed_input_topic(data, capsys, tmp_path):
+    out = tmp_path / "o.mcap"
+    rc, _, err = _replay(capsys, str(data["bag"]), str(out), "--checkpoint", str(data["ckpt"]),
+                         "--tracks-topic", "/cam/tracks")
+    assert rc == 1 and not out.exists()
+    assert err.strip().splitlines() == [err.strip()] and "missing topic /cam/tracks" in err
+
+
+def test_replay_truncated_bag(data, capsys, tmp_path):
+    src = next(Path(data["bag"]).glob("*.mcap"))
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src.read_bytes()[: src.stat().st_size // 2])
+    out = tmp_path / "o.mcap"
+    rc, _, err = _replay(capsys, str(cut), str(out), "--checkpoint", str(data["ckpt"]))
+    assert rc == 1, err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("seurat replay: error:")
+    assert not out.exists() and [p.name for p in tmp_path.iterdir()] == ["cut.mcap"]
+
+
+def test_replay_unwritable_output(data, capsys, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = blocker / "o.mcap"
+    rc, _, err = _replay(capsys, str(data["bag"]), str(out), "--checkpoint", str(data["ckpt"]))
+    assert rc == 1 and len(err.strip().splitlines()) == 1, err
+    assert "cannot write" in err and not out.exists()
+
+
+def test_replay_subprocess_missing_checkpoint_is_one_line(data, tmp_path):
+    out = tmp_path / "o.mcap"
+    res = subprocess.run([sys.executable, "-m", "seurat_ros.cli", "replay", str(data["bag"]), str(out),
+                          "--checkpoint", str(tmp_path / "nope.pt")], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1
+    assert res.stderr.strip().splitlines() == [f"seurat replay: error: checkpoint {tmp_path / 'nope.pt'}: no such file"]
+    assert not out.exists()

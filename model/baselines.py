@@ -176,63 +176,72 @@ def window_starts(num_frames: int, window: int, stride: int) -> list[int]:
     return starts
 
 
-def _density_log_ratio(
-    q_uv: np.ndarray,
-    nb_uv: np.ndarray,
-    h2: float,
-) -> np.ndarray:
-    """(L,) log depth ratio to the first frame from a Gaussian kernel density of fixed neighbours.
+def _density_log_ratio(q_uv: np.ndarray, nb_uv: np.ndarray, nb_ok: np.ndarray, h2: np.ndarray) -> np.ndarray:
+    """(L, Q) log depth ratio to the window's first frame from a Gaussian kernel density.
 
-    q_uv (L, 2) the query, nb_uv (L, k, 2) its neighbours over the window's frames,
-    h2 the squared bandwidth. rho_t = mean_j exp(-|q_t - p_jt|^2 / (2 h2)); log r_t = 0.5 log(rho_t/rho_0).
+    q_uv (L, Q, 2) the queries, nb_uv (L, Q, k, 2) their fixed neighbours over the window's
+    frames, nb_ok (Q, k) which neighbour slots are used, h2 (Q,) squared bandwidths.
+    rho_t = mean_j exp(-|q_t - p_jt|^2 / (2 h2)); log r_t = 0.5 (log rho_t - log rho_0) (Eq. 4).
     """
-    d2 = np.sum(np.square(nb_uv - q_uv[:, None, :]), axis=-1)  # (L, k)
-    # log-mean-exp for stability
-    e = -d2 / (2.0 * h2)
-    m = e.max(axis=1, keepdims=True)
-    log_rho = m[:, 0] + np.log(np.mean(np.exp(e - m), axis=1))  # (L,)
-    return 0.5 * (log_rho - log_rho[0])
+    d2 = np.sum(np.square(nb_uv - q_uv[:, :, None, :]), axis=-1)  # (L, Q, k)
+    e = np.where(nb_ok[None], -d2 / (2.0 * h2[None, :, None]), -np.inf)
+    m = np.max(e, axis=-1, keepdims=True)  # log-sum-exp for stability
+    m = np.where(np.isfinite(m), m, 0.0)
+    log_rho = m[..., 0] + np.log(np.sum(np.exp(e - m), axis=-1))  # (L, Q) (the 1/k cancels)
+    return 0.5 * (log_rho - log_rho[:1])
 
 
-def calibrated_bandwidth2(d2: np.ndarray, iters: int = 40) -> float:
+def calibrated_bandwidth2(d2: np.ndarray, iters: int = 40) -> np.ndarray | float:
     """Squared bandwidth h^2 at which the Gaussian kernel density of neighbours at squared
-    distances d2 (k,) scales like the area to first order: d log rho / d log c = -2 at c = 1
-    for a uniform contraction c of the neighbourhood, i.e. g(h^2) = sum w d2 / (h^2 sum w) = 2
-    with w = exp(-d2 / (2 h^2)).
+    distances d2 (..., k) (inf = unused slot) scales like the area to first order:
+    d log rho / d log c = -2 at c = 1 for a uniform contraction c of the neighbourhood, i.e.
+    g(h^2) = sum w d2 / (h^2 sum w) = 2 with w = exp(-d2 / (2 h^2)).
 
     g can have several roots when one neighbour sits much closer than the others (then a tiny
     bandwidth around that one neighbour also solves it, and tracker jitter would dominate the
     density); the largest root, the scale of the whole neighbourhood, is returned: a scan down
-    from large h^2 (where g < 2) brackets the first sign change, bisection refines it.
+    from h^2 = max d2 (where g < 2) brackets the first sign change, bisection refines it.
+    Returns (...) (a float for a 1-D input).
     """
     d2 = np.asarray(d2, dtype=np.float64)
+    scalar = d2.ndim == 1
+    d2 = np.atleast_2d(d2)  # (Q, k)
+    ok = np.isfinite(d2)
+    dz = np.where(ok, d2, 0.0)
+    dmax = np.max(np.where(ok, d2, 0.0), axis=-1)  # (Q,)
+    dmin = np.min(np.where(ok, d2, np.inf), axis=-1)
+    dmax = np.where(dmax > 0, dmax, 1.0)
+    dmin = np.where(np.isfinite(dmin) & (dmin > 0), dmin, dmax)
 
-    def excess(log_h2: float) -> float:
-        h2 = np.exp(log_h2)
-        e = -d2 / (2 * h2)
-        w = np.exp(e - e.max())
-        return float(np.sum(w * d2) / (h2 * np.sum(w))) - 2.0
+    def excess(log_h2: np.ndarray) -> np.ndarray:  # (Q, G) -> (Q, G)
+        h2 = np.exp(log_h2)[..., None]
+        e = np.where(ok[:, None, :], -dz[:, None, :] / (2 * h2), -np.inf)
+        w = np.exp(e - np.max(e, axis=-1, keepdims=True))
+        return np.sum(w * dz[:, None, :], axis=-1) / (h2[..., 0] * np.sum(w, axis=-1)) - 2.0
 
-    grid = np.linspace(np.log(d2.max()), np.log(d2.min() / 4.0), 48)  # g(max d2) < 2 always
-    hi, lo = grid[0], grid[-1]
-    for a, b in zip(grid[:-1], grid[1:]):
-        if excess(b) > 0:
-            hi, lo = a, b
-            break
+    G = 48
+    frac = np.linspace(0.0, 1.0, G)[None, :]
+    grid = np.log(dmax)[:, None] + frac * (np.log(dmin / 4.0) - np.log(dmax))[:, None]  # (Q, G), descending
+    pos = excess(grid) > 0  # (Q, G); False at the first column, True at the last
+    first = np.argmax(pos, axis=1)
+    first = np.where(pos.any(axis=1), first, G - 1)
+    rows = np.arange(grid.shape[0])
+    lo = grid[rows, first]  # excess > 0 (small h)
+    hi = grid[rows, np.maximum(first - 1, 0)]  # excess <= 0 (large h)
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
-        if excess(mid) > 0:
-            lo = mid
-        else:
-            hi = mid
-    return float(np.exp(0.5 * (lo + hi)))
+        up = excess(mid[:, None])[:, 0] > 0
+        lo = np.where(up, mid, lo)
+        hi = np.where(up, hi, mid)
+    out = np.exp(0.5 * (lo + hi))
+    return float(out[0]) if scalar else out
 
 
 def density_log_depth(
     scene: Scene,
     window: int = 8,
     stride: int = 4,
-    k: int = 8,
+    k: int = 16,
     bandwidth: float = 1.0,
     min_bandwidth_px: float = 1.0,
     max_log_ratio: float = float(np.log(2.0)),
@@ -247,8 +256,9 @@ def density_log_depth(
     chained as in Eq. 9 (each frame takes its value from the last window containing it). A
     window with fewer than 3 usable neighbours predicts no depth change. Safeguards against
     tracker noise and neighbours that leave the surface: supporting tracks closer than
-    `min_bandwidth_px` to the query are not neighbours, the bandwidth is at least that, and a window's log ratio is clipped to +-`max_log_ratio` (a Gaussian
-    log-density falls without bound as neighbours move away). NaN before start.
+    `min_bandwidth_px` to the query are not neighbours, the bandwidth is at least that, and
+    a window's log ratio is clipped to +-`max_log_ratio` (a Gaussian log-density falls without
+    bound as neighbours move away). NaN before start.
     """
     T, N = scene.query.vis.shape
     start = track_start(scene)
@@ -258,31 +268,30 @@ def density_log_depth(
     out = np.full((T, N), np.nan)
     for ws in window_starts(T, window, stride):
         we = min(ws + window, T)  # exclusive end
-        cand_cache: dict[int, np.ndarray] = {}
-        for n in range(N):
-            a = max(ws, int(start[n]))
-            if a >= we:
-                continue
-            # chaining (Eq. 9): the window's frame a carries the value of the previous window
-            base = 0.0 if a == int(start[n]) or not np.isfinite(out[a, n]) else float(out[a, n])
-            qu = q_uv[a:we, n]  # (L, 2)
-            if not np.all(np.isfinite(qu)):
-                qu = _fill_forward(qu)
-            if a not in cand_cache:
-                cand_cache[a] = np.flatnonzero(np.all(s_alive[a:we], axis=0))  # (C,)
-            cand = cand_cache[a]
-            lr = np.zeros(we - a)
+        anchor = np.maximum(ws, start)  # (N,)
+        for a in np.unique(anchor[anchor < we]):
+            qs = np.flatnonzero(anchor == a)  # (Q,) queries anchored at frame a
+            # chaining (Eq. 9): frame a carries the value of the previous window (0 at the start)
+            base = np.where((start[qs] == a) | ~np.isfinite(out[a, qs]), 0.0, out[a, qs])  # (Q,)
+            qu = np.stack([_fill_forward(q_uv[a:we, n]) for n in qs], axis=1)  # (L, Q, 2)
+            lr = np.zeros((we - a, qs.size))
+            cand = np.flatnonzero(np.all(s_alive[a:we], axis=0))  # (C,)
             if cand.size >= 3:
-                d2_0 = np.sum(np.square(s_uv[a, cand] - qu[0]), axis=-1)  # (C,)
+                d2 = np.sum(np.square(s_uv[a, cand][None] - qu[0][:, None]), axis=-1)  # (Q, C)
                 # a supporting track (almost) at the query is the same point, not a neighbour
-                d2_0 = np.where(d2_0 >= min_bandwidth_px**2, d2_0, np.inf)
-                kk = min(k, int(np.isfinite(d2_0).sum()))
-                if kk >= 3:
-                    near = np.argsort(d2_0, kind="stable")[:kk]  # (k,)
-                    h2 = max(bandwidth**2 * calibrated_bandwidth2(d2_0[near]), min_bandwidth_px**2)
-                    lr = _density_log_ratio(qu, s_uv[a:we][:, cand[near]], h2)
-                    lr = np.clip(lr, -max_log_ratio, max_log_ratio)
-            out[a:we, n] = base + lr
+                d2 = np.where(d2 >= min_bandwidth_px**2, d2, np.inf)
+                kk = min(k, cand.size)
+                near = np.argpartition(d2, kk - 1, axis=1)[:, :kk] if kk < cand.size else np.tile(np.arange(cand.size), (qs.size, 1))
+                nd2 = np.take_along_axis(d2, near, axis=1)  # (Q, k)
+                nb_ok = np.isfinite(nd2)
+                use = nb_ok.sum(axis=1) >= 3  # (Q,)
+                if use.any():
+                    h2 = bandwidth**2 * calibrated_bandwidth2(nd2[use])
+                    h2 = np.maximum(h2, min_bandwidth_px**2)
+                    nb = s_uv[a:we][:, cand[near[use]]]  # (L, Q', k, 2)
+                    r = _density_log_ratio(qu[:, use], nb, nb_ok[use], h2)
+                    lr[:, use] = np.clip(r, -max_log_ratio, max_log_ratio)
+            out[a:we, qs] = base[None, :] + lr
     return out
 
 
@@ -327,7 +336,7 @@ def per_frame_smooth_depth(scene: Scene, sigma: float = 2.0, iters: int = 1) -> 
     return gaussian_smooth_tracks(per_frame_depth(scene), track_start(scene), sigma, iters)
 
 
-def density_depth(scene: Scene, window: int = 8, stride: int = 4, k: int = 8) -> np.ndarray:
+def density_depth(scene: Scene, window: int = 8, stride: int = 4, k: int = 16) -> np.ndarray:
     """Hand-crafted Eq. 4 depth ratios, metric scale from the mono depth at the query frame."""
     log_r = density_log_depth(scene, window=window, stride=stride, k=k)
     return mono_at_start(scene)[None, :] * np.exp(log_r)

@@ -313,14 +313,22 @@ class BagWriter:
             if self._conns[name][1] != msgtype:
                 raise SeuratError(f"topic {name} already added with type {self._conns[name][1]}")
             return
+        if self._writer is None:
+            raise SeuratError("BagWriter.add_topic outside its with-block")
+        if msgtype not in self.typestore.types:
+            raise SeuratError(f"unknown message type {msgtype} for {name}")
         conn = self._writer.add_connection(name, msgtype, typestore=self.typestore)
         self._conns[name] = (conn, msgtype)
 
     def write(self, topic: str, msg: Any, log_time_ns: int) -> None:
         """Serialise a rosbags message (msg_adapters.ROSBAGS factory) on `topic` at `log_time_ns`."""
+        if self._writer is None:
+            raise SeuratError("BagWriter.write outside its with-block")
         if topic not in self._conns:
             self.add_topic(topic, msg.__msgtype__)
         conn, msgtype = self._conns[topic]
+        if not 0 <= int(log_time_ns) < 2**63:
+            raise SeuratError(f"log time {log_time_ns} ns on {topic} is out of range")
         try:
             data = self.typestore.serialize_cdr(msg, msgtype)
         except Exception as exc:  # noqa: BLE001

@@ -218,6 +218,16 @@ def test_no_half_written_out_after_exception(tmp_path):
         assert len(list(bag.messages())) == 4
 
 
+def test_unknown_type_and_bad_time(tmp_path):
+    with pytest.raises(SeuratError, match="unknown message type foo_msgs/msg/Bar"):
+        with BagWriter(tmp_path / "bag") as w:
+            w.add_topic("/x", "foo_msgs/msg/Bar")
+    with pytest.raises(SeuratError, match="out of range"):
+        with BagWriter(tmp_path / "bag") as w:
+            w.write("/tracks", _frames(1)[0][1]["/tracks"], -5)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_unserialisable_message_is_a_clear_error(tmp_path):
     frames = _frames(1)
     msg = frames[0][1]["/tracks"]

@@ -216,6 +216,15 @@ def test_cloud_big_endian_and_caps_rejected():
         ma.read_tracks(msg)
 
 
+def test_cloud_count_above_one():
+    msg = _tracks_msg(2)
+    msg.fields = [msg.fields[0], _field("u", 4, ma.FLOAT32, 2), *msg.fields[2:]]
+    arr = ma.cloud_to_array(msg, ["u"])
+    assert arr["u"].shape == (2, 2)  # a (count,) sub-array per point
+    with pytest.raises(MessageError, match="'u' has type FLOAT32\\[2\\], expected FLOAT32 or FLOAT64"):
+        ma.read_tracks(msg)
+
+
 def test_cloud_count_zero_rejected():
     msg = _tracks_msg(2)
     msg.fields = [*msg.fields[:3], _field("visible", 12, ma.UINT8, 0)]

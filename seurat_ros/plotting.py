@@ -5,6 +5,7 @@
 - `ratio_colors(ratio, max_ratio)`                  BGR colours of depth ratios (<1 blue, >1 red)
 - `RatioVideoWriter(path, fps, size)`               MP4 of the video with tracks coloured by ratio
 - `plot_bar_chart(path, values, metric_names)`      grouped bars (bench / eval tables)
+- `save_figure(fig, path)`, `save_image(path, bgr)` atomic PNG writers
 
 Files are written next to their final name and renamed into place, so a failed run never leaves a
 half-written picture behind.
@@ -45,6 +46,20 @@ def save_figure(fig: Figure, path: str | Path, dpi: int = 110) -> Path:
     try:
         FigureCanvasAgg(fig)
         fig.savefig(tmp, dpi=dpi, format="png")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def save_image(path: str | Path, bgr: np.ndarray) -> Path:
+    """Write a (H, W, 3) uint8 BGR image as PNG atomically; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(path)
+    try:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(bgr)):
+            raise SeuratError(f"{path}: cannot write the image")
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

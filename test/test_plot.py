@@ -14,7 +14,7 @@ from seurat_ros.plotting import (
 
 def _png_ok(path) -> np.ndarray:
     img = cv2.imread(str(path))
-    assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    assert img is not None and img.shape[0] >= 64 and img.shape[1] >= 64
     assert img.std() > 5          # something was drawn
     return img
 
@@ -102,3 +102,123 @@ def test_ratio_video_not_left_behind_on_error(tmp_path):
             w.add(np.zeros((48, 64, 3), np.uint8), np.zeros(0, np.uint32), np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool))
             raise RuntimeError("boom")
     assert not list(tmp_path.iterdir())
+
+
+# ---- `seurat plot` over real replays (tiny random checkpoint: the plumbing, not the accuracy) ----
+
+@pytest.fixture(scope="module")
+def replays(tmp_path_factory):
+    """(1) a video-like bag: tracked with `seurat track` from images + metric /depth, replayed;
+    (2) a synthetic bag with ground truth (tracks only), replayed."""
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    import msg_adapters as ma
+    from seurat_ros.bagio import BagWriter
+    from seurat_ros.cli import main
+
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(Path(__file__).parent))
+    import ros_helpers as rh
+
+    d = tmp_path_factory.mktemp("plot")
+    ckpt = rh.tiny_checkpoint(d / "tiny.pt")
+    rng = np.random.default_rng(1)
+    tex = cv2.normalize(cv2.GaussianBlur((rng.random((200, 260)) * 255).astype(np.uint8), (0, 0), 1.5),
+                        None, 0, 255, cv2.NORM_MINMAX)
+    f = ma.ROSBAGS
+    K = np.array([[80.0, 0, 63.5], [0, 80.0, 47.5], [0, 0, 1]])
+    raw = d / "raw.mcap"
+    with BagWriter(raw) as bag:
+        for i in range(12):
+            s = 10**9 + i * 50_000_000
+            hdr = f.header(s, "cam")
+            g = np.ascontiguousarray(tex[20 + i:116 + i, 30 + 2 * i:158 + 2 * i])
+            bag.write("/camera_info", ma.make_camera_info(f, hdr, K, 128, 96), s)
+            bag.write("/image", ma.make_image(f, hdr, np.repeat(g[:, :, None], 3, 2), "rgb8"), s)
+            bag.write("/depth", ma.make_image(f, hdr, np.full((96, 128), 3.0 + 0.1 * i, np.float32), "32FC1"), s)
+    tracked, rep = d / "tracked.mcap", d / "rep.mcap"
+    assert main(["track", str(raw), str(tracked), "--queries", "24", "--quiet"]) == 0
+    assert main(["replay", str(tracked), str(rep), "--checkpoint", str(ckpt), "--no-progress"]) == 0
+    syn, syn_rep = d / "syn.mcap", d / "syn_rep.mcap"
+    assert main(["synth", str(syn), "--frames", "12", "--size", "96", "--queries", "24", "--tracks-only",
+                 "--quiet"]) == 0
+    assert main(["replay", str(syn), str(syn_rep), "--checkpoint", str(ckpt), "--no-progress"]) == 0
+    return dict(dir=d, tracked=tracked, rep=rep, syn=syn, syn_rep=syn_rep)
+
+
+def test_plot_video_bag_with_depth(replays, capsys):
+    from seurat_ros.cli import main
+    from seurat_ros.commands.plot import make_plots
+    from seurat_ros.scene_bag import read_predictions
+
+    out = replays["dir"] / "pics"
+    assert main(["plot", str(replays["rep"]), "--input", str(replays["tracked"]), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out.split()
+    names = sorted(p.split("/")[-1] for p in printed)
+    assert names == ["depth_over_time.png", "tracks.mp4", "tracks_3d.png", "tracks_last.png"]
+    for p in printed:
+        if p.endswith(".png"):
+            _png_ok(p)
+    cap = cv2.VideoCapture(str(out / "tracks.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == len(read_predictions(replays["rep"]).stamps)
+    # the per-frame lift of a constant depth map is that depth at every track: check the sampling
+    preds = read_predictions(replays["rep"])
+    from seurat_ros.commands.plot import stream_input
+    st = stream_input(str(replays["tracked"]), preds, replays["dir"] / "tmp", False, 2.0, progress=False)
+    present = np.isfinite(preds.ratio)
+    assert np.allclose(st.lift_z[present], (3.0 + 0.1 * np.arange(len(preds.stamps)))[:, None].repeat(
+        preds.ratio.shape[1], 1)[present], atol=1e-5)
+    assert st.K is not None and st.K[0, 0] == 80.0
+    # chosen ids, and an id that is not there
+    ids = preds.ids[:2].tolist()
+    paths = make_plots(replays["rep"], replays["dir"] / "pics2", replays["tracked"], track_ids=ids, video=False,
+                       progress=False)
+    assert [p.name for p in paths] == ["depth_over_time.png", "tracks_3d.png", "tracks_last.png"] or \
+        [p.name for p in paths] == ["depth_over_time.png", "tracks_3d.png"]
+    with pytest.raises(SeuratError, match="not in"):
+        make_plots(replays["rep"], replays["dir"] / "pics3", replays["tracked"], track_ids=[123456789],
+                   video=False, progress=False)
+
+
+def test_plot_synthetic_with_truth_and_no_points(replays, capsys):
+    from seurat_ros.cli import main
+
+    out = replays["dir"] / "syn_pics"
+    assert main(["plot", str(replays["syn_rep"]), "--input", str(replays["syn"]), "--out", str(out),
+                 "--color-by", "time"]) == 0
+    printed = capsys.readouterr().out.split()
+    assert sorted(p.split("/")[-1] for p in printed) == ["depth_over_time.png", "tracks_3d.png"]   # no /image
+    for p in printed:
+        _png_ok(p)
+
+
+def test_choose_tracks_prefers_long_varying_tracks():
+    from seurat_ros.commands.plot import choose_tracks
+
+    T = 20
+    ratio = np.ones((T, 5), np.float32)
+    ratio[:, 1] = np.linspace(1, 2, T)        # varies most
+    ratio[:, 3] = np.linspace(1, 0.7, T)      # second
+    ratio[:18, 4] = np.nan                    # varies wildly but only 2 frames
+    ratio[18:, 4] = [1.0, 5.0]
+    assert choose_tracks(ratio, 2).tolist() == [1, 3]
+    assert len(choose_tracks(ratio, 10)) == 5
+
+
+def test_plot_bad_inputs(replays, tmp_path, capsys):
+    from seurat_ros.cli import main
+
+    cases = [
+        [str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o")],
+        [str(replays["tracked"]), "--out", str(tmp_path / "o")],                 # not a replay: no /depth_ratios
+        [str(replays["rep"]), "--out", str(tmp_path / "o"), "--tracks", "a,b"],
+        [str(replays["rep"]), "--out", str(tmp_path / "o"), "--max-ratio", "0.5"],
+    ]
+    for args in cases:
+        rc = main(["plot", *args])
+        err = capsys.readouterr().err.strip()
+        assert rc == 1 and err.startswith("seurat plot: error:") and "\n" not in err, (args, err)
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())

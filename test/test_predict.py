@@ -1,0 +1,165 @@
+"""model/predict.py and WindowPredictor: offline prediction through the streaming lifter."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.predict import frame_tracks, predict_scene, register_seurat_methods, scene_frames
+from model.scene import Scene, Tracks
+from model.windows import WindowPredictor, chain_windows, known_mask, window_log_ratios
+
+torch.set_num_threads(1)
+
+H, W_IMG = 96, 128
+K_CAM = np.array([[100.0, 0, 63.5], [0, 100.0, 47.5], [0, 0, 1]])
+
+
+def true_depth(uv):
+    uv = np.asarray(uv, dtype=np.float64)
+    return 2.0 + 0.02 * uv[..., 0] + 0.01 * uv[..., 1]
+
+
+class OraclePredictor:
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+        g = np.log(true_depth(q_uv))
+        return (g - g[:, :1]).astype(np.float32)
+
+
+def _tracks(rng, t, n, start, occlude):
+    uv0 = np.stack([rng.uniform(10, W_IMG - 10, n), rng.uniform(10, H - 10, n)], -1)
+    uv = np.clip(uv0[None] + np.cumsum(rng.normal(0, 1.0, (t, n, 2)), 0), 1, [W_IMG - 2, H - 2]).astype(np.float32)
+    alive = np.arange(t)[:, None] >= start[None]
+    vis = alive & (rng.random((t, n)) >= occlude)
+    vis[start, np.arange(n)] = True
+    uv = np.where(alive[..., None], uv, np.nan).astype(np.float32)
+    return Tracks(uv=uv, vis=vis, alive=alive, ids=(np.arange(n) * 3 + 1).astype(np.uint32))
+
+
+def hand_scene(t=26, n=30, m=80, seed=0, with_mono=True) -> Scene:
+    rng = np.random.default_rng(seed)
+    start = rng.integers(0, t - 2, n)
+    start[:5] = 0
+    q = _tracks(rng, t, n, start, occlude=0.2)
+    s = _tracks(rng, t, m, np.zeros(m, np.int64), occlude=0.1)
+    d = true_depth(np.nan_to_num(q.uv)).astype(np.float32)
+    yy, xx = np.mgrid[0:H, 0:W_IMG].astype(np.float64)
+    mono = np.repeat((1.5 * true_depth(np.stack([xx, yy], -1)))[None].astype(np.float32), t, 0) if with_mono else None
+    return Scene(seed=seed, family="static", K=K_CAM, height=H, width=W_IMG, query=q, query_gt=q, query_first=start,
+                 query_depth=d, query_xyz=np.zeros((t, n, 3), np.float32), support=s, support_gt=s,
+                 support_depth=np.ones((t, m), np.float32), mono_depth=mono)
+
+
+@pytest.mark.parametrize("metric", ["offline", "causal"])
+def test_predict_scene_with_oracle_recovers_metric_depth(metric):
+    scene = hand_scene()
+    res = predict_scene(scene, OraclePredictor(), window=8, stride=4, metric=metric)
+    t_all, n = scene.query.vis.shape
+    assert res["ratio"].shape == (t_all, n) and res["depth"].shape == (t_all, n)
+    first = scene.query_first
+    started = np.arange(t_all)[:, None] >= first[None]
+    np.testing.assert_array_equal(np.isfinite(res["ratio"]), started)
+    np.testing.assert_allclose(res["ratio"][first, np.arange(n)], 1.0)
+    vis = scene.query.vis
+    truth = true_depth(np.nan_to_num(scene.query.uv))
+    np.testing.assert_allclose(res["ratio"][vis], (truth / truth[first, np.arange(n)])[vis], rtol=1e-5)
+    # mono depth is 1.5 x the truth: the scale-matched depth is exactly that at visible frames
+    np.testing.assert_allclose(res["depth"][vis], 1.5 * truth[vis], rtol=1e-4)
+    # the same as the offline reference path (dense windows + chain_windows)
+    present = scene.query.alive
+    lrs = window_log_ratios(OraclePredictor(), np.nan_to_num(scene.query.uv), vis, present, H, W_IMG, 8, 4)
+    ref = chain_windows(lrs, first, known_mask(present, 10_000), 8, 4)
+    np.testing.assert_array_equal(res["ratio"], ref)
+
+
+def test_predict_scene_whole_sequence_and_none():
+    scene = hand_scene(t=12)
+    res = predict_scene(scene, OraclePredictor(), window=0, metric="none")
+    assert np.isnan(res["depth"]).all()
+    vis = scene.query.vis
+    truth = true_depth(np.nan_to_num(scene.query.uv))
+    first = scene.query_first
+    np.testing.assert_allclose(res["ratio"][vis], (truth / truth[first, np.arange(first.size)])[vis], rtol=1e-5)
+
+
+def test_scene_frames_follow_the_bag_rule_and_need_mono():
+    scene = hand_scene(with_mono=False)
+    with pytest.raises(ValueError, match="mono_depth"):
+        predict_scene(scene, OraclePredictor(), metric="offline")
+    frames = list(scene_frames(scene, with_depth=False))
+    assert len(frames) == scene.num_frames
+    scene.query.uv[3, 0] = [W_IMG + 5.0, 3.0]  # outside the image: not in the frame
+    ids, _, _ = frame_tracks(scene.query, 3, H, W_IMG)
+    assert scene.query.ids[0] not in ids and ids.size == scene.query.alive[3].sum() - 1
+
+
+# ----------------------------------------------------------------------------------------
+# WindowPredictor on a real (tiny, untrained) SeuratNet
+# ----------------------------------------------------------------------------------------
+def _tiny_net():
+    from model.network import ModelConfig, SeuratNet
+
+    torch.manual_seed(0)
+    net = SeuratNet(ModelConfig(hidden=32, layers=1, heads=2, mlp_ratio=2.0, iters=2)).eval()
+    with torch.no_grad():  # the heads start at zero: give the untrained net non-trivial outputs
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    return net
+
+
+def _window_inputs(rng, n=7, m=16, w=8):
+    q_uv = rng.uniform(0, 90, (n, w, 2)).astype(np.float32)
+    s_uv = rng.uniform(0, 90, (m, w, 2)).astype(np.float32)
+    return q_uv, rng.random((n, w)) > 0.2, s_uv, rng.random((m, w)) > 0.2
+
+
+def test_window_predictor_shapes_chunking_and_errors():
+    rng = np.random.default_rng(0)
+    net = _tiny_net()
+    q_uv, q_vis, s_uv, s_vis = _window_inputs(rng)
+    full = WindowPredictor(net, chunk=1024).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    assert full.shape == (7, 8) and full.dtype == np.float32 and np.isfinite(full).all()
+    assert np.all(full[:, 0] == 0) and np.abs(full).max() > 0
+    chunked = WindowPredictor(net, chunk=3).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    np.testing.assert_allclose(chunked, full, atol=1e-5)  # queries are independent
+    bf = WindowPredictor(net, bf16=True).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    assert bf.shape == full.shape and np.isfinite(bf).all()
+    assert WindowPredictor(net).predict(q_uv[:0], q_vis[:0], s_uv, s_vis, H, W_IMG).shape == (0, 8)
+    with pytest.raises(ValueError):
+        WindowPredictor(net).predict(q_uv[..., :1], q_vis, s_uv, s_vis, H, W_IMG)
+    with pytest.raises(ValueError):
+        WindowPredictor(net).predict(q_uv, q_vis, s_uv[:, :5], s_vis[:, :5], H, W_IMG)
+
+
+def _save_ckpt(path, net):
+    torch.save({"model": net.state_dict(), "config": net.cfg.to_dict()}, path)
+
+
+def test_checkpoint_methods_on_a_synth_scene(tmp_path):
+    from model import baselines
+    from model.synth import SceneConfig, make_scene
+
+    net = _tiny_net()
+    ckpt = tmp_path / "tiny.pt"
+    _save_ckpt(ckpt, net)
+    pred = WindowPredictor.from_checkpoint(ckpt)
+    scene = make_scene(5, SceneConfig(num_frames=14, height=H, width=W_IMG, num_queries=24, render=False))
+    t_all = scene.num_frames
+    scene.mono_depth = np.full((t_all, H, W_IMG), 4.0, np.float32)
+    res = predict_scene(scene, pred, window=8, stride=4, metric="offline", grid=6)
+    started = np.arange(t_all)[:, None] >= scene.query_first[None]
+    fin = np.isfinite(res["ratio"])
+    assert fin[started & scene.query.alive].all()
+    assert (res["ratio"][fin] > 0).all()
+    names = register_seurat_methods(extra={"tiny": {"checkpoint": ckpt, "window": 8, "stride": 4, "grid": 6},
+                                           "tiny_whole": {"checkpoint": ckpt, "window": 0, "grid": 6}},
+                                    weights=tmp_path / "absent.pt")
+    assert names == ["tiny", "tiny_whole"]
+    d = baselines.METHODS["tiny"](scene)
+    np.testing.assert_allclose(d, res["depth"], rtol=1e-6, equal_nan=True)
+    dw = baselines.METHODS["tiny_whole"](scene)
+    assert dw.shape == (t_all, scene.query.num_tracks) and np.isfinite(dw[scene.query.vis]).all()
+    with pytest.raises(ValueError):
+        register_seurat_methods(extra={"bad": {"checkpoint": tmp_path / "nope.pt"}})
+    with pytest.raises(ValueError):
+        register_seurat_methods(extra={"bad": {"checkpoint": ckpt, "colour": 1}})

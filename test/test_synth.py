@@ -222,3 +222,86 @@ def test_fast_path_speed():
     med = 1e3 * float(np.median(times))
     print(f"make_scene(render=False): median {med:.1f} ms CPU over 10 scenes (target < 50 ms)")
     assert med < 500.0          # generous sanity bound; the requirement is checked by --bench
+
+
+# ----------------------------------------------------------------------------------- rendering
+RENDER = SceneConfig(num_frames=8, num_queries=64, family="orbit")
+
+
+@pytest.fixture(scope="module")
+def rendered() -> Scene:
+    return make_scene(21, RENDER)
+
+
+def test_render_shapes_and_same_tracks_as_fast_path(rendered):
+    sc = rendered
+    T, H, W = 8, 256, 256
+    assert sc.images.shape == (T, H, W, 3) and sc.images.dtype == np.uint8
+    assert sc.depth.shape == (T, H, W) and sc.depth.dtype == np.float32
+    assert sc.mono_depth.shape == (T, H, W) and sc.mono_depth.dtype == np.float32
+    assert np.all(np.isfinite(sc.depth)) and np.all(sc.depth > 0)
+    assert np.all(np.isfinite(sc.mono_depth)) and np.all(sc.mono_depth > 0)
+    assert sc.images.std() > 20, "textured, not flat"
+    fast = make_scene(21, SceneConfig(num_frames=8, num_queries=64, family="orbit", render=False))
+    for name in ("query", "query_gt", "support", "support_gt"):
+        assert _tracks_equal(getattr(sc, name), getattr(fast, name)), name
+    np.testing.assert_array_equal(sc.query_xyz, fast.query_xyz)
+
+
+def test_visibility_matches_rendered_depth(rendered):
+    sc = rendered
+    for tr, depth in ((sc.support_gt, sc.support_depth), (sc.query_gt, sc.query_depth)):
+        t, m = np.nonzero(tr.alive)
+        uv = tr.uv[t, m]
+        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < sc.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < sc.height - 0.5)
+        t, m, uv = t[inside], m[inside], uv[inside]
+        px = np.clip(np.rint(uv).astype(int), 0, [sc.width - 1, sc.height - 1])
+        dmap = sc.depth[t, px[:, 1], px[:, 0]]
+        d = depth[t, m]
+        vis = tr.vis[t, m]
+        rel = np.abs(d - dmap) / d
+        # pixel rounding moves a few samples across depth edges; the rest agree exactly
+        assert np.mean(rel[vis] < 0.01) > 0.93
+        if (~vis).sum() > 20:
+            assert np.mean(d[~vis] > dmap[~vis] * 1.01) > 0.9, "occluded points lie behind the depth map"
+
+
+def test_lucas_kanade_tracks_the_texture(rendered):
+    import cv2
+    sc = rendered
+    tr = sc.support_gt
+    meds = []
+    for t in range(sc.num_frames - 1):
+        m = tr.vis[t] & tr.vis[t + 1]
+        g0 = cv2.cvtColor(sc.images[t], cv2.COLOR_RGB2GRAY)
+        g1 = cv2.cvtColor(sc.images[t + 1], cv2.COLOR_RGB2GRAY)
+        p0 = tr.uv[t, m].astype(np.float32).reshape(-1, 1, 2)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, winSize=(15, 15), maxLevel=3)
+        ok = st[:, 0] == 1
+        assert ok.mean() > 0.9
+        err = np.linalg.norm(p1[ok, 0] - tr.uv[t + 1, m][ok], axis=1)
+        flow = np.linalg.norm(tr.uv[t + 1, m] - tr.uv[t, m], axis=1)
+        assert np.median(flow) > 0.3, "the scene moves"
+        meds.append(float(np.median(err)))
+    print("LK median error per frame pair (px):", np.round(meds, 3))
+    assert max(meds) < 1.0
+
+
+def test_mono_depth_errs_like_a_per_frame_estimator(rendered):
+    sc = rendered
+    ratio = np.median((sc.mono_depth / sc.depth).reshape(sc.num_frames, -1), axis=1)   # per-frame scale
+    rel = np.abs(sc.mono_depth - sc.depth) / sc.depth
+    assert np.std(np.log(ratio)) > 0.01, "per-frame scale flicker"
+    assert 0.02 < np.median(rel) < 0.6, "wrong, but informative"
+    # spatial order is mostly kept
+    a, b = sc.depth[0].ravel()[::97], sc.mono_depth[0].ravel()[::97]
+    assert np.corrcoef(np.argsort(np.argsort(a)), np.argsort(np.argsort(b)))[0, 1] > 0.8
+    exact = make_scene(21, SceneConfig(num_frames=2, num_queries=8, family="orbit", mono_depth_strength=0.0))
+    np.testing.assert_array_equal(exact.mono_depth, exact.depth)
+
+
+def test_render_is_deterministic():
+    cfg = SceneConfig(num_frames=2, height=48, width=64, num_queries=16)
+    a, b = make_scene(9, cfg), make_scene(9, cfg)
+    np.testing.assert_array_equal(a.images, b.images)
+    np.testing.assert_array_equal(a.mono_depth, b.mono_depth)

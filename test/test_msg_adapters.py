@@ -7,6 +7,7 @@ MessageError naming the problem.
 from __future__ import annotations
 
 import copy
+import os
 
 import numpy as np
 import pytest
@@ -22,7 +23,8 @@ sensor_msgs = pytest.importorskip("sensor_msgs.msg")
 RCLPY = ma.rclpy_factory()
 TS = ma.ROSBAGS.typestore
 FLAVOURS = ("rosbags", "rclpy")
-SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+#: more examples for a deeper run: SEURAT_HYPOTHESIS_EXAMPLES=600 pytest test/test_msg_adapters.py
+SETTINGS = settings(max_examples=int(os.environ.get("SEURAT_HYPOTHESIS_EXAMPLES", "40")), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _factory(flavour: str):
@@ -388,3 +390,42 @@ def test_import_needs_numpy_only():
             "('rclpy', 'rosbags', 'sensor_msgs', 'torch')]; print(bad); sys.exit(bool(bad))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+# ------------------------------------------------------------------ fuzz: MessageError, never a crash
+
+_sizes = st.one_of(st.integers(0, 40), st.integers(0, 2**32 - 1))
+
+
+@SETTINGS
+@given(width=_sizes, height=st.integers(0, 4), point_step=_sizes, row_step=_sizes, keep=st.integers(0, 200),
+       offset=st.integers(0, 40), datatype=st.integers(0, 9), count=st.integers(0, 3), big=st.booleans())
+def test_cloud_fuzz_raises_only_message_error(width, height, point_step, row_step, keep, offset, datatype, count, big):
+    msg = _tracks_msg(6)
+    msg.width, msg.height, msg.point_step, msg.row_step = width, height, point_step, row_step
+    msg.is_bigendian = big and keep % 7 == 0
+    msg.data = msg.data[:keep]
+    msg.fields = [*msg.fields[:2], _field("v", offset, datatype, count), msg.fields[3]]
+    try:
+        tr = ma.read_tracks(msg, max_points=10_000)
+    except MessageError as exc:
+        assert str(exc).startswith("PointCloud2: ") and "\n" not in str(exc)
+        return
+    assert tr.ids.shape == (width * height,) and tr.uv.shape == (width * height, 2)
+
+
+@SETTINGS
+@given(enc=st.sampled_from([*ma.ENCODINGS, "rgba8", ""]), width=_sizes, height=st.integers(0, 5), step=_sizes,
+       keep=st.integers(0, 400), big=st.booleans())
+def test_image_fuzz_raises_only_message_error(enc, width, height, step, keep, big):
+    f = ma.ROSBAGS
+    msg = ma.make_image(f, f.header(0, "c"), np.zeros((5, 6, 3), np.uint8), "rgb8")
+    msg.encoding, msg.width, msg.height, msg.step, msg.is_bigendian = enc, width, height, step, int(big)
+    msg.data = msg.data[:keep]
+    for fn in (ma.image_to_array, ma.image_to_rgb, ma.depth_image_to_metres):
+        try:
+            out = fn(msg, max_pixels=100_000)
+        except MessageError as exc:
+            assert str(exc).startswith("Image: ") and "\n" not in str(exc)
+            continue
+        assert out.shape[:2] == (height, width)

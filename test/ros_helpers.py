@@ -27,6 +27,7 @@ VENV_BIN = Path(sys.executable).parent
 def ros_env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    env.setdefault("OMP_NUM_THREADS", "1")  # 2 shared cores: one torch thread per process
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra)
     return env
@@ -61,11 +62,30 @@ def scene_frame_messages(factory: Any, scene: Any, t: int, *, support: bool = Tr
     if support:
         out.append(("support_tracks", cloud(scene.support)))
     if image:
-        out.append(("image", ma.make_image(factory, header, scene.images[t], "rgb8")))
-    if depth and (scene.mono_depth is not None or scene.depth is not None):
+        img = scene.images[t] if scene.images is not None else fallback_image(scene, t)
+        out.append(("image", ma.make_image(factory, header, img, "rgb8")))
+    if depth:
         src = scene.mono_depth if scene.mono_depth is not None else scene.depth
-        out.append(("depth", ma.make_image(factory, header, src[t].astype(np.float32), "32FC1")))
+        d = src[t] if src is not None else fallback_depth(scene, t)
+        out.append(("depth", ma.make_image(factory, header, d.astype(np.float32), "32FC1")))
     return out
+
+
+def fallback_image(scene: Any, t: int) -> np.ndarray:
+    """(H, W, 3) uint8 for scenes built without the renderer: a smooth random texture panning 1 px / frame."""
+    import cv2
+
+    h, w = scene.height, scene.width
+    rng = np.random.default_rng(scene.seed)
+    tex = cv2.GaussianBlur((rng.random((h + 64, w + 64)) * 255).astype(np.uint8), (0, 0), 1.5)
+    g = tex[16 + t % 32: 16 + t % 32 + h, 16 + t % 32: 16 + t % 32 + w]
+    return np.repeat(g[:, :, None], 3, axis=2)
+
+
+def fallback_depth(scene: Any, t: int) -> np.ndarray:
+    """(H, W) float32 for scenes built without the renderer: a plane at the median true query depth."""
+    z = scene.query_depth[t][scene.query.alive[t] & np.isfinite(scene.query_depth[t])]
+    return np.full((scene.height, scene.width), float(np.median(z)) if z.size else 2.0, np.float32)
 
 
 def write_scene_input_bag(scene: Any, path: Path, **kw: Any) -> Path:

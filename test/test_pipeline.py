@@ -177,3 +177,140 @@ def test_counters_snapshot_is_consistent():
     assert s.skipped["x"] == 4000 and s.frames_in == 4000 and s.skipped_total == 4000
     kv = dict(s.key_values())
     assert kv["skipped/x"] == "4000" and kv["frames_in"] == "4000"
+
+
+# ------------------------------------------------------------------- the pipeline with the model
+import ros_helpers as rh  # noqa: E402
+from seurat_ros.pipeline import LifterPipeline  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    from model.windows import WindowPredictor
+
+    d = tmp_path_factory.mktemp("pipe")
+    ckpt = rh.tiny_checkpoint(d / "tiny.pt")
+    return {"scene": rh.small_scene(render=True), "predictor": WindowPredictor.from_checkpoint(str(ckpt))}
+
+
+def _lifter(predictor, **kw):
+    from model.windows import StreamingLifter
+
+    return StreamingLifter(predictor, window=8, stride=4, grid=24, metric=kw.pop("metric", "causal"), **kw)
+
+
+class _Collect:
+    def __init__(self):
+        self.outs, self.frame_ids = [], []
+
+    def __call__(self, out, frame_id):
+        self.outs.append(out)
+        self.frame_ids.append(frame_id)
+
+
+def _quiet(level, text):
+    pass
+
+
+def test_pipeline_equals_direct_lifter_whatever_the_message_order(model):
+    from model.windows import FrameInput
+
+    scene = model["scene"]
+    rng = np.random.default_rng(0)
+    col = _Collect()
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True), col, _quiet)
+    for t in range(scene.num_frames):
+        msgs = rh.scene_frame_messages(F, scene, t)
+        for j in rng.permutation(len(msgs)):
+            pipe.on_message(*msgs[j])
+    rep = pipe.close()
+    assert rep.pending_dropped == 0 and rep.flushed > 0
+    direct = []
+    lifter = _lifter(model["predictor"])
+    for t in range(scene.num_frames):
+        m = dict(rh.scene_frame_messages(F, scene, t))
+        q, s = ma.read_tracks(m["tracks"]), ma.read_tracks(m["support_tracks"])
+        direct += lifter.push(FrameInput(int(scene.frame_stamps()[t]), scene.K, scene.height, scene.width, q.ids,
+                                         q.uv, q.vis, s.ids, s.uv, s.vis, ma.depth_image_to_metres(m["depth"])))
+    direct += lifter.flush()
+    assert [o.stamp_ns for o in col.outs] == [o.stamp_ns for o in direct] == [int(s) for s in scene.frame_stamps()]
+    for a, b in zip(col.outs, direct):
+        assert np.array_equal(a.ids, b.ids)
+        np.testing.assert_array_equal(a.ratio, b.ratio)
+        np.testing.assert_array_equal(a.xyz, b.xyz)
+    assert set(col.frame_ids) == {"camera_optical"}
+    st = pipe.stats()
+    assert st.frames_in == st.frames_out == scene.num_frames and st.skipped_total == 0
+    assert st.support_source == "support_tracks"
+    assert st.window_latency_ms["count"] >= 3 and st.io_latency_ms["count"] == scene.num_frames
+
+
+def test_pipeline_drops_oldest_work_when_the_model_falls_behind(model):
+    scene = model["scene"]
+
+    class Slow:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def predict(self, *a, **kw):
+            time.sleep(0.15)
+            return self.inner.predict(*a, **kw)
+
+    col = _Collect()
+    pipe = LifterPipeline(_lifter(Slow(model["predictor"])), PipelineConfig(queue_size=2), col, _quiet)
+    for rep in range(3):  # 48 frames as fast as possible
+        for t in range(scene.num_frames):
+            for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):
+                if rep:
+                    msg.header.stamp = F.time(*divmod(int(scene.frame_stamps()[t]) + rep * 10**9, 10**9))
+                pipe.on_message(topic, msg)
+    pipe.close()
+    st = pipe.stats()
+    stamps = [o.stamp_ns for o in col.outs]
+    assert st.dropped_work > 0 and st.chain_resets > 0
+    assert stamps == sorted(set(stamps))                      # once each, in order
+    assert st.frames_out == len(stamps) == st.frames_in - st.dropped_work
+    assert st.skipped.get("worker_error", 0) == 0
+
+
+def test_pipeline_query_fallback_and_close_without_flush(model):
+    scene = model["scene"]
+    col = _Collect()
+    logs = []
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True), col,
+                          lambda lvl, txt: logs.append((lvl, txt)))
+    for t in range(10):
+        for topic, msg in rh.scene_frame_messages(F, scene, t, support=False, depth=False):
+            pipe.on_message(topic, msg)
+    assert pipe.wait_idle(30)
+    rep = pipe.close(flush=False)
+    st = pipe.stats()
+    assert st.support_source == "query"
+    assert sum("query tracks serve as supporting tracks" in txt for _, txt in logs) == 1
+    # windows ran at frames 7 (frames 0-3 out); frames 4..8 were inside the lifter, 9 pending in the sync
+    assert len(col.outs) == 4 and rep.pending_dropped == 6 and rep.flushed == 0
+
+
+def test_pipeline_counts_bad_input_and_never_raises(model):
+    scene = model["scene"]
+    col = _Collect()
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True, max_tracks=50), col, _quiet)
+    for t in range(4):
+        for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):
+            if topic == "tracks" and t == 1:
+                tr = ma.read_tracks(msg)
+                uv = tr.uv.copy()
+                uv[0] = np.nan
+                msg = ma.make_tracks_cloud(F, msg.header, tr.ids[:40], uv[:40], tr.vis[:40])
+            pipe.on_message(topic, msg)
+    pipe.on_message("tracks", object())                       # no header at all
+    pipe.on_message("depth", ma.make_image(F, F.header(int(scene.frame_stamps()[4]), "c"),
+                                           np.zeros((4, 4), np.uint8), "mono8"))  # not a depth encoding
+    pipe.close()
+    st = pipe.stats()
+    assert st.skipped["too_many_tracks"] == 3                 # 64 queries > max_tracks 50, frames 0, 2, 3
+    assert st.skipped["invalid_uv_points"] == 1
+    assert st.skipped["malformed_tracks"] == 1 and st.skipped["malformed_depth"] == 1
+    assert [o.stamp_ns for o in col.outs] == [int(scene.frame_stamps()[1])]
+    with pytest.raises(ValueError):
+        pipe.on_message("nonsense", object())

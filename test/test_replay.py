@@ -40,11 +40,7 @@ def test_replay_writes_one_output_per_frame_with_input_stamps(data, capsys):
     scene = data["scene"]
     stamps = [int(s) for s in scene.frame_stamps()]
     assert sorted(got["/depth_ratios"]) == stamps
-    has_depth = scene.depth is not None
-    if has_depth:
-        assert sorted(got["/points"]) == stamps
-    else:  # points only while depth is received
-        assert "/points" not in got
+    assert sorted(got["/points"]) == stamps  # every frame carries depth
     for t, s in enumerate(stamps):
         fid, arr = got["/depth_ratios"][s]
         assert fid == "camera_optical"
@@ -52,10 +48,9 @@ def test_replay_writes_one_output_per_frame_with_input_stamps(data, capsys):
         assert np.all(np.isfinite(arr["ratio"])) and np.all(arr["ratio"] > 0)
         if t == 0:  # every track is a query from the first frame it appears in: ratio 1 there
             np.testing.assert_allclose(arr["ratio"], 1.0, atol=1e-6)
-        if has_depth:
-            _, pts = got["/points"][s]
-            assert np.array_equal(pts["track_id"], arr["track_id"])
-            assert np.isfinite(pts["z"][arr["visible"] == 1]).mean() > 0.5
+        _, pts = got["/points"][s]
+        assert np.array_equal(pts["track_id"], arr["track_id"])
+        assert np.isfinite(pts["z"][arr["visible"] == 1]).mean() > 0.5
 
 
 def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
@@ -85,8 +80,6 @@ def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
 
 
 def test_replay_image_only_bag_uses_lk_support(data, capsys):
-    if data["scene"].images is None:
-        pytest.skip("the synthetic world renders no images in this build")
     bag = rh.write_scene_input_bag(data["scene"], data["dir"] / "in_img.mcap", support=False, image=True)
     out = data["dir"] / "out_img.mcap"
     rc, stdout, err = _replay(capsys, str(bag), str(out), "--checkpoint", str(data["ckpt"]))

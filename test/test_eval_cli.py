@@ -238,3 +238,67 @@ def test_prediction_bag_round_trips_through_eval(tmp_path):
     assert res["points"]["none"]["apd"] == pytest.approx(1.0)
     assert res["ratios"]["apd"] == pytest.approx(1.0)
     assert res["ratios"]["aj"] == pytest.approx(1.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# with the synthetic world: seurat synth -> prediction bag -> seurat eval; seurat bench
+
+
+def _points_bag_from_gt(gt_path, out):
+    """A prediction bag whose /points are the /gt/points of gt_path (same stamps, ids, vis)."""
+    from seurat_ros.bagio import open_bag
+
+    with open_bag(gt_path) as bag, BagWriter(out) as bw:
+        bw.add_topic("/points", PC2)
+        for _, t, msg in bag.messages(["/gt/points"]):
+            bw.write("/points", msg, t)
+
+
+def test_synth_bag_truth_against_itself_and_oracle_prediction(tmp_path, capsys):
+    gt = tmp_path / "gt"
+    seed = 2_000_003
+    assert main(["synth", str(gt), "--seed", str(seed), "--frames", "6", "--oracle-tracker", "--no-images", "--quiet"]) == 0
+    pred = tmp_path / "pred.mcap"
+    _points_bag_from_gt(gt, pred)
+    js = tmp_path / "self.json"
+    assert main(["eval", str(pred), "--gt", str(gt), "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    for s in ("none", "per_trajectory", "median", "scale_and_shift"):
+        assert res["points"][s]["apd"] == pytest.approx(1.0) and res["points"][s]["aj"] == pytest.approx(1.0)
+    # the oracle method of bench, written as a bag, scores 1 as well (oracle tracker: lifted truth)
+    ob = tmp_path / "oracle"
+    assert main(["bench", "--method", "oracle", "--write-bag", str(ob), "--seed", str(seed), "--frames", "6",
+                 "--oracle-tracker"]) == 0
+    js2 = tmp_path / "oracle.json"
+    assert main(["eval", str(ob), "--gt", str(gt), "--json", str(js2)]) == 0
+    res = json.loads(js2.read_text())
+    assert res["points"]["none"]["apd"] == pytest.approx(1.0)
+    assert res["ratios"]["apd"] == pytest.approx(1.0)
+    # a bench bag for a different number of frames does not match the ground truth
+    bad = tmp_path / "bad"
+    assert main(["bench", "--method", "constant", "--write-bag", str(bad), "--seed", str(seed), "--frames", "5"]) == 0
+    assert main(["eval", str(bad), "--gt", str(gt)]) == 1
+    assert "do not match" in capsys.readouterr().err
+
+
+def test_bench_cli_writes_tables_json_and_png(tmp_path, capsys):
+    js, png = tmp_path / "b.json", tmp_path / "b.png"
+    rc = main(["bench", "--scenes", "1", "--family", "static", "--frames", "5", "--method", "constant",
+               "--method", "oracle", "--json", str(js), "--png", str(png), "--no-progress"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "family static (1 scenes)" in out and "average over all scenes" in out
+    data = json.loads(js.read_text())
+    assert data["meta"]["plan"][0][0] == "static"
+    assert set(data["results"]) == {"constant", "oracle"}
+    assert data["summary"]["oracle"]["APD(traj)"] > 0.8
+    assert png.stat().st_size > 1000
+
+
+def test_bench_cli_rejects_bad_arguments(capsys):
+    assert main(["bench", "--method", "nope"]) == 1
+    assert "unknown method" in capsys.readouterr().err
+    assert main(["bench", "--frames", "1"]) == 1
+    assert main(["bench", "--write-bag", "x", "--method", "oracle"]) == 1
+    assert "--seed" in capsys.readouterr().err
+    assert main(["bench", "--family", "sideways"]) == 1

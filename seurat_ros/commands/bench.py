@@ -12,12 +12,13 @@ from __future__ import annotations
 import argparse
 import importlib
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 
 from seurat_ros.errors import SeuratError
 
-DEFAULT_FRAMES = 48
+DEFAULT_FRAMES = 24
 DEFAULT_SCENES = 5
 MAX_FRAMES = 2000
 MAX_SCENES = 1000
@@ -29,6 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--family", action="append", metavar="NAME", help="only this camera family (repeatable)")
     p.add_argument("--method", action="append", metavar="NAME", help="only this method (repeatable)")
     p.add_argument("--oracle-tracker", action="store_true", help="true 2D tracks instead of the noisy tracker")
+    p.add_argument("--checkpoint", metavar="PATH", help="model weights for the \"seurat\" method (default: the shipped ones)")
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="device of the model (default cpu)")
     p.add_argument("--json", default="out/bench.json", metavar="FILE", help="results as JSON (default %(default)s)")
     p.add_argument("--png", default="out/bench.png", metavar="FILE", help="bar chart (default %(default)s)")
     p.add_argument("--write-bag", metavar="OUT", help="with one --method and --seed: write its prediction bag")
@@ -40,15 +43,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # methods and scenes
 
 
-def load_methods() -> dict:
-    """The registry, after giving the model's module a chance to register itself."""
+def load_methods(checkpoint: str | None = None, device: str = "cpu") -> dict:
+    """The registry, after the model registered itself ("seurat" from the shipped weights or
+    `checkpoint`, when `model.predict` is in this build and the weights exist)."""
     from model import baselines
 
     try:
-        importlib.import_module("model.predict")
+        predict = importlib.import_module("model.predict")
     except ModuleNotFoundError as exc:
         if exc.name != "model.predict":
             raise
+        predict = None
+    if checkpoint is not None and not Path(checkpoint).is_file():
+        raise SeuratError(f"--checkpoint {checkpoint}: no such file")
+    if predict is not None and hasattr(predict, "register_seurat_methods"):
+        try:
+            predict.register_seurat_methods(weights=checkpoint, device=device)
+        except (ValueError, OSError) as exc:
+            raise SeuratError(f"cannot load the model: {exc}") from None
+    elif checkpoint is not None:
+        raise SeuratError("--checkpoint given but the model (model.predict) is not in this build")
     return dict(baselines.METHODS)
 
 
@@ -161,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
     from seurat_ros.commands.eval import write_json
 
     _check_args(args)
-    methods = select_methods(load_methods(), args.method)
+    methods = select_methods(load_methods(args.checkpoint, args.device), args.method)
     fams = families()
     if args.family:
         bad = [f for f in args.family if f not in fams]

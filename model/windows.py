@@ -484,7 +484,8 @@ class CausalScaler:
         self._n[gs] += 1
         vs = slots[vis]
         cnt = np.minimum(self._n[vs], self.max_run)
-        own = _masked_median(self._d[vs], cnt) / _masked_median(self._r[vs], cnt)
+        width = int(cnt.max()) if cnt.size else 0  # ring entries 0..cnt-1 are the filled ones
+        own = _masked_median(self._d[:, :width][vs], cnt) / _masked_median(self._r[:, :width][vs], cnt)
         upd = np.isfinite(own)
         self._last[vs[upd]] = own[upd]
         return self._last[slots].copy()

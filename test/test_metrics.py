@@ -204,3 +204,29 @@ def test_unproject_inverts_projection():
 def test_mean_metrics_ignores_nan():
     out = M.mean_metrics([{"apd": 0.5, "tc": np.nan}, {"apd": 1.0, "tc": 0.2}])
     assert out == {"apd": 0.75, "tc": pytest.approx(0.2)}
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), k=st.floats(0.05, 20.0), T=st.integers(1, 6), N=st.integers(1, 5))
+def test_scalings_are_invariant_to_the_scales_they_remove(seed, k, T, N):
+    rng = np.random.default_rng(seed)
+    gt, vis, _ = _gt(T, N, seed)
+    q = rng.integers(0, T, N)
+    gt_vis = vis & (rng.random((T, N)) < 0.8)
+    gt_vis[q, np.arange(N)] = True
+    pred = gt + rng.normal(0, 0.05, gt.shape)
+    pred_vis = rng.random((T, N)) < 0.8
+    base = {s: M.evaluate(pred, pred_vis, gt, gt_vis, q, K, s) for s in ("per_trajectory", "median", "scale_and_shift")}
+    per_track = rng.uniform(0.2, 5.0, (1, N, 1))
+    a = M.evaluate(pred * per_track, pred_vis, gt, gt_vis, q, K, "per_trajectory")
+    b = M.evaluate(pred * k, pred_vis, gt, gt_vis, q, K, "median")
+    c = M.evaluate(pred * k, pred_vis, gt, gt_vis, q, K, "scale_and_shift")
+    for key in ("apd", "aj", "oa"):
+        assert a[key] == pytest.approx(base["per_trajectory"][key])
+        assert b[key] == pytest.approx(base["median"][key])
+        assert c[key] == pytest.approx(base["scale_and_shift"][key])
+    for m in (a, b, c):
+        assert 0.0 <= m["apd"] <= 1.0 and 0.0 <= m["aj"] <= m["apd"] + 1e-12 or np.isnan(m["aj"])

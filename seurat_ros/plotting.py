@@ -258,8 +258,12 @@ def plot_bar_chart(path: str | Path, values: Mapping[str, Mapping[str, float]], 
     if not methods or not metric_names:
         raise SeuratError("nothing to chart")
     k = len(metric_names)
-    fig = Figure(figsize=(max(3.0 * k, 5), 3.4), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(1, k, squeeze=False)).ravel()
+    ncols = min(k, 4)
+    nrows = (k + ncols - 1) // ncols
+    fig = Figure(figsize=(max(3.2 * ncols, 5), 3.2 * nrows), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+    for ax in axes[k:]:
+        ax.set_visible(False)
     colors = [colormaps["tab10"](i % 10) for i in range(len(methods))]
     for ax, metric in zip(axes, metric_names):
         ys = np.array([float(values[m].get(metric, np.nan)) for m in methods])

@@ -42,6 +42,7 @@ INPUT_TOPICS: tuple[str, ...] = REQUIRED_TOPICS + OPTIONAL_TOPICS
 
 MAX_SUPPORT_TRACKS = 1 << 16
 MAX_IMAGE_PIXELS = 1 << 26  # 8192 x 8192
+RESOLUTION_SETTLE = 30      # frames of a new camera_info resolution before it is adopted
 
 
 class Lifter(Protocol):
@@ -238,6 +239,8 @@ class LifterPipeline:
         self._sync = FrameSync(config.max_pending)
         self._sync_lock = threading.Lock()
         self._resolution: tuple[int, int] | None = None      # (height, width) fixed by the first frame
+        self._res_candidate: tuple[int, int] | None = None
+        self._res_streak = 0
         self._queue: deque[_Work] = deque()
         self._cond = threading.Condition()
         self._closing = False
@@ -331,10 +334,22 @@ class LifterPipeline:
         if self._resolution is None:
             self._resolution = (h, w)
         elif self._resolution != (h, w):
+            # a changed resolution is skipped; one that persists for RESOLUTION_SETTLE frames is a
+            # new camera mode: it is adopted and the chain restarts
+            self._res_streak = self._res_streak + 1 if self._res_candidate == (h, w) else 1
+            self._res_candidate = (h, w)
             self.counters.skip(dg.SKIP_RESOLUTION)
-            self._warn("warn", dg.SKIP_RESOLUTION, f"camera_info: resolution changed from "
-                       f"{self._resolution[1]}x{self._resolution[0]} to {w}x{h}, frame {slot.stamp} skipped")
+            if self._res_streak < RESOLUTION_SETTLE:
+                self._warn("warn", dg.SKIP_RESOLUTION, f"camera_info: resolution changed from "
+                           f"{self._resolution[1]}x{self._resolution[0]} to {w}x{h}, frame {slot.stamp} skipped")
+                return None
+            self._log("warn", f"camera_info: {w}x{h} for {RESOLUTION_SETTLE} frames: adopted, chaining restarts")
+            self._resolution, self._res_streak, self._res_candidate = (h, w), 0, None
+            with self._cond:
+                self._chain_broken = True
             return None
+        else:
+            self._res_streak, self._res_candidate = 0, None
         tr: ma.TrackArrays = slot.parts["tracks"]
         ok = valid_uv(tr.uv, h, w)  # (N,)
         if not ok.all():

@@ -75,6 +75,8 @@ def test_node_outputs_every_frame_once_equal_to_replay(data, graph, tmp_path, ca
     # the last frames are final only at the end of the stream: SIGTERM flushes them
     assert rh.wait_for(lambda: len(graph.ratios.arrays) >= len(stamps) - 7, 60), lp.log()
     lat = [graph.ratios.times[s] - sent[s] for s in stamps if s in graph.ratios.times]
+    assert rh.wait_for(lambda: int(graph.last_diag().get("io_latency_ms/count", 0)) >= len(lat), 10)
+    inside = graph.last_diag()
     _stop_clean(lp, signal.SIGTERM)
     assert rh.wait_for(lambda: len(graph.ratios.arrays) == len(stamps) and len(graph.points.arrays) == len(stamps), 10)
     time.sleep(0.3)
@@ -98,7 +100,8 @@ def test_node_outputs_every_frame_once_equal_to_replay(data, graph, tmp_path, ca
         ms = 1e3 * np.array(lat)
         print(f"\n[lifter over DDS] input-to-output latency (frames published at 30 Hz, window 8 / stride 4, "
               f"tiny CPU model): mean {ms.mean():.1f} ms, median {np.median(ms):.1f} ms, max {ms.max():.1f} ms "
-              f"over {len(ms)} frames")
+              f"over {len(ms)} frames; inside the node (first message -> publish): mean "
+              f"{float(inside['io_latency_ms/mean']):.1f} ms; per window {float(inside['window_latency_ms/mean']):.1f} ms")
 
 
 def test_node_image_only_uses_lk_support(data, graph):

@@ -314,3 +314,26 @@ def test_pipeline_counts_bad_input_and_never_raises(model):
     assert [o.stamp_ns for o in col.outs] == [int(scene.frame_stamps()[1])]
     with pytest.raises(ValueError):
         pipe.on_message("nonsense", object())
+
+
+def test_pipeline_resolution_change_is_skipped_then_adopted(model):
+    from seurat_ros.pipeline import RESOLUTION_SETTLE
+
+    scene = model["scene"]
+    col = _Collect()
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True), col, _quiet)
+    stamp0 = int(scene.frame_stamps()[0])
+    n = 4 + RESOLUTION_SETTLE + 4
+    for k in range(n):
+        t = k % scene.num_frames
+        for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):
+            msg.header.stamp = F.time(*divmod(stamp0 + k * 33_000_000, 10**9))
+            if topic == "camera_info" and k >= 4:
+                msg.width = scene.width * 2                        # the camera switches mode at frame 4
+            pipe.on_message(topic, msg)
+    pipe.close()
+    st = pipe.stats()
+    assert st.skipped["camera_info_resolution_changed"] == RESOLUTION_SETTLE
+    assert st.chain_resets == 1
+    # frames 0-3 at the old size, the frames after the switch was adopted at the new one
+    assert len(col.outs) == n - RESOLUTION_SETTLE

@@ -84,6 +84,7 @@ class Source:
     fps: float
     total: int | None
     kind: str
+    native: tuple[int, int] = (0, 0)   # (width, height) before --resize
 
 
 def is_bag(path: Path) -> bool:
@@ -118,9 +119,7 @@ def video_source(path: Path, max_frames: int | None, long_side: int | None) -> S
         for f in it:
             yield SourceFrame(f.stamp_ns, resize_rgb(f.rgb, size))
 
-    src = Source(frames(), size[0], size[1], None, DEFAULT_FRAME_ID, rd.fps, rd.frame_count_hint, "video")
-    src.native = (w, h)  # type: ignore[attr-defined]
-    return src
+    return Source(frames(), size[0], size[1], None, DEFAULT_FRAME_ID, rd.fps, rd.frame_count_hint, "video", (w, h))
 
 
 def bag_source(path: Path, max_frames: int | None, long_side: int | None, image_topic: str,
@@ -219,9 +218,7 @@ def bag_source(path: Path, max_frames: int | None, long_side: int | None, image_
     total = topics[image_topic].count
     total = min(total, max_frames) if max_frames else total
     fid = first[2] or DEFAULT_FRAME_ID
-    src = Source(frames(), size[0], size[1], K, fid, 30.0, total, "bag")
-    src.native = (w, h)  # type: ignore[attr-defined]
-    return src
+    return Source(frames(), size[0], size[1], K, fid, 30.0, total, "bag", (w, h))
 
 
 def _chain(first, rest):
@@ -246,7 +243,7 @@ def resolve_intrinsics(src: Source, camera_info: str | None, fov: float | None) 
     """K (3, 3) for the output size and where it came from."""
     if camera_info is not None:
         K, w, h = load_camera_info_yaml(camera_info)
-        nw, nh = src.native  # type: ignore[attr-defined]
+        nw, nh = src.native
         if abs(w / h - nw / nh) > 0.01 * (nw / nh):
             raise SeuratError(f"{camera_info}: calibrated for {w}x{h}, the input is {nw}x{nh} (other aspect ratio)")
         return scale_intrinsics(K, src.width / w, src.height / h), f"{camera_info}"

@@ -31,6 +31,7 @@ class NodeParams:
     support_grid: int
     iterations: int
     device: str
+    threads: int
     checkpoint: str
     metric: str
     qos_reliability: str
@@ -49,6 +50,7 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "support_grid": (24, "supporting grid size (grid x grid tracks)", (1, 128)),
     "iterations": (0, "iterative refinement steps of the model; 0: the checkpoint's own", (0, 16)),
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
+    "threads": (0, "torch CPU threads; 0: torch's default", (0, 256)),
     "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
     "metric": ("causal", "metric depth from `depth`: causal piecewise median scale matching, or none", ("causal", "none")),
     "qos_reliability": ("best_effort", "reliability of the input subscriptions (sensor-data QoS by default)",
@@ -116,9 +118,11 @@ def build_lifter(params: NodeParams) -> Any:
         from model.windows import StreamingLifter, WindowPredictor
     except ImportError as exc:
         raise StartupError(f"the model is not available in this build ({exc})") from None
-    if params.device == "cuda":
-        import torch
+    import torch
 
+    if params.threads > 0:
+        torch.set_num_threads(params.threads)
+    if params.device == "cuda":
         if not torch.cuda.is_available():
             raise StartupError("device 'cuda' requested but torch sees no CUDA device")
     try:

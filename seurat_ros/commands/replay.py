@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     for name, (opt, default, required) in INPUTS.items():
         p.add_argument(opt, default=default, metavar="NAME",
                        help=f"{'required' if required else 'optional'} input topic of `{name}` (default {default})")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch CPU threads (default 0: torch's default; 1 is best on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -58,10 +60,21 @@ def _pipeline_config(args: argparse.Namespace) -> Any:
     return cfg
 
 
+def set_threads(n: int) -> None:
+    """torch intra-op CPU threads (0: leave torch's default)."""
+    if n < 0:
+        raise SeuratError(f"--threads {n} must be >= 0")
+    if n:
+        import torch
+
+        torch.set_num_threads(int(n))
+
+
 def build_lifter(args: argparse.Namespace) -> Any:
     """StreamingLifter for the options, SeuratError with a one-line reason when unusable."""
     from model.windows import StreamingLifter, WindowPredictor
 
+    set_threads(getattr(args, "threads", 0))
     if args.device == "cuda":
         import torch
 

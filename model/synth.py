@@ -74,6 +74,7 @@ class SceneConfig:
     support_spacing_px: float = 8.0      # density of the dense supporting tracks
     object_query_fraction: float = 0.6   # share of queries on objects (the rest on the background)
     max_support_factor: int = 12         # at most this many times the initial grid of support tracks
+    progress: bool = False               # tqdm bar while rendering
 
 
 def validate_config(cfg: SceneConfig) -> None:
@@ -350,7 +351,7 @@ def _true_tracks(world: World, obj: np.ndarray, q: np.ndarray, seed_frame: np.nd
     from_frame = np.zeros(M, dtype=np.int64) if first_visible else seed_frame
     check = (xyz[..., 2] > NEAR_Z) & (t >= from_frame[None])
     check &= _in_image(np.where(check[..., None], uv, -1e9), world.height, world.width)
-    vis = check & ~occluded(world, X, check)
+    vis = check & ~occluded(world, X, check, own=obj, q=q)
     idx = np.arange(M)
     vis[seed_frame, idx] = xyz[seed_frame, idx, 2] > NEAR_Z             # the seed pixel itself
     start = np.argmax(vis, axis=0).astype(np.int64) if first_visible else seed_frame.astype(np.int64)
@@ -393,7 +394,8 @@ def _support_tracks(world: World, cfg: SceneConfig, rng: np.random.Generator) ->
         if empty.size == 0:
             continue
         t_idx = np.full(empty.size, t, dtype=np.int64)
-        _, b_obj, b_q = first_hit(world, t_idx, pixel_rays(world, cand_uv[empty], t_idx))
+        D = pixel_rays(world, cand_uv[empty][None], frame=t)[0]
+        _, b_obj, b_q = first_hit(world, t_idx, D)
         X_all = object_points(world, b_obj, b_q)                        # (T, B, 3)
         uv_all, xyz_all = project(world, X_all)
         X, uv, xyz = X_all[t:], uv_all[t:], xyz_all[t:]                 # from the spawn on
@@ -401,7 +403,7 @@ def _support_tracks(world: World, cfg: SceneConfig, rng: np.random.Generator) ->
         alive = ~dead
         check = alive & _in_image(np.where(alive[..., None], uv, -1e9), H, W)
         check[0] = False
-        vis = check & ~occluded_frame_major(world, np.arange(t, T), X, check)
+        vis = check & ~occluded_frame_major(world, np.arange(t, T), X, check, own=b_obj, q=b_q)
         vis[0] = alive[0]                                               # the seed pixel itself
         fi, mi = np.nonzero(vis)
         uv_v = uv[fi, mi]
@@ -410,15 +412,24 @@ def _support_tracks(world: World, cfg: SceneConfig, rng: np.random.Generator) ->
                 cx = np.clip(np.floor((uv_v[:, 0] + 0.5 + du) / sp), 0, nx - 1).astype(np.int64)
                 cy = np.clip(np.floor((uv_v[:, 1] + 0.5 + dv) / sp), 0, ny - 1).astype(np.int64)
                 covered[t + fi, cy * nx + cx] = True
-        pad = ((t, 0), (0, 0))
-        batches.append({"obj": b_obj, "q": b_q, "start": np.full(empty.size, t, dtype=np.int64),
-                        "uv": uv_all, "xyz": xyz_all, "alive": np.pad(alive, pad), "vis": np.pad(vis, pad)})
+        batches.append({"obj": b_obj, "q": b_q, "t": t, "uv": uv_all, "xyz": xyz_all, "alive": alive, "vis": vis})
         total += empty.size
-    cat = {k: np.concatenate([b[k] for b in batches], axis=0 if k in ("obj", "q", "start") else 1)
-           for k in ("obj", "q", "start", "uv", "xyz", "alive", "vis")}
-    uv = np.where(cat["alive"][..., None], cat["uv"], np.nan)
-    tr = TrueTracks(obj=cat["obj"], q=cat["q"], start=cat["start"], uv=uv, xyz=cat["xyz"],
-                    alive=cat["alive"], vis=cat["vis"] & cat["alive"])
+    M = total
+    obj_a = np.concatenate([b["obj"] for b in batches])
+    q_a = np.concatenate([b["q"] for b in batches])
+    start = np.concatenate([np.full(b["obj"].shape[0], b["t"], dtype=np.int64) for b in batches])
+    uv_a = np.concatenate([b["uv"] for b in batches], axis=1)
+    xyz_a = np.concatenate([b["xyz"] for b in batches], axis=1)
+    alive_a = np.zeros((T, M), dtype=bool)
+    vis_a = np.zeros((T, M), dtype=bool)
+    k = 0
+    for b in batches:                                   # alive / vis were kept from the spawn on
+        nb = b["obj"].shape[0]
+        alive_a[b["t"]:, k:k + nb] = b["alive"]
+        vis_a[b["t"]:, k:k + nb] = b["vis"]
+        k += nb
+    uv_a[~alive_a] = np.nan
+    tr = TrueTracks(obj=obj_a, q=q_a, start=start, uv=uv_a, xyz=xyz_a, alive=alive_a, vis=vis_a & alive_a)
     return tr, {"grid_cells": C, "spacing_px": sp, "capped": capped}
 
 
@@ -543,28 +554,31 @@ def make_scene(seed: int, cfg: SceneConfig | None = None) -> Scene:
     if cfg.render:
         from model.synth_render import render_scene
         scene.images, scene.depth, scene.mono_depth = render_scene(
-            world, rngs["texture"], rngs["mono"], cfg.mono_depth_strength)
+            world, rngs["texture"], rngs["mono"], cfg.mono_depth_strength, progress=cfg.progress)
     return scene
 
 
 # ----------------------------------------------------------------------------------- bench
 def bench(n: int = 20, render_n: int = 2) -> dict:
-    """Median wall time of the tracks-only and render paths (single thread)."""
-    fast = []
-    sizes = []
+    """Median CPU (process) time and wall time of the tracks-only and render paths."""
+    make_scene(0, SceneConfig(render=False))                 # warm-up (imports, caches)
+    fast_cpu, fast_wall, sizes = [], [], []
     for i in range(n):
-        t0 = time.perf_counter()
+        c0, w0 = time.process_time(), time.perf_counter()
         sc = make_scene(i, SceneConfig(render=False))
-        fast.append(time.perf_counter() - t0)
+        fast_cpu.append(time.process_time() - c0)
+        fast_wall.append(time.perf_counter() - w0)
         sizes.append(sc.support.num_tracks)
-    rend = []
+    rend_cpu, rend_wall = [], []
     for i in range(render_n):
-        t0 = time.perf_counter()
+        c0, w0 = time.process_time(), time.perf_counter()
         make_scene(i, SceneConfig(render=True))
-        rend.append(time.perf_counter() - t0)
-    return {"fast_ms_median": 1e3 * float(np.median(fast)), "fast_ms_max": 1e3 * float(np.max(fast)),
-            "support_tracks_median": float(np.median(sizes)),
-            "render_s_median": float(np.median(rend)) if rend else float("nan")}
+        rend_cpu.append(time.process_time() - c0)
+        rend_wall.append(time.perf_counter() - w0)
+    med = lambda xs: float(np.median(xs)) if xs else float("nan")  # noqa: E731
+    return {"fast_cpu_ms_median": 1e3 * med(fast_cpu), "fast_cpu_ms_max": 1e3 * float(np.max(fast_cpu)),
+            "fast_wall_ms_median": 1e3 * med(fast_wall), "support_tracks_median": med(sizes),
+            "render_cpu_s_median": med(rend_cpu), "render_wall_s_median": med(rend_wall)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -575,9 +589,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.bench:
         r = bench(args.n, args.render_n)
-        print(f"make_scene(render=False): median {r['fast_ms_median']:.1f} ms, max {r['fast_ms_max']:.1f} ms "
-              f"({r['support_tracks_median']:.0f} supporting tracks median)")
-        print(f"make_scene(render=True):  median {r['render_s_median']:.2f} s")
+        print(f"make_scene(render=False): CPU median {r['fast_cpu_ms_median']:.1f} ms, max "
+              f"{r['fast_cpu_ms_max']:.1f} ms, wall median {r['fast_wall_ms_median']:.1f} ms "
+              f"({r['support_tracks_median']:.0f} supporting tracks median, 256 queries, 24 frames 256x256)")
+        print(f"make_scene(render=True):  CPU median {r['render_cpu_s_median']:.2f} s, "
+              f"wall median {r['render_wall_s_median']:.2f} s")
         return 0
     ap.print_help()
     return 0

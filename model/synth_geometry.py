@@ -43,6 +43,13 @@ class World:
     obj_radius: np.ndarray   # (O,) bounding-sphere radius over all frames
     obj_rigid: np.ndarray    # (O,) bool, False for the deforming ellipsoids
 
+    def __post_init__(self) -> None:
+        self.K_inv = np.linalg.inv(self.K)
+        # world -> unit-local affine per (frame, object): x_unit = A x + b
+        inv_size = 1.0 / self.obj_size                                   # (T, O, 3)
+        self._A = np.swapaxes(self.obj_R, -1, -2) * inv_size[..., :, None]   # (T, O, 3, 3)
+        self._b = -np.einsum("toij,toj->toi", self._A, self.obj_p)           # (T, O, 3)
+
     @property
     def num_frames(self) -> int:
         return int(self.cam_c.shape[0])
@@ -140,12 +147,16 @@ def project(world: World, X: np.ndarray, t_idx: np.ndarray | None = None) -> tup
     return uv, xyz
 
 
-def pixel_rays(world: World, uv: np.ndarray, t_idx: np.ndarray | None = None) -> np.ndarray:
+def pixel_rays(world: World, uv: np.ndarray, t_idx: np.ndarray | None = None, frame: int | None = None
+               ) -> np.ndarray:
     """Pixels -> world ray directions with unit camera z, so that s = depth.
 
-    uv (T, R, 2) frame-major or (R, 2) with t_idx (R,). Returns (..., 3)."""
-    Kinv = np.linalg.inv(world.K)
-    d_cam = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1) @ Kinv.T
+    uv (T, R, 2) frame-major, or (R, 2) with per-ray frames t_idx (R,), or (1, R, 2) all at
+    `frame`. Returns (..., 3)."""
+    Kinv = world.K_inv
+    d_cam = uv @ Kinv[:, :2].T + Kinv[:, 2]                              # (..., 3), z = 1
+    if frame is not None:
+        return d_cam @ world.cam_R[frame].T
     if t_idx is None:
         return d_cam @ np.swapaxes(world.cam_R, -1, -2)                  # (T, R, 3)
     return np.einsum("rij,rj->ri", world.cam_R[t_idx], d_cam)
@@ -180,21 +191,20 @@ def _ellipsoid_s(o: np.ndarray, d: np.ndarray) -> np.ndarray:
     return np.where(disc >= 0.0, s, np.inf)
 
 
-def _box_s(o: np.ndarray, d: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """Slab entry parameter of local rays into boxes of half extents h: (P,)."""
+def _box_s(o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Slab entry parameter of local rays into the unit cube [-1, 1]^3: (P,)."""
     inv = 1.0 / np.where(d == 0.0, 1e-300, d)
-    t1 = (-h - o) * inv
-    t2 = (h - o) * inv
+    t1 = (-1.0 - o) * inv
+    t2 = (1.0 - o) * inv
     tmin = np.minimum(t1, t2).max(axis=1)
     tmax = np.maximum(t1, t2).min(axis=1)
     s = np.where(tmin > EPS_S, tmin, np.where(tmax > EPS_S, tmax, np.inf))
     return np.where(tmax >= tmin, s, np.inf)
 
 
-def _cylinder_s(o: np.ndarray, d: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """Entry parameter of local rays into capped cylinders (axis y, radius size[:,0], half height size[:,1])."""
-    r = size[:, 0]
-    h = size[:, 1]
+def _cylinder_s(o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Entry parameter of local rays into the unit capped cylinder (axis y, radius 1, |y| <= 1)."""
+    r = h = 1.0
     a = d[:, 0] ** 2 + d[:, 2] ** 2
     b = o[:, 0] * d[:, 0] + o[:, 2] * d[:, 2]
     cc = o[:, 0] ** 2 + o[:, 2] ** 2 - r * r
@@ -222,32 +232,30 @@ def intersect_pairs(world: World, f: np.ndarray, o: np.ndarray, c: np.ndarray, D
     f (P,) frame, o (P,) object, c (P, 3) origins, D (P, 3) directions.
     Returns s (P,) (inf = miss) and the local hit point in unit coordinates q (P, 3).
     """
-    Rm = world.obj_R[f, o]                                               # (P, 3, 3)
-    size = world.obj_size[f, o]                                          # (P, 3)
-    ol = np.einsum("pj,pji->pi", c - world.obj_p[f, o], Rm) / size       # (P, 3) unit coords
-    dl = np.einsum("pj,pji->pi", D, Rm) / size
+    A = world._A[f, o]                                                   # (P, 3, 3)
+    ol = np.einsum("pij,pj->pi", A, c) + world._b[f, o]                  # (P, 3) unit coords
+    dl = np.einsum("pij,pj->pi", A, D)
     kind = world.obj_kind[o]
-    s = np.full(f.shape[0], np.inf)
-    m = kind == KIND_ELLIPSOID
-    if m.any():
-        s[m] = _ellipsoid_s(ol[m], dl[m])
-    m = kind == KIND_BOX
-    if m.any():
-        s[m] = _box_s(ol[m], dl[m], np.ones((int(m.sum()), 3)))
-    m = kind == KIND_CYLINDER
-    if m.any():
-        s[m] = _cylinder_s(ol[m], dl[m], np.ones((int(m.sum()), 3)))
+    s = np.empty(f.shape[0])
+    for k, fn in ((KIND_ELLIPSOID, _ellipsoid_s), (KIND_BOX, _box_s), (KIND_CYLINDER, _cylinder_s)):
+        m = kind == k
+        if m.all():
+            s = fn(ol, dl)
+            break
+        if m.any():
+            s[m] = fn(ol[m], dl[m])
     with np.errstate(invalid="ignore"):
         q = ol + np.where(np.isfinite(s), s, 0.0)[:, None] * dl
     return s, q
 
 
-def room_exit(world: World, c: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def room_exit(world: World, c: np.ndarray, D: np.ndarray, with_axis: bool = True
+              ) -> tuple[np.ndarray, np.ndarray | None]:
     """Where rays from inside leave the room box. c (..., 3), D (..., 3) -> s (...), axis (...) int."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / D
-        t = np.maximum((world.room_lo - c) * inv, (world.room_hi - c) * inv)  # (..., 3)
-    t = np.where(np.isnan(t), np.inf, t)
+    inv = 1.0 / np.where(D == 0.0, 1e-300, D)
+    t = np.maximum((world.room_lo - c) * inv, (world.room_hi - c) * inv)  # (..., 3)
+    if not with_axis:
+        return t.min(-1), None
     axis = np.argmin(t, axis=-1)
     return np.take_along_axis(t, axis[..., None], -1)[..., 0], axis
 
@@ -260,7 +268,7 @@ def first_hit(world: World, t_idx: np.ndarray, D: np.ndarray) -> tuple[np.ndarra
     """
     c = world.cam_c[t_idx]                                               # (R, 3)
     cand = cull(c, D[:, None, :], world.obj_p[t_idx], world.obj_radius)[:, 0, :]  # (R, O)
-    s_room, _ = room_exit(world, c, D)
+    s_room, _ = room_exit(world, c, D, with_axis=False)
     best_s = s_room.copy()
     best_o = np.full(t_idx.shape[0], ROOM, dtype=np.int64)
     best_q = c + s_room[:, None] * D
@@ -280,30 +288,36 @@ def first_hit(world: World, t_idx: np.ndarray, D: np.ndarray) -> tuple[np.ndarra
     return best_s, best_o, best_q
 
 
-def occluded(world: World, X: np.ndarray, check: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+def occluded(world: World, X: np.ndarray, check: np.ndarray, tol: float = 1e-4,
+             own: np.ndarray | None = None, q: np.ndarray | None = None) -> np.ndarray:
     """Depth test of surface points against every solid and the room.
 
     X (T, M, 3) world points, check (T, M) bool which entries to test. Returns (T, M) bool:
     something (another object, the point's own object's front side, or a wall) lies on the
-    segment camera -> point before it. Entries not checked are False.
+    segment camera -> point before it. Entries not checked are False. With own (M,) object
+    index and q (M, 3) unit coordinates, self-occlusion of the (convex) own object is decided
+    by its normal instead of a ray test (same answer, cheaper).
     """
-    return occluded_frame_major(world, np.arange(X.shape[0]), X, check, tol)
-
-
-def occluded_frame(world: World, t: int, X: np.ndarray, check: np.ndarray, tol: float = 1e-4) -> np.ndarray:
-    """occluded() for the M points X (M, 3) of a single frame t; check (M,) bool. Returns (M,) bool."""
-    return occluded_frame_major(world, np.array([t]), X[None], check[None], tol)[0]
+    return occluded_frame_major(world, np.arange(X.shape[0]), X, check, tol, own, q)
 
 
 def occluded_frame_major(world: World, frames: np.ndarray, X: np.ndarray, check: np.ndarray,
-                         tol: float = 1e-4) -> np.ndarray:
-    """occluded() for frames `frames` (F,) with X (F, M, 3), check (F, M)."""
+                         tol: float = 1e-4, own: np.ndarray | None = None, q: np.ndarray | None = None
+                         ) -> np.ndarray:
+    """occluded() for frames `frames` (F,) (consecutive) with X (F, M, 3), check (F, M)."""
     c = world.cam_c[frames]                                              # (F, 3)
     D = X - c[:, None, :]
-    s_room, _ = room_exit(world, c[:, None, :], D)
+    s_room, _ = room_exit(world, c[:, None, :], D, with_axis=False)
     out = s_room < 1.0 - tol
     if world.num_objects and check.any():
         cand = cull(c, D, world.obj_p[frames], world.obj_radius) & check[..., None]
+        if own is not None:
+            on_obj = own != ROOM
+            if on_obj.any():
+                m_idx = np.nonzero(on_obj)[0]
+                cand[:, m_idx, own[m_idx]] = False
+                n = object_normals(world, own[m_idx], q[m_idx])[frames]      # (F, m, 3)
+                out[:, m_idx] |= np.einsum("fmk,fmk->fm", n, D[:, m_idx]) >= 0.0
         fi, mi, oi = np.nonzero(cand)
         if fi.size:
             s, _ = intersect_pairs(world, frames[fi], oi, c[fi], D[fi, mi])

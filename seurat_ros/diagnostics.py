@@ -54,6 +54,7 @@ class PipelineStats:
     frames_out: int = 0           # frames published (on_output called)
     dropped_work: int = 0         # frames dropped because the model fell behind
     chain_resets: int = 0
+    stream_restarts: int = 0      # stamps jumped back (a looping bag, a restarted camera)
     skipped: dict[str, int] = field(default_factory=dict)
     queue_depth: int = 0
     pending_frames: int = 0       # incomplete frames held by the synchroniser
@@ -70,6 +71,7 @@ class PipelineStats:
         kv: list[tuple[str, str]] = [
             ("frames_in", str(self.frames_in)), ("frames_out", str(self.frames_out)),
             ("dropped_work", str(self.dropped_work)), ("chain_resets", str(self.chain_resets)),
+            ("stream_restarts", str(self.stream_restarts)),
             ("queue_depth", str(self.queue_depth)), ("pending_frames", str(self.pending_frames)),
             ("skipped_total", str(self.skipped_total)), ("support_source", self.support_source),
         ]
@@ -124,7 +126,8 @@ class PipelineCounters:
             s = self._s
             return PipelineStats(
                 messages_in=dict(s.messages_in), frames_in=s.frames_in, frames_out=s.frames_out,
-                dropped_work=s.dropped_work, chain_resets=s.chain_resets, skipped=dict(s.skipped),
+                dropped_work=s.dropped_work, chain_resets=s.chain_resets, stream_restarts=s.stream_restarts,
+                skipped=dict(s.skipped),
                 queue_depth=s.queue_depth, pending_frames=s.pending_frames,
                 window_latency_ms=self._win.summary(), io_latency_ms=self._io.summary(),
                 support_source=s.support_source)

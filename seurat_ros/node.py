@@ -113,7 +113,8 @@ def _qos(params: NodeParams) -> Any:
 
 
 def build_lifter(params: NodeParams) -> Any:
-    """StreamingLifter over the checkpoint's WindowPredictor; StartupError with a one-line reason."""
+    """A factory of StreamingLifters sharing the checkpoint's WindowPredictor (a fresh one when the
+    stream restarts); StartupError with a one-line reason."""
     try:
         from model.windows import StreamingLifter, WindowPredictor
     except ImportError as exc:
@@ -133,14 +134,18 @@ def build_lifter(params: NodeParams) -> Any:
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
     if params.iterations > 0:
         predictor.iters = params.iterations
-    return StreamingLifter(predictor, window=params.window, stride=params.stride, grid=params.support_grid,
-                           metric=params.metric)
+    def make() -> Any:
+        return StreamingLifter(predictor, window=params.window, stride=params.stride, grid=params.support_grid,
+                               metric=params.metric)
+
+    make()  # parameters the lifter rejects fail here, at start-up
+    return make
 
 
 class LifterNode:
     """Subscriptions, publishers, diagnostics timer around a `LifterPipeline`."""
 
-    def __init__(self, node: Any, params: NodeParams, lifter: Any) -> None:
+    def __init__(self, node: Any, params: NodeParams, make_lifter: Any) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -157,7 +162,7 @@ class LifterNode:
                              max_tracks=params.max_tracks, max_pending=params.max_pending,
                              queue_size=params.queue_size, use_image_support=params.use_image_support,
                              blocking=False)
-        self.pipeline = LifterPipeline(lifter, cfg, self._on_output, self._log)
+        self.pipeline = LifterPipeline(make_lifter(), cfg, self._on_output, self._log, lifter_factory=make_lifter)
         out_qos = QoSProfile(depth=max(50, 4 * params.window), reliability=ReliabilityPolicy.RELIABLE)
         self.pub_ratios = node.create_publisher(PointCloud2, "depth_ratios", out_qos)
         self.pub_points = node.create_publisher(PointCloud2, "points", out_qos)
@@ -245,8 +250,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         node = rclpy.create_node(NODE_NAME)
         params = declare_parameters(node)
-        lifter = build_lifter(params)
-        shell = LifterNode(node, params, lifter)
+        make_lifter = build_lifter(params)
+        shell = LifterNode(node, params, make_lifter)
         node.get_logger().info(
             f"lifter ready: window {params.window}, stride {params.stride}, device {params.device}, "
             f"inputs {params.qos_reliability}; listening on {node.get_namespace().rstrip('/')}/tracks")

@@ -43,6 +43,7 @@ INPUT_TOPICS: tuple[str, ...] = REQUIRED_TOPICS + OPTIONAL_TOPICS
 MAX_SUPPORT_TRACKS = 1 << 16
 MAX_IMAGE_PIXELS = 1 << 26  # 8192 x 8192
 RESOLUTION_SETTLE = 30      # frames of a new camera_info resolution before it is adopted
+RESTART_AFTER = 5           # consecutive `tracks` frames older than the last one: the stream restarted
 
 
 class Lifter(Protocol):
@@ -116,6 +117,14 @@ class FrameSync:
         self._last_seen_index: dict[str, int] = {}      # per topic, stamp counter when last delivered
         self._stamp_index = 0                           # distinct stamps created so far
         self.released_any = False
+        self._back_streak = 0                           # consecutive advancing `tracks` stamps older than released
+        self._back_last: int | None = None
+
+    def restart(self) -> list[_Slot]:
+        """Forget the stream (stamps jumped back, e.g. a looping bag); returns the pending slots dropped."""
+        dropped = [self.pending[k] for k in sorted(self.pending)]
+        self.__init__(self.max_pending, self.required)
+        return dropped
 
     def in_use(self) -> tuple[str, ...]:
         opt = tuple(t for t, i in self._last_seen_index.items()
@@ -125,7 +134,16 @@ class FrameSync:
     def add(self, topic: str, stamp: int, payload: Any, now: float) -> tuple[str, list[_Slot], list[_Slot]]:
         if self.last_released is not None and stamp <= self.last_released:
             status = "duplicate" if stamp in self._recent_set else "out_of_order"
+            if topic == "tracks":
+                # old stamps that keep advancing: a new pass of the stream (a looping bag, a restarted camera)
+                advancing = self._back_last is not None and stamp > self._back_last
+                self._back_streak = self._back_streak + 1 if advancing else 1
+                self._back_last = stamp
+                if self._back_streak >= RESTART_AFTER:
+                    status = "restart"
             return status, [], []
+        if topic == "tracks":
+            self._back_streak, self._back_last = 0, None
         slot = self.pending.get(stamp)
         if slot is None:
             slot = self.pending[stamp] = _Slot(stamp, now)
@@ -228,10 +246,12 @@ class LifterPipeline:
 
     def __init__(self, lifter: Lifter, config: PipelineConfig,
                  on_output: Callable[[Any, str], None],
-                 log: Callable[[str, str], None] = _stderr_log) -> None:
+                 log: Callable[[str, str], None] = _stderr_log,
+                 lifter_factory: Callable[[], Lifter] | None = None) -> None:
         config.validate()
         self.config = config
         self.lifter = lifter
+        self.lifter_factory = lifter_factory
         self.on_output = on_output
         self._log = log
         self._warn = _Throttle(log, config.log_period_s)
@@ -273,6 +293,9 @@ class LifterPipeline:
         payload = self._convert(topic, msg, frame_id)
         with self._sync_lock:
             status, released, dropped = self._sync.add(topic, stamp, payload, time.monotonic())
+            if status == "restart":
+                self._restart_stream(stamp)
+                status, released, dropped = self._sync.add(topic, stamp, payload, time.monotonic())
             self.counters.set("pending_frames", len(self._sync.pending))
             self._dispatch(released, dropped)
         if status == "duplicate":
@@ -281,6 +304,15 @@ class LifterPipeline:
         elif status == "out_of_order":
             self.counters.skip(dg.SKIP_OUT_OF_ORDER)
             self._warn("warn", dg.SKIP_OUT_OF_ORDER, f"{topic}: stamp {stamp} is older than the last frame, skipped")
+
+    def _restart_stream(self, stamp: int) -> None:
+        """Stamps jumped back for good: finish the old stream, start a new one (caller holds the sync lock)."""
+        stale = self._sync.restart()
+        self.counters.skip(dg.SKIP_INCOMPLETE, len(stale))
+        self.counters.add("stream_restarts")
+        self._log("warn", f"stamps jumped back to {stamp} for {RESTART_AFTER} frames: the stream restarts "
+                  f"({len(stale)} pending frames dropped)")
+        self._enqueue(_RESTART)
 
     def _bad(self, topic: str, text: str) -> None:
         reason = dg.SKIP_MALFORMED.format(topic=topic)
@@ -385,13 +417,16 @@ class LifterPipeline:
                 while len(self._queue) >= self.config.queue_size and not self._closed:
                     self._cond.wait(0.1)
             elif len(self._queue) >= self.config.queue_size:
-                self._queue.popleft()
-                self._chain_broken = True
-                self.counters.add("dropped_work")
-                self._warn("warn", "dropped_work", "the model falls behind: oldest queued frame dropped, "
-                           "chaining restarts at the next window")
+                victim = next((w for w in self._queue if w is not _RESTART), None)
+                if victim is not None:
+                    self._queue.remove(victim)
+                    self._chain_broken = True
+                    self.counters.add("dropped_work")
+                    self._warn("warn", "dropped_work", "the model falls behind: oldest queued frame dropped, "
+                               "chaining restarts at the next window")
             self._queue.append(work)
-            self.counters.add("frames_in")
+            if work is not _RESTART:
+                self.counters.add("frames_in")
             self.counters.set("queue_depth", len(self._queue))
             self._cond.notify_all()
 
@@ -409,6 +444,9 @@ class LifterPipeline:
                 self.counters.set("queue_depth", len(self._queue))
                 self._cond.notify_all()
             try:
+                if work is _RESTART:
+                    self._new_lifter()
+                    continue
                 if reset:
                     self._reset_chain()
                 self._process(work)
@@ -421,6 +459,17 @@ class LifterPipeline:
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+
+    def _new_lifter(self) -> None:
+        """End the current stream (its frames are output) and continue with a fresh lifter."""
+        try:
+            self._emit(self.lifter.flush())
+        finally:
+            if self.lifter_factory is not None:
+                self.lifter = self.lifter_factory()
+            self._lk.reset()
+            self._last_out = None
+            self._meta.clear()
 
     def _reset_chain(self) -> None:
         self.lifter.reset_chain()
@@ -522,7 +571,7 @@ class LifterPipeline:
             self.counters.set("pending_frames", 0)
         with self._cond:
             if not flush:
-                report.pending_dropped += len(self._queue)
+                report.pending_dropped += sum(1 for w in self._queue if w is not _RESTART)
                 self._queue.clear()
             self._closing = True
             self._cond.notify_all()
@@ -546,3 +595,6 @@ class LifterPipeline:
 
 class _Unused:
     """Marker payload: the topic arrived but is not used (image with use_image_support off)."""
+
+
+_RESTART = object()  # work-queue marker: the stream restarted (stamps jumped back)

@@ -56,6 +56,20 @@ def test_sync_out_of_order_and_duplicates_are_reported():
     assert _add(s, "tracks", 0)[0] == "out_of_order"     # never seen, older than released
 
 
+def test_sync_repeated_old_stamp_is_not_a_restart_but_an_advancing_one_is():
+    from seurat_ros.pipeline import RESTART_AFTER
+
+    s = FrameSync(max_pending=4)
+    for t in range(10, 20):
+        _add(s, "camera_info", t)
+        _add(s, "tracks", t)
+    assert [_add(s, "tracks", 15)[0] for _ in range(10)] == ["duplicate"] * 10
+    got = [_add(s, "tracks", t)[0] for t in range(RESTART_AFTER)]
+    assert got == ["out_of_order"] * (RESTART_AFTER - 1) + ["restart"]
+    s.restart()
+    assert _add(s, "tracks", 0)[0] == "ok" and s.last_released is None
+
+
 def test_sync_newer_stamp_on_a_topic_settles_a_missing_part():
     s = FrameSync(max_pending=8)
     for t in (1, 2):
@@ -337,3 +351,35 @@ def test_pipeline_resolution_change_is_skipped_then_adopted(model):
     assert st.chain_resets == 1
     # frames 0-3 at the old size, the frames after the switch was adopted at the new one
     assert len(col.outs) == n - RESOLUTION_SETTLE
+
+
+def test_pipeline_restarts_when_stamps_jump_back(model):
+    """A looping bag: the second pass starts over with a fresh lifter after RESTART_AFTER old frames."""
+    from seurat_ros.pipeline import RESTART_AFTER
+
+    scene = model["scene"]
+    col = _Collect()
+    made = []
+
+    def factory():
+        made.append(_lifter(model["predictor"]))
+        return made[-1]
+
+    pipe = LifterPipeline(factory(), PipelineConfig(blocking=True), col, _quiet, lifter_factory=factory)
+    for _ in range(2):
+        for t in range(scene.num_frames):
+            for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):
+                pipe.on_message(topic, msg)
+    pipe.close()
+    st = pipe.stats()
+    T = scene.num_frames
+    assert st.stream_restarts == 1 and len(made) == 2
+    assert st.skipped.get("duplicate_stamp", 0) + st.skipped.get("out_of_order_stamp", 0) >= 3 * (RESTART_AFTER - 1)
+    stamps = [o.stamp_ns for o in col.outs]
+    first, second = stamps[:T], stamps[T:]
+    assert first == [int(s) for s in scene.frame_stamps()]
+    # frames up to the one whose tracks revealed the restart are lost (that frame's camera_info came
+    # before its tracks and was skipped as old); the rest of the second pass comes out, in order
+    assert second == [int(s) for s in scene.frame_stamps()[RESTART_AFTER:]]
+    # the new stream starts from scratch: a track's ratio is 1 at its first frame of the new stream
+    np.testing.assert_allclose(col.outs[T].ratio, 1.0, atol=1e-6)

@@ -71,7 +71,8 @@ def set_threads(n: int) -> None:
 
 
 def build_lifter(args: argparse.Namespace) -> Any:
-    """StreamingLifter for the options, SeuratError with a one-line reason when unusable."""
+    """A factory of StreamingLifters for the options (sharing one predictor); SeuratError with a
+    one-line reason when unusable."""
     from model.windows import StreamingLifter, WindowPredictor
 
     set_threads(getattr(args, "threads", 0))
@@ -88,11 +89,18 @@ def build_lifter(args: argparse.Namespace) -> Any:
         raise
     except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error
         raise SeuratError(f"cannot load checkpoint {args.checkpoint or '(shipped)'}: {type(exc).__name__}: {exc}") from None
-    return StreamingLifter(predictor, window=args.window, stride=args.stride, grid=args.support_grid,
-                           metric=args.metric)
+    def make() -> Any:
+        return StreamingLifter(predictor, window=args.window, stride=args.stride, grid=args.support_grid,
+                               metric=args.metric)
+
+    try:
+        make()
+    except ValueError as exc:
+        raise SeuratError(str(exc)) from None
+    return make
 
 
-def replay(reader: Any, writer: Any, lifter: Any, cfg: Any, topics: dict[str, str], progress: bool = True,
+def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[str, str], progress: bool = True,
            log: Any = None) -> dict[str, Any]:
     """Feed `reader`'s messages (topic names in `topics`: input -> bag topic) through a blocking
     `LifterPipeline` and write the outputs with `writer`. Returns the summary counts."""
@@ -123,7 +131,7 @@ def replay(reader: Any, writer: Any, lifter: Any, cfg: Any, topics: dict[str, st
     writer.add_topic(OUT_POINTS, CLOUD)
     by_bag = {bag: name for name, bag in topics.items()}
     total = sum(reader.topics[t].count for t in by_bag)
-    pipe = LifterPipeline(lifter, cfg, on_output, log or _quiet_log)
+    pipe = LifterPipeline(make_lifter(), cfg, on_output, log or _quiet_log, lifter_factory=make_lifter)
     t0 = time.perf_counter()
     ok = False
     try:
@@ -162,9 +170,9 @@ def run(args: argparse.Namespace) -> int:
         wanted = {name: getattr(args, opt.lstrip("-").replace("-", "_")) for name, (opt, _d, _r) in INPUTS.items()}
         reader.require([wanted[n] for n, (_o, _d, req) in INPUTS.items() if req])
         topics = {n: t for n, t in wanted.items() if t in reader.topics}
-        lifter = build_lifter(args)
+        make_lifter = build_lifter(args)
         with BagWriter(out) as writer:
-            summary = replay(reader, writer, lifter, cfg, topics, progress=not args.no_progress)
+            summary = replay(reader, writer, make_lifter, cfg, topics, progress=not args.no_progress)
     skipped = summary["skipped"]
     reasons = ", ".join(f"{k} {v}" for k, v in sorted(summary["skipped_by_reason"].items()))
     print(f"replay: {summary['frames_in']} frames in, {summary['frames_out']} frames out "

@@ -129,7 +129,8 @@ def build_lifter(params: NodeParams) -> Any:
     try:
         predictor = WindowPredictor.from_checkpoint(params.checkpoint or None, device=params.device)
     except FileNotFoundError as exc:
-        raise StartupError(f"checkpoint not found: {exc.filename or params.checkpoint}") from None
+        where = exc.filename or (str(exc).split(": ", 1)[-1] if str(exc) else params.checkpoint)
+        raise StartupError(f"checkpoint not found: {where}") from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
     if params.iterations > 0:

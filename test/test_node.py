@@ -32,8 +32,8 @@ def data(tmp_path_factory):
 
 
 @pytest.fixture()
-def graph():
-    g = rh.Graph()
+def graph(request):
+    g = rh.Graph(getattr(request, "param", ""))
     yield g
     g.close()
 
@@ -50,8 +50,8 @@ def _publish_scene(g: rh.Graph, scene, period: float = 1 / 30, **kw) -> dict[int
     return sent
 
 
-def _start(data, graph, topics=("camera_info", "tracks"), **params):
-    lp = rh.start_lifter(data["dir"], {**BASE, "checkpoint": str(data["ckpt"]), **params})
+def _start(data, graph, topics=("camera_info", "tracks"), namespace=None, **params):
+    lp = rh.start_lifter(data["dir"], {**BASE, "checkpoint": str(data["ckpt"]), **params}, namespace=namespace)
     if not graph.wait_connected(topics, timeout=90):
         lp.stop(signal.SIGKILL)
         pytest.fail("the lifter did not come up:\n" + lp.log())
@@ -104,9 +104,11 @@ def test_node_outputs_every_frame_once_equal_to_replay(data, graph, tmp_path, ca
               f"{float(inside['io_latency_ms/mean']):.1f} ms; per window {float(inside['window_latency_ms/mean']):.1f} ms")
 
 
+@pytest.mark.parametrize("graph", ["/cam"], indirect=True)
 def test_node_image_only_uses_lk_support(data, graph):
+    """Also: in a namespace, every topic name moves with it (relative names)."""
     scene = data["scene"]
-    lp = _start(data, graph, topics=("camera_info", "tracks", "image"))
+    lp = _start(data, graph, topics=("camera_info", "tracks", "image"), namespace="/cam")
     _publish_scene(graph, scene, support=False, image=True, depth=False)
     assert rh.wait_for(lambda: len(graph.ratios.arrays) >= scene.num_frames - 7, 60), lp.log()
     assert rh.wait_for(lambda: graph.last_diag().get("support_source") == "image", 10), graph.last_diag()
@@ -114,6 +116,14 @@ def test_node_image_only_uses_lk_support(data, graph):
     assert rh.wait_for(lambda: len(graph.ratios.arrays) == scene.num_frames, 10)
     assert set(graph.ratios.counts.values()) == {1}
     assert graph.points.arrays == {}  # no depth received: no points
+
+
+
+def test_node_bad_parameter_is_one_line(data, tmp_path):
+    lp = rh.start_lifter(tmp_path, {"checkpoint": str(tmp_path / "missing.pt")})
+    rc = lp.proc.wait(60)
+    assert rc == 2
+    assert lp.log().strip().splitlines() == [f"lifter: error: checkpoint not found: {tmp_path / 'missing.pt'}"]
 
 
 def _bad_cloud(f, header):

@@ -36,13 +36,14 @@ class DataConfig:
     num_frames: int = 32          # T of a generated scene
     num_queries: int = 128        # N per window
     grid: int = 16                # supporting grid side (M = grid*grid); inference uses 24
+    grid_max: int = 0             # > grid: each window draws its side from [grid, grid_max] (batch 1)
     scene_queries: int = 256      # query tracks generated per scene
     p_tracker: float = 0.5        # probability of using the scene's simulated tracker output
     jitter_px: float = 0.6        # max std of the per-frame Gaussian jitter (pixels)
     drift_px: float = 0.4         # max std of the per-frame random-walk drift step (pixels)
     flip_prob: float = 0.04       # max probability of flipping a visibility flag
     pool: int = 8                 # scenes kept in memory by a stream
-    refresh: int = 16             # windows drawn before one pooled scene is replaced
+    refresh: int = 4              # windows drawn before one pooled scene is replaced
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -156,7 +157,7 @@ def choose_queries(first: np.ndarray, vis: np.ndarray, s: int, w: int, n: int,
 
 
 def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
-                use_tracker: bool | None = None) -> dict[str, torch.Tensor]:
+                use_tracker: bool | None = None, grid: int | None = None) -> dict[str, torch.Tensor]:
     """Cut the training window [s, s+W) of `scene`. Returns tensors (no batch axis):
 
     q_uv (N, W, 2), q_vis (N, W), q_ref (N,) long, q_lr (N, W) target log depth minus log depth
@@ -200,7 +201,9 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
     )
 
     # -- supports ------------------------------------------------------------------------------
-    si = choose_supports(s_in, s, scene.height, scene.width, cfg.grid, rng)     # (M,)
+    if grid is None:
+        grid = cfg.grid if cfg.grid_max <= cfg.grid else int(rng.integers(cfg.grid, cfg.grid_max + 1))
+    si = choose_supports(s_in, s, scene.height, scene.width, grid, rng)         # (M,)
     svis_all = np.asarray(s_in.vis[:e, si], dtype=bool)
     s_uv = fill_occluded(s_in.uv[:e, si], svis_all)[s:]                         # (W, M, 2)
     s_vis = svis_all[s:]
@@ -311,7 +314,8 @@ def fixed_windows(cfg: DataConfig, seeds: np.ndarray, make: Callable[[int], Scen
                   per_scene: int = 2, rng_seed: int = 1234) -> list[dict[str, torch.Tensor]]:
     """A deterministic validation set: `per_scene` evenly spaced windows of each scene.
 
-    Validation uses the simulated tracker output (what the model will see), no augmentation.
+    Validation uses the simulated tracker output (what the model will see), no augmentation,
+    and the largest supporting grid of the config (inference uses 24 x 24).
     """
     rng = np.random.default_rng(rng_seed)
     out = []
@@ -323,7 +327,8 @@ def fixed_windows(cfg: DataConfig, seeds: np.ndarray, make: Callable[[int], Scen
         starts = np.linspace(0, sc.num_frames - w, num=per_scene).round().astype(int)
         for s in sorted(set(starts.tolist())):
             try:
-                out.append(make_window(sc, int(s), cfg, rng, use_tracker=True))
+                out.append(make_window(sc, int(s), cfg, rng, use_tracker=True,
+                                       grid=max(cfg.grid, cfg.grid_max)))
             except ValueError:
                 continue
     if not out:

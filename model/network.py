@@ -83,7 +83,7 @@ class ModelConfig:
 
 #: named presets for `seurat train --config`
 PRESETS: dict[str, ModelConfig] = {
-    "cpu": ModelConfig(hidden=128, layers=2, heads=4, mlp_ratio=2.0, iters=4),
+    "cpu": ModelConfig(hidden=128, layers=2, heads=4, mlp_ratio=2.0, iters=3),
     "tiny": ModelConfig(hidden=32, layers=1, heads=2, mlp_ratio=2.0, iters=2),
     "full": ModelConfig(hidden=384, layers=2, heads=8, mlp_ratio=4.0, iters=4),
 }

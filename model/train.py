@@ -39,7 +39,7 @@ class TrainConfig:
     warmup: int = 1000
     clip: float = 1.0
     gamma: float = 0.8             # iteration weight decay (CoTracker)
-    aux_weight: float = 0.1        # weight of the occluded-position loss
+    aux_weight: float = 0.01       # weight of the occluded-position loss
     pos_scale: float = 10.0        # positions are compared in units of S/pos_scale (S longer side)
     bf16: bool = False
     seed: int = 0
@@ -51,6 +51,7 @@ class TrainConfig:
     keep_steps: list[int] = field(default_factory=list)   # also save step_<k>.pt at these steps
     threads: int = 2
     workers: int = 0               # DataLoader worker processes per rank
+    time_budget_s: float = 0.0     # > 0: the lr decays to 0 and the run ends within this training time
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -124,13 +125,69 @@ def lr_lambda(warmup: int, steps: int) -> Callable[[int], float]:
     return f
 
 
+class Schedule:
+    """Warm-up + linear decay to 0, by steps or by a wall-time budget, whichever ends first.
+
+    With `budget_s` > 0 the decay progress is max(step progress, time progress) where time
+    progress counts training seconds after the warm-up; the run ends when the progress reaches 1,
+    so a slowed-down machine still ends with lr 0 on time. State is plain numbers (resumable).
+    """
+
+    def __init__(self, opt, warmup: int, steps: int, budget_s: float = 0.0):
+        self.opt = opt
+        self.base = [g["lr"] for g in opt.param_groups]
+        self.warmup = max(0, min(int(warmup), int(steps) - 1))
+        self.steps = int(steps)
+        self.budget_s = float(budget_s)
+        self.step_count = 0
+        self.elapsed_s = 0.0
+        self.warm_end_s = 0.0
+        self._apply()
+
+    def progress(self) -> float:
+        p = (self.step_count - self.warmup) / max(1, self.steps - self.warmup)
+        if self.budget_s > 0:
+            p = max(p, (self.elapsed_s - self.warm_end_s) / max(1e-9, self.budget_s - self.warm_end_s))
+        return max(0.0, min(1.0, p)) if self.step_count >= self.warmup else 0.0
+
+    def factor(self) -> float:
+        if self.warmup > 0 and self.step_count < self.warmup:
+            return (self.step_count + 1) / self.warmup
+        return max(0.0, 1.0 - self.progress())
+
+    def done(self) -> bool:
+        return self.step_count >= self.steps or (self.step_count > self.warmup and self.progress() >= 1.0)
+
+    def _apply(self) -> None:
+        f = self.factor()
+        for g, b in zip(self.opt.param_groups, self.base):
+            g["lr"] = b * f
+
+    def step(self, seconds: float = 0.0) -> None:
+        self.step_count += 1
+        self.elapsed_s += float(seconds)
+        if self.step_count == self.warmup:
+            self.warm_end_s = self.elapsed_s
+        self._apply()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"base": list(self.base), "warmup": self.warmup, "steps": self.steps, "budget_s": self.budget_s,
+                "step_count": self.step_count, "elapsed_s": self.elapsed_s, "warm_end_s": self.warm_end_s}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.step_count = int(d["step_count"])
+        self.elapsed_s = float(d["elapsed_s"])
+        self.warm_end_s = float(d["warm_end_s"])
+        self._apply()
+
+
 def make_optim(model: nn.Module, cfg: TrainConfig):
     decay, no_decay = [], []
     for name, p in model.named_parameters():
         (no_decay if p.ndim < 2 or "norm" in name else decay).append(p)
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg.warmup, cfg.steps))
+    sched = Schedule(opt, cfg.warmup, cfg.steps, cfg.time_budget_s)
     return opt, sched
 
 
@@ -148,7 +205,10 @@ def forward_batch(model: nn.Module, batch: dict[str, torch.Tensor], bf16: bool, 
         return model(batch["q_uv"], batch["q_vis"], batch["s_uv"], batch["s_vis"], batch["image_hw"], iters=iters)
 
 
-def train_step(model: nn.Module, opt, sched, batch: dict[str, torch.Tensor], cfg: TrainConfig) -> dict[str, float]:
+def train_step(model: nn.Module, opt, sched, batch: dict[str, torch.Tensor], cfg: TrainConfig,
+               seconds: float | None = None) -> dict[str, float]:
+    """One optimiser step; `seconds` (default: this step's wall time) advances a time budget."""
+    t0 = time.perf_counter()
     model.train()
     out = forward_batch(model, batch, cfg.bf16)
     loss, parts = window_loss(out, batch, cfg)
@@ -159,7 +219,7 @@ def train_step(model: nn.Module, opt, sched, batch: dict[str, torch.Tensor], cfg
         opt.step()
     else:
         parts["skipped"] = 1.0
-    sched.step()
+    sched.step(time.perf_counter() - t0 if seconds is None else seconds)
     parts["grad_norm"] = float(gn)
     parts["lr"] = float(opt.param_groups[0]["lr"])
     return parts
@@ -361,22 +421,29 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
     bar = tqdm(total=tcfg.steps, initial=step, disable=not (progress and main_proc), desc="train", dynamic_ncols=True)
     t0 = time.time()
     t_last = time.time()
+    last_logged = step
     it = iter(loader)
     last_val: dict[str, float] = {}
-    while step < tcfg.steps:
+    dt_prev, t_iter = 0.0, time.time()
+    while step < tcfg.steps and not sched.done():
         batch = to_device(next(it), dev)
-        parts = train_step(model, opt, sched, batch, tcfg)
+        if ddp:  # every rank advances the time budget by the same (slowest) amount
+            t = torch.tensor([dt_prev], dtype=torch.float64)
+            dist.all_reduce(t, op=dist.ReduceOp.MAX)
+            dt_prev = float(t)
+        parts = train_step(model, opt, sched, batch, tcfg, seconds=dt_prev)
         step += 1
         bar.update(1)
-        if main_proc and (step % tcfg.log_every == 0 or step == tcfg.steps):
+        if main_proc and (step % tcfg.log_every == 0 or step == tcfg.steps or sched.done()):
             now = time.time()
-            row = {"kind": "train", "step": step, **parts,
-                   "sec_per_step": (now - t_last) / tcfg.log_every, "elapsed": now - t0}
-            t_last = now
+            row = {"kind": "train", "step": step, **parts, "progress": sched.progress(),
+                   "sec_per_step": (now - t_last) / max(1, step - last_logged), "elapsed": now - t0}
+            t_last, last_logged = now, step
             append_jsonl(log, row)
             bar.set_postfix(loss=f"{parts['loss']:.4f}", lq=f"{parts['loss_q']:.4f}")
-        do_val = tcfg.val_every > 0 and (step % tcfg.val_every == 0 or step == tcfg.steps)
-        do_ck = step % tcfg.ckpt_every == 0 or step == tcfg.steps or step in tcfg.keep_steps
+        end = step == tcfg.steps or sched.done()
+        do_val = tcfg.val_every > 0 and (step % tcfg.val_every == 0 or end)
+        do_ck = step % tcfg.ckpt_every == 0 or end or step in tcfg.keep_steps
         if main_proc and do_val:
             last_val = validate(unwrap(model), val_windows, dev, tcfg.bf16)
             append_jsonl(log, {"kind": "val", "step": step, **last_val, "elapsed": time.time() - t0})
@@ -397,6 +464,8 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
                 plot_curve(log, out / "curve.png")
             except Exception as exc:  # noqa: BLE001 - a plotting failure must not stop training
                 bar.write(f"curve not written: {exc}")
+        now = time.time()
+        dt_prev, t_iter = now - t_iter, now
     bar.close()
     if ddp:
         dist.barrier()

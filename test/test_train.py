@@ -153,3 +153,21 @@ def test_ddp_two_processes_gloo(tmp_path):
     assert rows[0]["checksum"] == rows[1]["checksum"]           # gradients were all-reduced
     ck = load_checkpoint(out / "last.pt")
     assert ck["step"] == 4 and json.loads((out / "config.json").read_text())["world"] == 2
+
+
+def test_time_budget_schedule_decays_to_zero_and_resumes():
+    from model.train import Schedule
+
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.SGD([p], lr=1.0)
+    sch = Schedule(opt, warmup=2, steps=1000, budget_s=10.0)
+    lrs = []
+    while not sch.done():
+        sch.step(1.0)                                            # one "second" per step
+        lrs.append(opt.param_groups[0]["lr"])
+    assert len(lrs) == 10 and lrs[-1] == 0.0                     # ended by time, not by steps
+    assert lrs[1] == 1.0 and all(a >= b for a, b in zip(lrs[1:], lrs[2:]))
+    st = sch.state_dict()
+    sch2 = Schedule(torch.optim.SGD([p], lr=1.0), warmup=2, steps=1000, budget_s=10.0)
+    sch2.load_state_dict(st)
+    assert sch2.done() and sch2.step_count == 10

@@ -42,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=_positive("--frames"), default=32, help="frames per synthetic scene")
     p.add_argument("--queries", type=_positive("--queries"), default=128, help="query tracks per window")
     p.add_argument("--grid", type=_positive("--grid"), default=16, help="supporting grid side per window")
+    p.add_argument("--grid-max", type=int, default=0,
+                   help="> --grid: each window draws its grid side from [grid, grid-max] (needs --batch 1)")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=1e-5)
     p.add_argument("--warmup", type=int, default=1000)
@@ -54,6 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-steps", default="", help="comma list of steps saved as step_<k>.pt (ablations)")
     p.add_argument("--threads", type=_positive("--threads"), default=2)
     p.add_argument("--workers", type=int, default=0, help="data worker processes per rank")
+    p.add_argument("--time-budget", type=float, default=0.0, help="minutes: lr decays to 0 and the run ends within this wall time (0: by --steps)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--no-progress", action="store_true")
@@ -97,7 +100,9 @@ def run(args) -> int:
     if window > args.frames:
         raise SeuratError(f"--window {window} is longer than --frames {args.frames}")
     w = args.frames if window == 0 else window
-    tokens = args.batch * (args.queries + args.grid * args.grid) * w
+    if args.grid_max > args.grid and args.batch != 1:
+        raise SeuratError("--grid-max needs --batch 1 (windows of one batch share the grid size)")
+    tokens = args.batch * (args.queries + max(args.grid, args.grid_max) ** 2) * w
     if tokens > MAX_TOKENS:
         raise SeuratError(f"a step of {tokens} tokens (batch x tracks x frames) is over the limit {MAX_TOKENS}")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -115,11 +120,13 @@ def run(args) -> int:
         raise SeuratError(f"--resume: {out / 'last.pt'} does not exist")
     if not args.resume and (out / "last.pt").exists():
         raise SeuratError(f"{out} already holds a run; use --resume or another --out")
-    dcfg = DataConfig(window=window, num_frames=args.frames, num_queries=args.queries, grid=args.grid)
+    dcfg = DataConfig(window=window, num_frames=args.frames, num_queries=args.queries, grid=args.grid,
+                      grid_max=max(0, args.grid_max))
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, weight_decay=args.weight_decay,
                        warmup=args.warmup, clip=args.clip, bf16=args.bf16, seed=args.seed,
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,
-                       keep_steps=keep, threads=args.threads, workers=max(0, args.workers))
+                       keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
+                       time_budget_s=max(0.0, args.time_budget) * 60.0)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress)

@@ -475,3 +475,88 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
     if main_proc:
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+# --------------------------------------------------------------------------------------------
+# export of the shipped weights
+
+
+def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "") -> dict[str, Any]:
+    """Copy a run's checkpoint (weights only) to `dest`/seurat.pt with config.json and MODEL_CARD.md."""
+    run, dest = Path(run), Path(dest)
+    src = run / which
+    if not src.is_file():
+        raise ValueError(f"{src} does not exist")
+    ck = load_checkpoint(src)
+    slim = {k: ck[k] for k in ("model", "config", "data", "train", "step", "extra") if k in ck}
+    dest.mkdir(parents=True, exist_ok=True)
+    tmp = dest / "seurat.pt.tmp"
+    torch.save(slim, tmp)
+    os.replace(tmp, dest / "seurat.pt")
+    rows = read_jsonl(run / "log.jsonl")
+    vals = [r for r in rows if r.get("kind") == "val"]
+    trains = [r for r in rows if r.get("kind") == "train"]
+    elapsed = max([r.get("elapsed", 0.0) for r in rows] or [0.0])
+    nparams = sum(v.numel() for v in ck["model"].values())
+    cfg = {"model": ck["config"], "data": ck.get("data", {}), "train": ck.get("train", {}),
+           "step": int(ck["step"]), "validation": ck.get("extra", {}), "params": int(nparams)}
+    (dest / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
+    m, d, t = ck["config"], ck.get("data", {}), ck.get("train", {})
+    ex = ck.get("extra", {})
+    val_table = "\n".join(
+        f"| {r['step']} | {r['val_q_l1']:.4f} | {r['const_q_l1']:.4f} | {r['val_gain']:.2f} | {r['val_s_l1']:.4f} |"
+        for r in vals)
+    sps = np.median([r["sec_per_step"] for r in trains]) if trains else float("nan")
+    card = f"""# Seurat window model — model card
+
+Checkpoint `seurat.pt`: step {int(ck['step'])} of run `{run.name}` (best validation step), {nparams:,} parameters,
+{(dest / 'seurat.pt').stat().st_size / 1e6:.1f} MB. Load with `model.network.load_model()` (`torch.load(weights_only=True)`).
+
+## Architecture (paper Sec. 3.2-3.4)
+Two-branch trajectory transformer (`two_branch={m['two_branch']}`): hidden {m['hidden']}, L={m['layers']} layers,
+{m['heads']} heads, MLP ratio {m['mlp_ratio']}, {m['iters']} refinement iterations, trained on windows of W={m['window']} frames.
+Supporting branch: temporal attention over the window's frames then spatial attention across supporting points.
+Query branch: temporal attention then cross-attention from each query token (frame t) to the supporting tokens of frame t
+of the previous layer (Eq. 6); queries never attend to each other. Heads regress the log depth ratio of every frame to
+frame 0 of the window (frame 0 is exactly 0) and the positions of occluded points (auxiliary). Each iteration embeds the
+current log-ratio estimate and predicts a correction (detached between iterations, as in CoTracker).
+
+## Embedding
+Positions in pixel-edge coordinates normalised by the longer image side S: p = ((u,v)+0.5 - (w,h)/2)/S. Per frame:
+Fourier features ({m['disp_freqs']} octaves) of the displacement to the window's first frame and of the frame-to-frame
+displacement, the raw displacement, the absolute normalised position and {m['pos_freqs']} octaves of its Fourier
+features (perspective depends on where a point is in the image; lets attention find neighbours), visibility, the current
+log-ratio estimate, and a sinusoidal encoding of the frame index inside the window. Hence predictions are invariant to
+the image scale (positions scaled with it) and to where the window lies in the video (no absolute time input).
+
+## Training data
+Synthetic world (`model/synth.py`, tracks-only path), TRAIN split seeds, scenes of {d.get('num_frames')} frames at
+256x256. Windows at random starts; {d.get('num_queries')} query tracks per window; supporting tracks re-chosen at each
+window start from the dense tracks, nearest to the centre of each cell of a G x G grid (G drawn per window from
+[{d.get('grid')}, {max(d.get('grid', 0), d.get('grid_max', 0))}]; inference uses 24). Inputs: with p={d.get('p_tracker')}
+the scene's simulated tracker output, else the ground-truth tracks plus jitter/drift/visibility-flip augmentation;
+occluded positions replaced by the last visible position (before the first visible frame: the first visible position).
+Targets: true log depth ratio to the window's first frame (supports), and for queries to the query's first visible frame
+when it starts inside the window (what chaining does at inference).
+
+## Optimisation
+Window-wise L1 on log ratios of queries and supports (Eq. 8), summed over iterations with weight
+{t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}).
+AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} warm-up steps then linear decay to 0
+(by steps or by the wall-time budget of {t.get('time_budget_s', 0) / 60:.0f} min, whichever ends first), grad clip
+{t.get('clip')}, batch {t.get('batch')}, bf16={t.get('bf16')}, {t.get('threads')} CPU thread(s).
+{len(trains) and trains[-1]['step']} steps in {elapsed / 60:.1f} min on a shared 2-core CPU (median {sps:.2f} s/step).
+
+## Validation (VALIDATION split, {t.get('val_scenes')} scenes x {t.get('val_per_scene')} windows, simulated tracker, 24x24 grid)
+Mean |log ratio error| per window frame of query tracks; "constant depth" predicts ratio 1.
+
+| step | model (queries) | constant depth | gain | model (supports) |
+|---|---|---|---|---|
+{val_table}
+
+Shipped checkpoint: queries {ex.get('val_q_l1', float('nan')):.4f} vs constant depth {ex.get('const_q_l1', float('nan')):.4f}
+(x{ex.get('val_gain', float('nan')):.2f}).
+{notes}
+"""
+    (dest / "MODEL_CARD.md").write_text(card)
+    return cfg

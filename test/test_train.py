@@ -113,6 +113,13 @@ def test_train_resume_checkpoints(tmp_path):
     net, cfg = load_model(out / "best.pt")
     assert cfg == TINY
     assert load_checkpoint(out / "last.pt")["step"] == 6
+    from model.train import export_weights
+
+    cfg_exp = export_weights(out, tmp_path / "weights")
+    assert (tmp_path / "weights" / "MODEL_CARD.md").read_text().count("| ") > 5
+    assert json.loads((tmp_path / "weights" / "config.json").read_text())["step"] == cfg_exp["step"]
+    net2, _ = load_model(tmp_path / "weights" / "seurat.pt")
+    assert "optim" not in torch.load(tmp_path / "weights" / "seurat.pt", weights_only=True)
 
 
 DDP_SCRIPT = textwrap.dedent("""

@@ -60,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--export", metavar="DIR", default=None,
+                   help="do not train: copy OUT/best.pt (weights only) to DIR/seurat.pt with config.json and MODEL_CARD.md")
+    p.add_argument("--export-which", default="best.pt", help="checkpoint of OUT to export (default best.pt)")
 
 
 def _model_config(args):
@@ -91,6 +94,16 @@ def _model_config(args):
 
 def run(args) -> int:
     import torch
+
+    if args.export:
+        from model.train import export_weights
+
+        try:
+            cfg = export_weights(Path(args.out), Path(args.export), which=args.export_which)
+        except (ValueError, OSError, KeyError, RuntimeError) as exc:
+            raise SeuratError(f"export failed: {exc}") from exc
+        print(f"exported step {cfg['step']} of {args.out} to {args.export}/seurat.pt")
+        return 0
 
     from model.data import DataConfig
     from model.train import TrainConfig, train

@@ -138,8 +138,9 @@ DDP_SCRIPT = textwrap.dedent("""
     out = {out!r}
     s = train(out, cfg, d, t, make_scene=make, train_seeds=np.arange(20), val_seeds=np.arange(2), progress=False)
     import torch.distributed as dist
-    print(json.dumps({{"rank": dist.get_rank(), "world": dist.get_world_size(), "step": s["step"],
-                      "checksum": s["param_checksum"]}}))
+    with open(os.path.join(out, "rank%d.json" % dist.get_rank()), "w") as f:
+        json.dump({{"rank": dist.get_rank(), "world": dist.get_world_size(), "step": s["step"],
+                   "checksum": s["param_checksum"]}}, f)
     dist.destroy_process_group()
 """)
 
@@ -154,7 +155,7 @@ def test_ddp_two_processes_gloo(tmp_path):
                        capture_output=True, text=True, timeout=180, env=env,
                        cwd=str(Path(__file__).resolve().parents[1]))
     assert r.returncode == 0, r.stderr[-3000:]
-    rows = [json.loads(x) for x in r.stdout.splitlines() if x.startswith("{")]
+    rows = [json.loads((out / f"rank{k}.json").read_text()) for k in (0, 1)]
     assert sorted(x["rank"] for x in rows) == [0, 1]
     assert all(x["world"] == 2 and x["step"] == 4 for x in rows)
     assert rows[0]["checksum"] == rows[1]["checksum"]           # gradients were all-reduced

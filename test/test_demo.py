@@ -21,7 +21,7 @@ SMALL = ["--frames", "12", "--size", "96", "--queries", "32", "--quiet"]
 
 def _check_demo_dir(out: Path, stdout: str) -> dict:
     for name in ("input.mcap", "replay.mcap", "eval.json", "compare.json", "depth_over_time.png", "tracks_3d.png",
-                 "tracks.mp4", "tracks_last.png", "compare.png"):
+                 "tracks.mp4", "tracks_last.png", "compare.png", "summary.json"):
         assert (out / name).is_file(), name
         assert str(out / name) in stdout                                # printed where they are
     for png in out.glob("*.png"):

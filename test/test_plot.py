@@ -158,7 +158,10 @@ def test_plot_video_bag_with_depth(replays, capsys):
     assert main(["plot", str(replays["rep"]), "--input", str(replays["tracked"]), "--out", str(out)]) == 0
     printed = capsys.readouterr().out.split()
     names = sorted(p.split("/")[-1] for p in printed)
-    assert names == ["depth_over_time.png", "tracks.mp4", "tracks_3d.png", "tracks_last.png"]
+    assert names == ["depth_over_time.png", "summary.json", "tracks.mp4", "tracks_3d.png", "tracks_last.png"]
+    import json
+    summ = json.loads((out / "summary.json").read_text())
+    assert summ["frames"] == 12 and summ["tracks"] >= 20 and summ["all_ratios_finite"]
     for p in printed:
         if p.endswith(".png"):
             _png_ok(p)
@@ -176,8 +179,7 @@ def test_plot_video_bag_with_depth(replays, capsys):
     ids = preds.ids[:2].tolist()
     paths = make_plots(replays["rep"], replays["dir"] / "pics2", replays["tracked"], track_ids=ids, video=False,
                        progress=False)
-    assert [p.name for p in paths] == ["depth_over_time.png", "tracks_3d.png", "tracks_last.png"] or \
-        [p.name for p in paths] == ["depth_over_time.png", "tracks_3d.png"]
+    assert [p.name for p in paths] == ["depth_over_time.png", "tracks_3d.png", "summary.json"]
     with pytest.raises(SeuratError, match="not in"):
         make_plots(replays["rep"], replays["dir"] / "pics3", replays["tracked"], track_ids=[123456789],
                    video=False, progress=False)
@@ -190,9 +192,10 @@ def test_plot_synthetic_with_truth_and_no_points(replays, capsys):
     assert main(["plot", str(replays["syn_rep"]), "--input", str(replays["syn"]), "--out", str(out),
                  "--color-by", "time"]) == 0
     printed = capsys.readouterr().out.split()
-    assert sorted(p.split("/")[-1] for p in printed) == ["depth_over_time.png", "tracks_3d.png"]   # no /image
+    assert sorted(p.split("/")[-1] for p in printed) == ["depth_over_time.png", "summary.json", "tracks_3d.png"]
     for p in printed:
-        _png_ok(p)
+        if p.endswith(".png"):
+            _png_ok(p)
 
 
 def test_choose_tracks_prefers_long_varying_tracks():

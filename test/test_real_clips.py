@@ -31,7 +31,7 @@ def test_real_clip_track_replay_plot(tmp_path, capsys):
     assert main(["replay", str(tracked), str(rep), "--no-progress"]) == 0
     assert main(["plot", str(rep), "--input", str(tracked), "--out", str(pics)]) == 0
     printed = capsys.readouterr().out
-    for name in ("depth_over_time.png", "tracks_3d.png", "tracks.mp4", "tracks_last.png"):
+    for name in ("depth_over_time.png", "tracks_3d.png", "tracks.mp4", "tracks_last.png", "summary.json"):
         assert (pics / name).is_file() and str(pics / name) in printed
 
     inp = read_contract_bag(tracked, ["/camera_info", "/tracks"])

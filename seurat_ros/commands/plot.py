@@ -7,11 +7,13 @@ Writes into DIR (and prints each path):
 - `tracks_3d.png`        the lifted tracks in the optical frame (`/points`; without it each track
                           is drawn at ratio x 1 m, a relative picture);
 - `tracks.mp4`           the input video with the tracks drawn, coloured by depth ratio
-                          (<1 approaching, >1 receding), and `tracks_last.png`, its last frame.
+                          (<1 approaching, >1 receding), and `tracks_last.png`, its last frame;
+- `summary.json`         the numbers: tracks, and quantiles of each track's last visible ratio.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -200,6 +202,25 @@ def stream_input(path: str, preds: Any, out_dir: Path, with_video: bool, max_rat
     return InputStream(K=K, lift_z=lift, video=video, snapshot=snapshot)
 
 
+def ratio_summary(preds: Any) -> dict:
+    """Numbers behind the pictures: per track, the ratio at its last visible published frame."""
+    T, N = preds.ratio.shape
+    ok = np.isfinite(preds.ratio) & preds.visible                         # (T, N)
+    has = ok.any(axis=0)
+    last = T - 1 - np.argmax(ok[::-1], axis=0)                            # (N,)
+    r = preds.ratio[last[has], np.flatnonzero(has)].astype(np.float64)
+    span = (last - np.argmax(ok, axis=0))[has]
+    out = {"frames": int(T), "tracks": int(N), "tracks_with_ratio": int(has.sum()),
+           "mean_track_frames": float(span.mean() + 1) if len(span) else 0.0}
+    if len(r):
+        q = np.quantile(r, [0.1, 0.25, 0.5, 0.75, 0.9])
+        out.update({"last_ratio_quantiles_10_25_50_75_90": [float(x) for x in q],
+                    "fraction_receding_gt_1.05": float((r > 1.05).mean()),
+                    "fraction_approaching_lt_0.95": float((r < 0.95).mean()),
+                    "all_ratios_finite": bool(np.isfinite(preds.ratio[np.isfinite(preds.uv[..., 0])]).all())})
+    return out
+
+
 def make_plots(replayed: str | Path, out_dir: str | Path, input_bag: str | Path | None = None,
                gt_bag: str | Path | None = None, track_ids: list[int] | None = None,
                num_tracks: int = DEFAULT_NUM_TRACKS, color_by: str = "track", max_ratio: float = 2.0,
@@ -274,6 +295,11 @@ def make_plots(replayed: str | Path, out_dir: str | Path, input_bag: str | Path 
         written.append(plot_tracks_3d(out_dir / "tracks_3d.png", tracks3d, color_by=color_by, title=title3))
     if stream is not None:
         written += [p for p in (stream.video, stream.snapshot) if p is not None]
+    summary = out_dir / "summary.json"
+    tmp = summary.with_name(".summary.json.tmp")
+    tmp.write_text(json.dumps(ratio_summary(preds), indent=2))
+    tmp.replace(summary)
+    written.append(summary)
     return written
 
 

@@ -10,7 +10,8 @@ A training sample is one window of W frames of one scene, cut at a random start 
   partition, the one visible at the window's first frame nearest to the cell centre
   (`model.windows.select_support_grid`); cells without one are filled by repeating chosen
   tracks so that a batch has a fixed M;
-* targets: the true log depth of every frame minus the log depth at the reference frame.
+* targets: the true log depth of every frame minus the log depth at the reference frame, scored
+  only where the true track is alive (in front of the camera, not ended) and depth >= MIN_DEPTH.
   Supports: reference = window frame 0. Queries: reference = max(0, first visible frame - s),
   i.e. a query that starts inside the window is scored from its first frame on, relative to
   that frame — what chaining does at inference (its ratio is 1 at its first frame); the loss
@@ -28,6 +29,9 @@ import numpy as np
 import torch
 
 from model.scene import Scene, Tracks
+
+
+MIN_DEPTH = 0.1   # metres: targets closer than this (or of frames where the true track is not alive) are not scored
 
 
 @dataclass
@@ -188,6 +192,8 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
         q_uv, q_vis = augment_tracks(q_uv, q_vis, rng, cfg, protect_first=False)
         q_vis &= (np.arange(s, e)[:, None] >= first[None, qi])
     ld, ok = log_depth(scene.query_depth[s:e, qi])                              # (W, N)
+    ok &= np.asarray(scene.query_gt.alive[s:e, qi], dtype=bool)                 # the point exists there
+    ok &= np.asarray(scene.query_depth[s:e, qi]) >= MIN_DEPTH
     ref = np.clip(first[qi] - s, 0, w - 1)                                      # (N,)
     ok_ref = np.take_along_axis(ok, ref[None, :], axis=0)[0]                    # (N,)
     q_mask = ok & ok_ref[None, :] & (np.arange(w)[:, None] >= ref[None, :])
@@ -210,6 +216,8 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
     if not use_tracker:
         s_uv, s_vis = augment_tracks(s_uv, s_vis, rng, cfg, protect_first=True)
     ld, ok = log_depth(scene.support_depth[s:e, si])
+    ok &= np.asarray(scene.support_gt.alive[s:e, si], dtype=bool)
+    ok &= np.asarray(scene.support_depth[s:e, si]) >= MIN_DEPTH
     s_mask = ok & ok[:1]
     s_gt = np.asarray(scene.support_gt.uv[s:e, si], dtype=np.float32)
     s_occ = ~np.asarray(scene.support_gt.vis[s:e, si], dtype=bool) & np.isfinite(s_gt).all(-1)

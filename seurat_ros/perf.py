@@ -1,0 +1,886 @@
+"""`seurat perf`: the speed benchmark (model latency, FLOPs and efficiency, replay throughput,
+live-node latency over DDS, memory growth). All numbers come from one run on this machine.
+
+Sections (each a pure-ish function returning plain dicts, so the JSON is the table):
+  latency   per-window latency of the window predictor for N query tracks (W frames, a
+            grid x grid supporting grid, every refinement iteration), float32 and bfloat16
+            autocast, the shipped `WindowPredictor` and `model.fast_infer.FastWindowPredictor`
+  flops     matmul FLOPs of one window, analytic (from the config) and counted
+            (`torch.utils.flop_counter.FlopCounterMode`), achieved GFLOP/s, fraction of a
+            large matmul's GFLOP/s in the same dtype
+  replay    frames/s of `seurat replay` on a 30 Hz `seurat synth` bag (support from
+            /support_tracks; and LK-tracked from /image)
+  node      the `lifter` node's stamp-to-receipt latency over DDS at 30 Hz
+  memory    peak RSS and RSS growth of the pipeline over a long looped synthetic stream
+
+Shapes: N queries, M = grid^2 supporting tracks, W window frames, C hidden, H heads.
+"""
+from __future__ import annotations
+
+import math
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from seurat_ros.errors import SeuratError
+
+SECTIONS: tuple[str, ...] = ("latency", "flops", "replay", "node", "memory")
+DTYPES: tuple[str, ...] = ("float32", "bfloat16")
+PREDICTORS: tuple[str, ...] = ("shipped", "fast")
+MAX_QUERIES = 1 << 17          # per window, checked before allocating the synthetic window
+MAX_FRAMES = 1_000_000
+
+
+# ============================================================================ options
+@dataclass
+class PerfOptions:
+    queries: tuple[int, ...] = (1, 10, 100, 1000, 10000)
+    dtypes: tuple[str, ...] = DTYPES
+    predictors: tuple[str, ...] = PREDICTORS
+    sections: tuple[str, ...] = SECTIONS
+    window: int = 8
+    grid: int = 24
+    iters: int | None = None          # None: the checkpoint's own
+    repeats: int = 20                 # timed windows per configuration (after warm-up)
+    warmup: int = 3
+    threads: int = 2
+    chunk: int = 4096                 # query chunk of the fast predictor (shipped: its default)
+    matmul_size: int = 4096
+    matmul_repeats: int = 5
+    flops_queries: int = 1000         # N of the efficiency row
+    replay_frames: int = 120
+    replay_queries: int = 1000
+    image_size: int = 256
+    node_frames: int = 150
+    node_queries: int = 1000
+    mem_frames: int = 10000
+    mem_first: int = 1000             # RSS reference frame
+    mem_queries: int = 1000
+    checkpoint: str | None = None
+    progress: bool = True
+    workdir: str | None = None        # where bags go (default: a temporary directory)
+
+    @classmethod
+    def quick(cls, **kw: Any) -> "PerfOptions":
+        base = dict(queries=(1, 100, 1000), repeats=3, warmup=1, matmul_size=2048, matmul_repeats=3,
+                    replay_frames=32, node_frames=60, mem_frames=1500, mem_first=300)
+        base.update(kw)
+        return cls(**base)
+
+    def validate(self) -> None:
+        """SeuratError with a one-line reason for unusable options."""
+        checks = [
+            (len(self.queries) > 0 and all(1 <= q <= MAX_QUERIES for q in self.queries),
+             f"--queries must be in 1..{MAX_QUERIES}"),
+            (all(d in DTYPES for d in self.dtypes) and self.dtypes, f"--dtypes must be from {', '.join(DTYPES)}"),
+            (all(p in PREDICTORS for p in self.predictors) and self.predictors,
+             f"--predictors must be from {', '.join(PREDICTORS)}"),
+            (all(s in SECTIONS for s in self.sections) and self.sections,
+             f"--sections must be from {', '.join(SECTIONS)}"),
+            (2 <= self.window <= 64, "--window must be in 2..64"),
+            (1 <= self.grid <= 128, "--grid must be in 1..128"),
+            (self.iters is None or 1 <= self.iters <= 16, "--iters must be in 1..16"),
+            (1 <= self.repeats <= 10000 and 0 <= self.warmup <= 1000, "--repeats >= 1 and --warmup >= 0"),
+            (1 <= self.threads <= 256, "--threads must be in 1..256"),
+            (1 <= self.chunk <= MAX_QUERIES, f"--chunk must be in 1..{MAX_QUERIES}"),
+            (16 <= self.matmul_size <= 16384, "--matmul-size must be in 16..16384"),
+            (1 <= self.flops_queries <= MAX_QUERIES, f"--flops-queries must be in 1..{MAX_QUERIES}"),
+            (self.window <= self.replay_frames <= MAX_FRAMES, "--replay-frames must be >= --window"),
+            (1 <= self.replay_queries <= 4096 and 1 <= self.node_queries <= 4096 and 1 <= self.mem_queries <= 4096,
+             "query counts of replay/node/memory must be in 1..4096 (the pipeline's max_tracks)"),
+            (32 <= self.image_size <= 4096, "--image-size must be in 32..4096"),
+            (self.window <= self.node_frames <= MAX_FRAMES, "--node-frames must be >= --window"),
+            (1 <= self.mem_first < self.mem_frames <= MAX_FRAMES, "need 1 <= --mem-first < --mem-frames"),
+        ]
+        for ok, why in checks:
+            if not ok:
+                raise SeuratError(why)
+
+
+# ============================================================================ small pure helpers
+def percentile_stats(seconds: Sequence[float]) -> dict[str, float]:
+    """Median / p90 / min / max (milliseconds) of timings in seconds."""
+    a = np.asarray(seconds, dtype=np.float64) * 1e3
+    if a.size == 0:
+        return {"median_ms": math.nan, "p90_ms": math.nan, "min_ms": math.nan, "max_ms": math.nan, "n": 0}
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),
+            "min_ms": float(a.min()), "max_ms": float(a.max()), "n": int(a.size)}
+
+
+def fit_linear(n: Sequence[float], t: Sequence[float]) -> tuple[float, float]:
+    """Least-squares t = fixed + per_item * n (weighted by 1/t so small and large N both count).
+
+    Returns (fixed, per_item) in the units of t; (t[0], 0) for a single point."""
+    x = np.asarray(n, dtype=np.float64)
+    y = np.asarray(t, dtype=np.float64)
+    if x.size == 0:
+        return math.nan, math.nan
+    if x.size == 1 or np.ptp(x) == 0:
+        return float(y.mean()), 0.0
+    w = 1.0 / np.maximum(y, 1e-12)                                   # relative error
+    A = np.stack([np.ones_like(x), x], axis=1) * w[:, None]
+    coef, *_ = np.linalg.lstsq(A, y * w, rcond=None)
+    return float(coef[0]), float(coef[1])
+
+
+def synthetic_window(n: int, m: int, w: int, height: int, width: int, seed: int = 0
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Random smooth tracks of one window: q_uv (N, W, 2), q_vis (N, W), s_uv (M, W, 2), s_vis (M, W)."""
+    if not (0 <= n <= MAX_QUERIES and 1 <= m <= MAX_QUERIES and 1 <= w <= 64):
+        raise SeuratError(f"window of {n} queries, {m} supports, {w} frames is out of range")
+    rng = np.random.default_rng(seed)
+
+    def tracks(k: int) -> tuple[np.ndarray, np.ndarray]:
+        start = rng.random((k, 1, 2)) * np.array([width - 1, height - 1])          # (K, 1, 2)
+        walk = np.cumsum(rng.normal(0.0, 1.5, (k, w, 2)), axis=1)                  # (K, W, 2)
+        uv = np.clip(start + walk, 0, [width - 1, height - 1]).astype(np.float32)
+        vis = rng.random((k, w)) > 0.1
+        return uv, vis
+
+    q_uv, q_vis = tracks(n)
+    s_uv, s_vis = tracks(m)
+    return q_uv, q_vis, s_uv, s_vis
+
+
+def load_average() -> list[float]:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return []
+
+
+def rss_mb(pid: int | None = None) -> float:
+    """Current resident set size (MiB) of a process (default: this one), from /proc."""
+    return _proc_status_mb("VmRSS", pid)
+
+
+def peak_rss_mb(pid: int | None = None) -> float:
+    """Peak resident set size (MiB): VmHWM from /proc (getrusage for this process as fallback)."""
+    v = _proc_status_mb("VmHWM", pid)
+    if math.isnan(v) and pid is None:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return v
+
+
+def _proc_status_mb(key: str, pid: int | None) -> float:
+    path = Path(f"/proc/{pid if pid is not None else 'self'}/status")
+    try:
+        for line in path.read_text().splitlines():
+            if line.startswith(key + ":"):
+                return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return math.nan
+
+
+def machine_info(threads: int) -> dict[str, Any]:
+    import torch
+
+    flags = ""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        pass
+    model = next((ln.split(":", 1)[1].strip() for ln in flags.splitlines() if ln.startswith("model name")), platform.processor())
+    return {"cpu": model, "cpus_online": os.cpu_count(), "torch_threads": threads, "torch": torch.__version__,
+            "python": platform.python_version(), "amx_bf16": "amx_bf16" in flags, "avx512f": "avx512f" in flags,
+            "load_average_start": load_average()}
+
+
+# ============================================================================ the model under test
+@dataclass
+class ModelUnderTest:
+    net: Any
+    cfg: Any
+    source: str                   # "checkpoint PATH", "shipped", or "random init (preset cpu)"
+    checkpoint: Path              # a file `load_model` reads (random init: written to the workdir)
+
+
+def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTest:
+    """The given checkpoint, else the shipped weights, else a random `cpu`-preset model (speed does
+    not depend on the weight values) saved to workdir so replay and the node can load it."""
+    import torch
+
+    from model.network import DEFAULT_WEIGHTS, PRESETS, SeuratNet, load_model
+
+    if checkpoint is not None:
+        if not Path(checkpoint).is_file():
+            raise SeuratError(f"checkpoint {checkpoint}: no such file")
+        try:
+            net, cfg = load_model(checkpoint)
+        except (ValueError, RuntimeError) as exc:
+            raise SeuratError(f"cannot load checkpoint {checkpoint}: {exc}") from None
+        return ModelUnderTest(net, cfg, f"checkpoint {checkpoint}", Path(checkpoint))
+    if DEFAULT_WEIGHTS.is_file():
+        net, cfg = load_model(None)
+        return ModelUnderTest(net, cfg, "shipped", DEFAULT_WEIGHTS)
+    cfg = PRESETS["cpu"]
+    torch.manual_seed(0)
+    net = SeuratNet(cfg).eval()
+    path = workdir / "random_cpu_preset.pt"
+    torch.save({"model": net.state_dict(), "config": cfg.to_dict()}, path)
+    return ModelUnderTest(net, cfg, "random init (preset cpu; no shipped weights)", path)
+
+
+def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: int) -> Any:
+    from model.fast_infer import FastWindowPredictor
+    from model.windows import WindowPredictor
+
+    bf16 = dtype == "bfloat16"
+    if kind == "shipped":
+        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters)
+    if kind == "fast":
+        return FastWindowPredictor(net, device="cpu", bf16=bf16, iters=iters, chunk=chunk)
+    raise SeuratError(f"unknown predictor {kind!r}")
+
+
+# ============================================================================ latency
+def time_calls(fn: Callable[[], Any], repeats: int, warmup: int) -> list[float]:
+    """Seconds of `repeats` calls of fn after `warmup` untimed calls."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> dict[str, Any]:
+    """Per-window latency rows for every (predictor, dtype, N), the support-only cost of the fast
+    path, and the fitted fixed + per-query cost."""
+    import torch
+
+    from model.fast_infer import encode_support, supports_fast_path
+
+    h = w_img = opt.image_size
+    m = opt.grid * opt.grid
+    rows: list[dict[str, Any]] = []
+    fits: dict[str, dict[str, float]] = {}
+    support: dict[str, dict[str, float]] = {}
+    for dtype in opt.dtypes:
+        if "fast" in opt.predictors and supports_fast_path(mut.net):
+            _q, _qv, s_uv, s_vis = synthetic_window(1, m, opt.window, h, w_img, seed=1)
+            s_t, sv_t = torch.from_numpy(s_uv)[None], torch.from_numpy(s_vis)[None]
+            hw = torch.tensor([[float(h), float(w_img)]])
+
+            def enc() -> Any:
+                with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bfloat16"):
+                    return encode_support(mut.net, s_t, sv_t, hw, opt.iters)
+            support[dtype] = percentile_stats(time_calls(enc, opt.repeats, opt.warmup))
+        for kind in opt.predictors:
+            pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
+            med = []
+            for n in opt.queries:
+                q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, opt.window, h, w_img, seed=n)
+                reps = opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
+                ts = time_calls(lambda: pred.predict(q_uv, q_vis, s_uv, s_vis, h, w_img), reps, opt.warmup)
+                st = percentile_stats(ts)
+                rows.append({"predictor": kind, "dtype": dtype, "queries": n, "support": m, "window": opt.window,
+                             **st})
+                med.append(st["median_ms"])
+                if bar is not None:
+                    bar.set_postfix_str(f"{kind} {dtype} N={n}: {st['median_ms']:.1f} ms")
+                    bar.update(1)
+            fixed, per = fit_linear(opt.queries, med)
+            fits[f"{kind}/{dtype}"] = {"fixed_ms": fixed, "per_query_us": per * 1e3}
+    for r in rows:
+        f = fits[f"{r['predictor']}/{r['dtype']}"]
+        r["fit_ms"] = f["fixed_ms"] + f["per_query_us"] * 1e-3 * r["queries"]
+    return {"rows": rows, "fit": fits, "support_only": support,
+            "iters": opt.iters or mut.cfg.iters, "chunk_fast": opt.chunk}
+
+
+# ============================================================================ FLOPs
+def _linear_flops(tokens: int, fan_in: int, fan_out: int) -> int:
+    return 2 * tokens * fan_in * fan_out
+
+
+def block_flops(cfg: Any, seqs: int, lq: int, lk: int | None = None, kv: bool = True) -> dict[str, int]:
+    """Matmul FLOPs of one transformer block on `seqs` sequences of lq tokens (self-attention when
+    lk is None; else cross-attention to lk context tokens; kv=False: context keys/values given)."""
+    c = cfg.hidden
+    hid = int(c * cfg.mlp_ratio)
+    tq = seqs * lq
+    lk_ = lq if lk is None else lk
+    lin = _linear_flops(tq, c, c) * 2                                     # q, proj
+    if kv:
+        lin += _linear_flops(seqs * lk_, c, 2 * c)                        # k, v
+    mlp = _linear_flops(tq, c, hid) + _linear_flops(tq, hid, c)
+    attn = 2 * (2 * seqs * lq * lk_ * c)                                  # QK^T and AV over all heads
+    return {"linear": lin + mlp, "attention": attn}
+
+
+def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, path: str = "forward") -> dict[str, int]:
+    """Analytic matmul FLOPs of one window (B = 1) by branch and component.
+
+    path "forward": `SeuratNet.forward` on all N queries at once; "fast":
+    `model.fast_infer` (support once, cached cross keys/values, last support layer and the query
+    position head skipped). Elementwise work (norms, GELU, softmax, Fourier features) is not
+    counted, as in `FlopCounterMode`."""
+    it = cfg.iters if iters is None else int(iters)
+    c, L = cfg.hidden, cfg.layers
+    out: dict[str, int] = {}
+
+    def add(key: str, v: int) -> None:
+        out[key] = out.get(key, 0) + int(v)
+
+    emb = lambda tok: _linear_flops(tok, cfg.in_features, c) + _linear_flops(tok, c, c)  # noqa: E731
+    heads = lambda tok, k: _linear_flops(tok, c, k)  # noqa: E731
+    if not cfg.two_branch:
+        k = n + m
+        for _ in range(it):
+            add("joint/embed", emb(k * w))
+            for _l in range(L):
+                for part, v in block_flops(cfg, k, w).items():
+                    add(f"joint/temporal_{part}", v)
+                for part, v in block_flops(cfg, w, k).items():
+                    add(f"joint/spatial_{part}", v)
+            add("joint/heads", heads(k * w, 1) + heads(k * w, 2))
+        return out
+    fast = path == "fast"
+    for i in range(it):
+        last = i == it - 1
+        add("support/embed", emb(m * w))
+        for l in range(L):
+            if fast and last and l == L - 1:
+                break
+            for part, v in block_flops(cfg, m, w).items():
+                add(f"support/temporal_{part}", v)
+            for part, v in block_flops(cfg, w, m).items():
+                add(f"support/spatial_{part}", v)
+        if not (fast and last):
+            add("support/heads", heads(m * w, 1) + heads(m * w, 2))
+        for l in range(L):
+            # cross: keys/values of the support tokens; once per window and layer either way (B=1)
+            if n > 0 or fast:
+                add("support/cross_kv", _linear_flops(m * w, c, 2 * c))
+        if n == 0:
+            continue
+        add("query/embed", emb(n * w))
+        for l in range(L):
+            for part, v in block_flops(cfg, n, w).items():
+                add(f"query/temporal_{part}", v)
+            for part, v in block_flops(cfg, w, n, lk=m, kv=False).items():
+                add(f"query/cross_{part}", v)
+        add("query/heads", heads(n * w, 1) + (0 if fast else heads(n * w, 2)))
+    return out
+
+
+def counted_flops(net: Any, n: int, m: int, w: int, iters: int | None, path: str) -> int:
+    """Matmul FLOPs of one window counted by `torch.utils.flop_counter.FlopCounterMode` (the CPU
+    flash-attention kernel registered with the same formula as the CUDA ones)."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
+
+    from model.fast_infer import encode_support, predict_queries
+
+    q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, w, 256, 256, seed=7)
+    qu, qv = torch.from_numpy(q_uv)[None], torch.from_numpy(q_vis)[None]
+    su, sv = torch.from_numpy(s_uv)[None], torch.from_numpy(s_vis)[None]
+    hw = torch.tensor([[256.0, 256.0]])
+
+    def cpu_flash(query_shape, key_shape, value_shape, *_a, out_shape=None, **_kw) -> int:  # noqa: ANN001
+        return sdpa_flop_count(query_shape, key_shape, value_shape)
+
+    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_flash}
+    with torch.inference_mode(), FlopCounterMode(display=False, custom_mapping=mapping) as fc:
+        if path == "fast":
+            predict_queries(net, qu, qv, encode_support(net, su, sv, hw, iters))
+        else:
+            net(qu, qv, su, sv, hw, iters=iters)
+    return int(fc.get_total_flops())
+
+
+def matmul_ceiling(dtype: str, size: int, repeats: int) -> dict[str, float]:
+    """GFLOP/s of a size x size x size matmul in dtype (median of repeats after one warm-up)."""
+    import torch
+
+    dt = torch.bfloat16 if dtype == "bfloat16" else torch.float32
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(size, size, generator=g).to(dt)
+    b = torch.randn(size, size, generator=g).to(dt)
+    ts = time_calls(lambda: torch.mm(a, b), repeats, 1)
+    med = float(np.median(ts))
+    return {"size": size, "median_s": med, "gflops": 2.0 * size ** 3 / med / 1e9}
+
+
+def flops_section(mut: ModelUnderTest, opt: PerfOptions, latency: dict[str, Any] | None) -> dict[str, Any]:
+    n, m, w = opt.flops_queries, opt.grid * opt.grid, opt.window
+    iters = opt.iters or mut.cfg.iters
+    out: dict[str, Any] = {"queries": n, "support": m, "window": w, "iters": iters, "paths": {}}
+    for path in ("forward", "fast"):
+        parts = window_flops(mut.cfg, n, m, w, iters, path)
+        total = sum(parts.values())
+        counted = counted_flops(mut.net, n, m, w, iters, path) if (path == "forward" or mut.cfg.two_branch) else None
+        out["paths"][path] = {"analytic_gflop": total / 1e9, "counted_gflop": None if counted is None else counted / 1e9,
+                              "relative_difference": None if not counted else (total - counted) / counted,
+                              "by_component_gflop": {k: v / 1e9 for k, v in sorted(parts.items())}}
+    # per query and fixed (support) part of the fast path
+    f0 = sum(window_flops(mut.cfg, 0, m, w, iters, "fast").values())
+    f1 = sum(window_flops(mut.cfg, 1, m, w, iters, "fast").values())
+    out["fast_fixed_gflop"] = f0 / 1e9
+    out["fast_per_query_mflop"] = (f1 - f0) / 1e6
+    ceil = {}
+    for dtype in opt.dtypes:
+        ceil[dtype] = matmul_ceiling(dtype, opt.matmul_size, opt.matmul_repeats)
+    out["matmul"] = ceil
+    shipped_chunk = int(make_predictor("shipped", mut.net, "float32", opt.iters, opt.chunk).chunk)
+    out["shipped_chunk"] = shipped_chunk
+    eff = []
+    for row in (latency or {}).get("rows", []):
+        if row["queries"] != n:
+            continue
+        path = "fast" if row["predictor"] == "fast" else "forward"
+        # the shipped predictor runs the full forward (support included) once per query chunk
+        chunks = 1 if path == "fast" else math.ceil(n / shipped_chunk)
+        work = (sum(window_flops(mut.cfg, math.ceil(n / chunks), m, w, iters, path).values()) * chunks
+                if path == "forward" else sum(window_flops(mut.cfg, n, m, w, iters, "fast").values()))
+        gfs = work / (row["median_ms"] / 1e3) / 1e9
+        eff.append({"predictor": row["predictor"], "dtype": row["dtype"], "queries": n,
+                    "executed_gflop": work / 1e9, "gflops": gfs,
+                    "fraction_of_matmul": gfs / ceil[row["dtype"]]["gflops"] if row["dtype"] in ceil else None})
+    out["efficiency"] = eff
+    return out
+
+
+# ============================================================================ replay
+def make_synth_bag(out: Path, frames: int, queries: int, size: int, images: bool, seed: int = 11) -> Path:
+    """`seurat synth OUT --queries N --frames T --rate 30` in a subprocess (the command as users run it)."""
+    cmd = [sys.executable, "-m", "seurat_ros.cli", "synth", str(out), "--seed", str(seed), "--frames", str(frames),
+           "--queries", str(queries), "--size", str(size), "--rate", "30", "--quiet"]
+    if not images:
+        cmd.append("--no-images")
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SeuratError(f"seurat synth failed: {(res.stderr or res.stdout).strip().splitlines()[-1:]}")
+    return out
+
+
+def replay_once(bag: Path, out: Path, make_lifter: Callable[[], Any], use_support: bool, window: int,
+                grid: int) -> dict[str, Any]:
+    """`seurat replay`'s `replay()` over bag; support from /support_tracks, or (use_support False)
+    the topic left out so the pipeline tracks the supporting grid on /image with LK."""
+    from seurat_ros.bagio import BagWriter, open_bag
+    from seurat_ros.commands.replay import INPUTS, replay
+    from seurat_ros.pipeline import PipelineConfig
+
+    cfg = PipelineConfig(window=window, stride=window // 2 or 1, support_grid=grid, blocking=True)
+    with open_bag(bag) as reader:
+        topics = {name: default for name, (_o, default, _r) in INPUTS.items() if default in reader.topics}
+        if not use_support:
+            topics.pop("support_tracks", None)
+        elif "support_tracks" not in topics:
+            raise SeuratError(f"{bag} has no /support_tracks")
+        with BagWriter(out) as writer:
+            s = replay(reader, writer, make_lifter, cfg, topics, progress=False)
+    fps = s["frames_out"] / s["seconds"] if s["seconds"] > 0 else math.nan
+    return {"frames_in": s["frames_in"], "frames_out": s["frames_out"], "seconds": s["seconds"], "fps": fps,
+            "support_source": s["support_source"], "skipped": s["skipped"]}
+
+
+def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: Any = None) -> dict[str, Any]:
+    from model.windows import StreamingLifter
+
+    bag = make_synth_bag(workdir / "replay_in", opt.replay_frames, opt.replay_queries, opt.image_size, images=True)
+    rows = []
+    variants = [("support_tracks", True, k, d) for k in opt.predictors for d in opt.dtypes]
+    variants.append(("image (LK)", False, opt.predictors[-1], opt.dtypes[-1]))
+    for i, (source, use_support, kind, dtype) in enumerate(variants):
+        pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
+
+        def make(pred: Any = pred) -> Any:
+            return StreamingLifter(pred, window=opt.window, stride=max(1, opt.window // 2), grid=opt.grid,
+                                   metric="causal")
+        r = replay_once(bag, workdir / f"replay_out_{i}", make, use_support, opt.window, opt.grid)
+        rows.append({"input": source, "predictor": kind, "dtype": dtype, "queries": opt.replay_queries, **r})
+        if bar is not None:
+            bar.set_postfix_str(f"replay {source} {kind} {dtype}: {r['fps']:.1f} fps")
+    return {"bag_frames": opt.replay_frames, "rate_hz": 30.0, "image_size": opt.image_size, "rows": rows}
+
+
+# ============================================================================ the live node over DDS
+def node_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path) -> dict[str, Any]:
+    """Start `lifter` (support from /support_tracks, shipped predictor), publish a synthetic
+    stream at 30 Hz with header.stamp = publish time, and measure receipt time - stamp of every
+    /depth_ratios message (includes the window's inherent W-1 frames of latency)."""
+    import random
+
+    from model.synth import SceneConfig, make_scene
+
+    import msg_adapters as ma
+
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(101, 200)))
+    env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    env["OMP_NUM_THREADS"] = str(opt.threads)
+    env["PYTHONUNBUFFERED"] = "1"
+    for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "RMW_IMPLEMENTATION"):
+        os.environ[k] = env[k]
+    scene = make_scene(5, SceneConfig(num_frames=min(opt.node_frames, 600), num_queries=opt.node_queries,
+                                      height=opt.image_size, width=opt.image_size, render=False))
+    lifter_bin = Path(sys.executable).parent / "lifter"
+    if not lifter_bin.exists():
+        raise SeuratError(f"{lifter_bin} not found (is the package installed?)")
+    log_path = workdir / "lifter.log"
+    args = [str(lifter_bin), "--ros-args", "-p", f"checkpoint:={mut.checkpoint}", "-p", f"window:={opt.window}",
+            "-p", f"stride:={max(1, opt.window // 2)}", "-p", f"support_grid:={opt.grid}",
+            "-p", "qos_reliability:=reliable", "-p", "qos_depth:=100", "-p", "metric:=none",
+            "-p", f"threads:={opt.threads}"]
+    with open(log_path, "wb") as fh:
+        proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, env=env)
+    peak = math.nan
+    try:
+        res = _drive_node(scene, opt, proc, ma)
+        peak = peak_rss_mb(proc.pid)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(2)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
+    if res.get("error"):
+        tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
+        res["lifter_log_tail"] = tail
+    res["lifter_peak_rss_mb"] = peak
+    return res
+
+
+def _drive_node(scene: Any, opt: PerfOptions, proc: subprocess.Popen, ma: Any) -> dict[str, Any]:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import CameraInfo, PointCloud2
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(f"seurat_perf_{os.getpid()}", context=ctx)
+    qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    pubs = {"camera_info": node.create_publisher(CameraInfo, "camera_info", qos),
+            "tracks": node.create_publisher(PointCloud2, "tracks", qos),
+            "support_tracks": node.create_publisher(PointCloud2, "support_tracks", qos)}
+    received: dict[int, float] = {}
+    lock = threading.Lock()
+
+    def on_ratios(msg: Any) -> None:
+        now = time.time_ns()
+        with lock:
+            received.setdefault(ma.stamp_to_ns(msg.header.stamp), now)
+
+    node.create_subscription(PointCloud2, "depth_ratios", on_ratios, qos)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set() and ctx.ok():
+            ex.spin_once(timeout_sec=0.02)
+
+    th = threading.Thread(target=spin, daemon=True)
+    th.start()
+    fac = ma.rclpy_factory()
+    sent: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                return {"error": f"lifter exited with {proc.returncode} before connecting"}
+            if all(p.get_subscription_count() > 0 for p in pubs.values()) and node.count_publishers("depth_ratios"):
+                break
+            time.sleep(0.05)
+        else:
+            return {"error": "lifter did not connect within 120 s"}
+        time.sleep(0.5)
+        period = 1.0 / 30.0
+        t_next = time.monotonic()
+        for i in range(opt.node_frames):
+            t = i % scene.num_frames
+            stamp = time.time_ns()
+            header = fac.header(stamp, "camera_optical")
+            for topic, msg in _frame_msgs(fac, ma, scene, t, header, loop=i // scene.num_frames):
+                pubs[topic].publish(msg)
+            sent.append(stamp)
+            t_next += period
+            time.sleep(max(0.0, t_next - time.monotonic()))
+        # the last frames are final only at the end of the stream: wait for the output to settle
+        t_end = time.monotonic() + 10.0
+        last = -1
+        while time.monotonic() < t_end:
+            with lock:
+                k = len(received)
+            if k == last and k >= len(sent) - opt.window:
+                break
+            last = k
+            time.sleep(1.0)
+    finally:
+        stop.set()
+        th.join(5)
+        ex.shutdown()
+        node.destroy_node()
+        ctx.try_shutdown()
+    with lock:
+        lat = [(received[s] - s) / 1e9 for s in sent if s in received]
+    st = percentile_stats(lat)
+    return {"frames_sent": len(sent), "frames_received": len(lat), "queries": opt.node_queries, "rate_hz": 30.0,
+            "latency": st, "window_latency_floor_ms": _latency_floor_ms(opt.window, max(1, opt.window // 2), 30.0)}
+
+
+def _latency_floor_ms(window: int, stride: int, rate: float) -> dict[str, float]:
+    """Latency a frame waits for its deciding window (frames kS..kS+S-1 are final at frame kS+W-1):
+    W-S frames for the last frame of a stride, W-1 for the first; their mean over a stride."""
+    lo, hi = (window - stride) * 1e3 / rate, (window - 1) * 1e3 / rate
+    return {"min": lo, "max": hi, "mean": (lo + hi) / 2}
+
+
+def _frame_msgs(fac: Any, ma: Any, scene: Any, t: int, header: Any, loop: int = 0) -> list[tuple[str, Any]]:
+    """camera_info, tracks, support_tracks of frame t (ids offset per loop so a looped scene starts new tracks)."""
+    out = [("camera_info", ma.make_camera_info(fac, header, scene.K, scene.width, scene.height))]
+    for topic, tr, off in (("tracks", scene.query, 0), ("support_tracks", scene.support, 0)):
+        uv = tr.uv[t]
+        keep = tr.alive[t] & np.isfinite(uv).all(axis=1)
+        keep &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= scene.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= scene.height - 0.5)
+        ids = (tr.ids[keep].astype(np.int64) + loop * (int(tr.ids.max()) + 1 if tr.ids.size else 0)) % (1 << 32)
+        out.append((topic, ma.make_tracks_cloud(fac, header, ids.astype(np.uint32), uv[keep], tr.vis[t][keep])))
+    return out
+
+
+# ============================================================================ memory
+def memory_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> dict[str, Any]:
+    """Feed a `LifterPipeline` (blocking, support from support_tracks, fast bfloat16 predictor)
+    a looped synthetic stream of `mem_frames` frames; RSS at frame `mem_first` and at the end."""
+    from model.synth import SceneConfig, make_scene
+    from model.windows import StreamingLifter
+
+    import msg_adapters as ma
+    from seurat_ros.pipeline import LifterPipeline, PipelineConfig
+
+    scene = make_scene(9, SceneConfig(num_frames=120, num_queries=opt.mem_queries, height=opt.image_size,
+                                      width=opt.image_size, render=False))
+    kind = opt.predictors[-1]
+    dtype = opt.dtypes[-1]
+    pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
+    lifter = StreamingLifter(pred, window=opt.window, stride=max(1, opt.window // 2), grid=opt.grid, metric="none")
+    outputs = [0]
+
+    def on_output(_out: Any, _fid: str) -> None:
+        outputs[0] += 1
+
+    pipe = LifterPipeline(lifter, PipelineConfig(window=opt.window, stride=max(1, opt.window // 2),
+                                                 support_grid=opt.grid, blocking=True), on_output, lambda *_: None)
+    fac = ma.ROSBAGS
+    stamp0 = 1_700_000_000_000_000_000
+    samples: list[tuple[int, float]] = []
+    t0 = time.perf_counter()
+    try:
+        for i in range(opt.mem_frames):
+            header = fac.header(stamp0 + i * 33_333_333, "camera_optical")
+            for topic, msg in _frame_msgs(fac, ma, scene, i % scene.num_frames, header, loop=i // scene.num_frames):
+                pipe.on_message(topic, msg)
+            if (i + 1) in (opt.mem_first, opt.mem_frames) or (i + 1) % 100 == 0:
+                samples.append((i + 1, rss_mb()))
+            if bar is not None and (i + 1) % 50 == 0:
+                bar.set_postfix_str(f"memory frame {i + 1}/{opt.mem_frames}, RSS {rss_mb():.0f} MiB")
+    finally:
+        pipe.close(flush=True)
+    seconds = time.perf_counter() - t0
+    at = dict(samples)
+    first, last = at[opt.mem_first], at[opt.mem_frames]
+    return {"frames": opt.mem_frames, "queries": opt.mem_queries, "predictor": kind, "dtype": dtype,
+            "rss_mb_at": {str(k): v for k, v in samples}, "rss_first_mb": first, "rss_last_mb": last,
+            "growth": (last - first) / first, "frames_out": outputs[0], "seconds": seconds,
+            "fps": opt.mem_frames / seconds, "peak_rss_mb": peak_rss_mb()}
+
+
+# ============================================================================ targets and the table
+@dataclass
+class Target:
+    name: str
+    value: float | None
+    limit: float
+    better: str                 # "<=" or ">=" or "<"
+    passed: bool | None = None
+
+    def evaluate(self) -> "Target":
+        v = self.value
+        if v is None or not math.isfinite(v):
+            self.passed = None
+        elif self.better == "<=":
+            self.passed = v <= self.limit
+        elif self.better == "<":
+            self.passed = v < self.limit
+        else:
+            self.passed = v >= self.limit
+        return self
+
+
+def _best(rows: Iterable[dict[str, Any]], key: str, pick: Callable[..., Any], **where: Any) -> dict[str, Any] | None:
+    sel = [r for r in rows if all(r.get(k) == v for k, v in where.items())]
+    return pick(sel, key=lambda r: r[key]) if sel else None
+
+
+def targets(res: dict[str, Any]) -> list[Target]:
+    """The issue's targets, evaluated on the best configuration measured."""
+    out: list[Target] = []
+    lat = res.get("latency", {}).get("rows", [])
+    for n, limit in ((1000, 133.0), (10000, 1000.0)):
+        r = _best(lat, "median_ms", min, queries=n)
+        out.append(Target(f"window latency, {n} queries (median ms, best: {r['predictor']} {r['dtype']})" if r
+                          else f"window latency, {n} queries (median ms)", r["median_ms"] if r else None, limit, "<="))
+    eff = res.get("flops", {}).get("efficiency", [])
+    for dtype in DTYPES:
+        r = _best(eff, "fraction_of_matmul", max, dtype=dtype)
+        if r is not None:
+            out.append(Target(f"fraction of the {dtype} matmul ceiling, 1000 queries (best: {r['predictor']})",
+                              r["fraction_of_matmul"], 0.30, ">="))
+    rep = res.get("replay", {}).get("rows", [])
+    r = _best(rep, "fps", max, input="support_tracks")
+    out.append(Target(f"replay frames/s, 1000 queries, /support_tracks (best: {r['predictor']} {r['dtype']})" if r
+                      else "replay frames/s, /support_tracks", r["fps"] if r else None, 30.0, ">="))
+    r = _best(rep, "fps", max, input="image (LK)")
+    out.append(Target(f"replay frames/s, 1000 queries, LK on /image ({r['predictor']} {r['dtype']})" if r
+                      else "replay frames/s, LK on /image", r["fps"] if r else None, 30.0, ">="))
+    mem = res.get("memory", {})
+    out.append(Target(f"RSS growth frame {res.get('options', {}).get('mem_first', '?')} -> "
+                      f"{res.get('options', {}).get('mem_frames', '?')}", mem.get("growth"), 0.05, "<"))
+    return [t.evaluate() for t in out]
+
+
+def _fmt(v: Any, spec: str = ".1f") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return format(v, spec)
+
+
+def format_table(res: dict[str, Any]) -> str:
+    """The human-readable report of a result dict."""
+    L: list[str] = []
+    m = res.get("machine", {})
+    L.append(f"seurat perf  {m.get('cpu', '?')}  torch {m.get('torch', '?')}  threads {m.get('torch_threads')}  "
+             f"load {m.get('load_average_start')} -> {m.get('load_average_end')}  model: {res.get('model', {}).get('source')}")
+    lat = res.get("latency")
+    if lat:
+        L.append("")
+        L.append(f"per-window latency (W={res['options']['window']}, support {res['options']['grid']}^2, "
+                 f"{lat['iters']} iterations)")
+        L.append(f"  {'predictor':<9} {'dtype':<9} {'N':>6} {'median ms':>10} {'p90 ms':>9} {'fit ms':>9} {'runs':>5}")
+        for r in lat["rows"]:
+            L.append(f"  {r['predictor']:<9} {r['dtype']:<9} {r['queries']:>6} {_fmt(r['median_ms']):>10} "
+                     f"{_fmt(r['p90_ms']):>9} {_fmt(r['fit_ms']):>9} {r['n']:>5}")
+        for k, f in lat["fit"].items():
+            L.append(f"  fit {k:<18} fixed {_fmt(f['fixed_ms'])} ms + {_fmt(f['per_query_us'], '.2f')} us/query")
+        for d, s in lat.get("support_only", {}).items():
+            L.append(f"  supporting branch alone (fast path, {d}): {_fmt(s['median_ms'])} ms")
+    fl = res.get("flops")
+    if fl:
+        L.append("")
+        L.append(f"FLOPs of one window (N={fl['queries']}, M={fl['support']}, W={fl['window']}, {fl['iters']} iterations)")
+        for p, d in fl["paths"].items():
+            rel = d["relative_difference"]
+            L.append(f"  {p:<8} analytic {_fmt(d['analytic_gflop'], '.2f')} GFLOP, FlopCounterMode "
+                     f"{_fmt(d['counted_gflop'], '.2f')} GFLOP (diff {_fmt(None if rel is None else 100 * rel, '.2f')} %)")
+        L.append(f"  fast path: fixed {_fmt(fl['fast_fixed_gflop'], '.2f')} GFLOP + {_fmt(fl['fast_per_query_mflop'], '.2f')} MFLOP/query")
+        for d, c in fl["matmul"].items():
+            L.append(f"  matmul {c['size']}^3 {d:<9} {_fmt(c['gflops'])} GFLOP/s")
+        for e in fl["efficiency"]:
+            L.append(f"  {e['predictor']:<8} {e['dtype']:<9} {_fmt(e['executed_gflop'], '.2f')} GFLOP in the window: "
+                     f"{_fmt(e['gflops'])} GFLOP/s = {_fmt(None if e['fraction_of_matmul'] is None else 100 * e['fraction_of_matmul'])} % of matmul")
+    rp = res.get("replay")
+    if rp:
+        L.append("")
+        L.append(f"seurat replay, {rp['bag_frames']} frames at 30 Hz, {rp['image_size']}px")
+        for r in rp["rows"]:
+            L.append(f"  {r['input']:<15} {r['predictor']:<8} {r['dtype']:<9} N={r['queries']:<5} "
+                     f"{_fmt(r['fps']):>7} frames/s ({r['frames_out']} frames in {_fmt(r['seconds'], '.2f')} s, "
+                     f"support from {r['support_source']})")
+    nd = res.get("node")
+    if nd:
+        L.append("")
+        if nd.get("error"):
+            L.append(f"lifter node over DDS: error: {nd['error']}")
+        else:
+            s = nd["latency"]
+            L.append(f"lifter node over DDS, {nd['queries']} queries at 30 Hz: stamp-to-receipt median "
+                     f"{_fmt(s['median_ms'])} ms, p90 {_fmt(s['p90_ms'])} ms, max {_fmt(s['max_ms'])} ms "
+                     f"({nd['frames_received']}/{nd['frames_sent']} frames; waiting for the window alone: "
+                     f"{_fmt(nd['window_latency_floor_ms']['min'])}..{_fmt(nd['window_latency_floor_ms']['max'])} ms; lifter peak RSS {_fmt(nd['lifter_peak_rss_mb'], '.0f')} MiB)")
+    mem = res.get("memory")
+    if mem:
+        L.append("")
+        L.append(f"memory: RSS {_fmt(mem['rss_first_mb'], '.0f')} MiB at frame {res['options']['mem_first']} -> "
+                 f"{_fmt(mem['rss_last_mb'], '.0f')} MiB at frame {mem['frames']} ({_fmt(100 * mem['growth'], '+.2f')} %), "
+                 f"{_fmt(mem['fps'])} frames/s, peak RSS of this process {_fmt(mem['peak_rss_mb'], '.0f')} MiB")
+    for name, err in res.get("errors", {}).items():
+        L.append(f"{name}: error: {err}")
+    L.append("")
+    L.append("targets")
+    for t in res.get("targets", []):
+        mark = "PASS" if t["passed"] else ("FAIL" if t["passed"] is False else "n/a ")
+        L.append(f"  [{mark}] {t['name']}: {_fmt(t['value'], '.3g')} (target {t['better']} {t['limit']:g})")
+    return "\n".join(L)
+
+
+# ============================================================================ the run
+def run_perf(opt: PerfOptions) -> dict[str, Any]:
+    """Every requested section; a failing section is recorded under "errors" and the rest go on."""
+    import torch
+    from tqdm import tqdm
+
+    opt.validate()
+    torch.set_num_threads(opt.threads)
+    res: dict[str, Any] = {"options": asdict(opt), "machine": machine_info(opt.threads), "errors": {}}
+    tmp = tempfile.TemporaryDirectory(prefix="seurat_perf_") if opt.workdir is None else None
+    workdir = Path(opt.workdir) if opt.workdir is not None else Path(tmp.name)
+    workdir.mkdir(parents=True, exist_ok=True)
+    try:
+        mut = load_model_under_test(opt.checkpoint, workdir)
+        res["model"] = {"source": mut.source, "config": mut.cfg.to_dict(),
+                        "parameters": sum(p.numel() for p in mut.net.parameters())}
+        steps = {"latency": len(opt.queries) * len(opt.dtypes) * len(opt.predictors)}
+        total = sum(steps.get(s, 1) for s in opt.sections)
+        with tqdm(total=total, desc="perf", unit="step", disable=not opt.progress, file=sys.stderr) as bar:
+            for sec in SECTIONS:
+                if sec not in opt.sections:
+                    continue
+                t0 = time.perf_counter()
+                try:
+                    if sec == "latency":
+                        res["latency"] = latency_section(mut, opt, bar)
+                    elif sec == "flops":
+                        res["flops"] = flops_section(mut, opt, res.get("latency"))
+                    elif sec == "replay":
+                        res["replay"] = replay_section(mut, opt, workdir, bar)
+                    elif sec == "node":
+                        res["node"] = node_section(mut, opt, workdir)
+                        if res["node"].get("error"):
+                            res["errors"]["node"] = res["node"]["error"]
+                    elif sec == "memory":
+                        res["memory"] = memory_section(mut, opt, bar)
+                except SeuratError as exc:
+                    res["errors"][sec] = str(exc)
+                except Exception as exc:  # noqa: BLE001 - one broken section must not lose the others
+                    res["errors"][sec] = f"{type(exc).__name__}: {exc}"
+                res.setdefault("section_seconds", {})[sec] = time.perf_counter() - t0
+                res.setdefault("peak_rss_mb_after", {})[sec] = peak_rss_mb()
+                if sec != "latency":
+                    bar.update(1)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    res["machine"]["load_average_end"] = load_average()
+    res["targets"] = [asdict(t) for t in targets(res)]
+    return res

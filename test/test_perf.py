@@ -1,0 +1,142 @@
+"""`seurat perf` smoke tests (no timed assertions) and the fast inference path's equivalence.
+
+- the harness on a tiny model completes and writes valid JSON with every section asked for;
+- the analytic FLOP count equals FlopCounterMode's for both inference paths;
+- `model.fast_infer.FastWindowPredictor` gives the same log ratios as `WindowPredictor`.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from model.fast_infer import FastWindowPredictor, encode_support, predict_queries
+from model.network import ModelConfig, SeuratNet
+from model.windows import WindowPredictor
+from seurat_ros import perf
+from seurat_ros.cli import main
+from seurat_ros.errors import SeuratError
+
+torch.set_num_threads(1)
+
+
+def _net(cfg: ModelConfig, seed: int = 0) -> SeuratNet:
+    torch.manual_seed(seed)
+    net = SeuratNet(cfg).eval()
+    for m in net.modules():  # the heads start at zero: randomise them so outputs are non-trivial
+        if isinstance(m, torch.nn.Linear) and m.out_features <= 2:
+            torch.nn.init.normal_(m.weight, std=0.3)
+            torch.nn.init.normal_(m.bias, std=0.1)
+    return net
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+@pytest.mark.parametrize("layers,iters", [(1, 1), (2, 3)])
+def test_fast_predictor_equals_shipped(bf16: bool, layers: int, iters: int) -> None:
+    net = _net(ModelConfig(hidden=32, layers=layers, heads=4, iters=iters))
+    q_uv, q_vis, s_uv, s_vis = perf.synthetic_window(70, 40, 8, 96, 128, seed=3)
+    ref = WindowPredictor(net, bf16=bf16, chunk=1000).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    fast = FastWindowPredictor(net, bf16=bf16, chunk=23).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    assert np.abs(ref[:, 1:]).max() > 1e-3                          # not a trivial output
+    tol = 5e-2 if bf16 else 1e-5
+    np.testing.assert_allclose(fast, ref, atol=tol, rtol=0)
+    # the queries' results do not depend on the chunking
+    again = FastWindowPredictor(net, bf16=bf16, chunk=70).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    np.testing.assert_allclose(fast, again, atol=tol, rtol=0)
+
+
+def test_fast_path_matches_forward_tensors() -> None:
+    net = _net(ModelConfig(hidden=32, layers=2, heads=2, iters=2))
+    q_uv, q_vis, s_uv, s_vis = (torch.from_numpy(a)[None] for a in perf.synthetic_window(9, 30, 6, 64, 80))
+    hw = torch.tensor([[64.0, 80.0]])
+    with torch.inference_mode():
+        ref = net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
+        got = predict_queries(net, q_uv, q_vis, encode_support(net, s_uv, s_vis, hw))
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError):
+        predict_queries(net, q_uv[:, :, :5], q_vis[:, :, :5], encode_support(net, s_uv, s_vis, hw))
+
+
+def test_one_branch_model_falls_back() -> None:
+    net = _net(ModelConfig(hidden=32, layers=1, heads=2, iters=1, two_branch=False))
+    q_uv, q_vis, s_uv, s_vis = perf.synthetic_window(5, 12, 8, 64, 64)
+    ref = WindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, 64, 64)
+    got = FastWindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, 64, 64)
+    np.testing.assert_allclose(got, ref, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("path", ["forward", "fast"])
+@pytest.mark.parametrize("two_branch", [True, False])
+def test_analytic_flops_equal_flop_counter(path: str, two_branch: bool) -> None:
+    cfg = ModelConfig(hidden=32, layers=2, heads=4, iters=2, mlp_ratio=1.5, two_branch=two_branch)
+    if path == "fast" and not two_branch:
+        pytest.skip("the fast path needs two branches")
+    net = _net(cfg)
+    # M > 16 so the cross/spatial attention goes through SDPA, W = 8 through the batched matmul
+    analytic = sum(perf.window_flops(cfg, 20, 36, 8, path=path).values())
+    assert analytic == perf.counted_flops(net, 20, 36, 8, None, path)
+
+
+def test_fast_path_does_less_work() -> None:
+    cfg = ModelConfig(hidden=64, layers=2, heads=4, iters=3)
+    fwd = sum(perf.window_flops(cfg, 100, 64, 8, path="forward").values())
+    fast = sum(perf.window_flops(cfg, 100, 64, 8, path="fast").values())
+    assert 0 < fast < fwd
+
+
+def test_fit_linear_recovers_a_line() -> None:
+    n = [1, 10, 100, 1000]
+    fixed, per = perf.fit_linear(n, [5.0 + 0.02 * x for x in n])
+    assert math.isclose(fixed, 5.0, rel_tol=1e-9) and math.isclose(per, 0.02, rel_tol=1e-9)
+    assert perf.fit_linear([3], [2.0]) == (2.0, 0.0)
+
+
+def test_targets_pass_and_fail() -> None:
+    res = {"latency": {"rows": [{"predictor": "fast", "dtype": "bfloat16", "queries": 1000, "median_ms": 100.0},
+                                {"predictor": "fast", "dtype": "bfloat16", "queries": 10000, "median_ms": 2000.0}]}}
+    got = {t.name.split(" (")[0]: t.passed for t in perf.targets(res)}
+    assert got["window latency, 1000 queries"] is True
+    assert got["window latency, 10000 queries"] is False
+    assert any(v is None for v in got.values())                   # not measured: neither PASS nor FAIL
+
+
+def test_options_are_checked() -> None:
+    with pytest.raises(SeuratError, match="queries"):
+        perf.PerfOptions(queries=(0,)).validate()
+    with pytest.raises(SeuratError, match="sections"):
+        perf.PerfOptions(sections=("nope",)).validate()
+    with pytest.raises(SeuratError, match="mem-first"):
+        perf.PerfOptions(mem_frames=10, mem_first=10).validate()
+
+
+def test_cli_tiny_run_writes_json(tmp_path, capsys) -> None:
+    ckpt = tmp_path / "tiny.pt"
+    cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2)
+    torch.save({"model": _net(cfg).state_dict(), "config": cfg.to_dict()}, ckpt)
+    out = tmp_path / "perf.json"
+    rc = main(["perf", "--quick", "--sections", "latency,flops,memory", "--queries", "1,20", "--repeats", "2",
+               "--warmup", "0", "--threads", "1", "--grid", "4", "--matmul-size", "64", "--mem-frames", "30",
+               "--mem-first", "10", "--checkpoint", str(ckpt), "--json", str(out), "--no-progress"])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    res = json.loads(out.read_text())
+    assert res["errors"] == {}
+    rows = res["latency"]["rows"]
+    assert {(r["predictor"], r["dtype"], r["queries"]) for r in rows} == {
+        (p, d, n) for p in ("shipped", "fast") for d in ("float32", "bfloat16") for n in (1, 20)}
+    assert all(r["median_ms"] > 0 and r["n"] == 2 for r in rows)
+    assert res["flops"]["paths"]["fast"]["relative_difference"] == 0
+    assert res["memory"]["frames"] == 30 and res["memory"]["rss_first_mb"] > 0
+    assert len(res["targets"]) >= 5 and ("PASS" in text or "FAIL" in text)
+    assert res["machine"]["load_average_start"]
+
+
+def test_cli_bad_input(tmp_path, capsys) -> None:
+    assert main(["perf", "--queries", "0", "--json", str(tmp_path / "x.json")]) == 1
+    assert "error" in capsys.readouterr().err
+    assert main(["perf", "--checkpoint", str(tmp_path / "missing.pt"), "--sections", "latency",
+                 "--json", str(tmp_path / "y.json"), "--no-progress"]) == 1
+    assert not (tmp_path / "y.json").exists() or json.loads((tmp_path / "y.json").read_text())["errors"]

@@ -32,6 +32,8 @@ from model.network import (
     normalise_positions,
     spatial,
     temporal,
+    time_encoding,
+    track_features,
 )
 
 
@@ -66,6 +68,17 @@ def _cross_cached(block: Block, hq: torch.Tensor, k: torch.Tensor, v: torch.Tens
     return x.view(b, w, n, c).transpose(1, 2)
 
 
+def _features(net: SeuratNet, p: torch.Tensor, vis: torch.Tensor, lr: torch.Tensor, embed: torch.nn.Module) -> torch.Tensor:
+    """`SeuratNet._features` in the dtype of the embedding's weights (float32 features are cast,
+    so a model converted to bfloat16 runs without autocast): (B, K, W, 2) ... -> (B, K, W, C)."""
+    wdt = embed[0].weight.dtype
+    x = track_features(p, vis, lr, net.cfg)                                      # (B, K, W, F) float32
+    te = time_encoding(p.shape[2], net.cfg.hidden, net.cfg.time_freqs, p.device, torch.float32)
+    if wdt == torch.float32:
+        return embed(x) + te.to(x.dtype)                                         # exactly _features
+    return embed(x.to(wdt)) + te.to(wdt)
+
+
 def supports_fast_path(net: SeuratNet) -> bool:
     """The fast path applies to two-branch models (the one-branch ablation mixes queries and support)."""
     return bool(getattr(net.cfg, "two_branch", False))
@@ -93,7 +106,7 @@ def encode_support(net: SeuratNet, s_uv: torch.Tensor, s_vis: torch.Tensor, imag
     kv: list[list[tuple[torch.Tensor, torch.Tensor]]] = []
     for it in range(iters):
         last = it == iters - 1
-        hs = net._features(ps, s_vis, s_lr, net.embed_s)                         # (B, M, W, C)
+        hs = _features(net, ps, s_vis, s_lr, net.embed_s)                         # (B, M, W, C)
         per_layer = []
         for l in range(layers):
             per_layer.append(_kv(net.q_cross[l], hs))                            # from h_s^{l-1}
@@ -128,7 +141,7 @@ def predict_queries(net: SeuratNet, q_uv: torch.Tensor, q_vis: torch.Tensor, cac
         return q_lr
     heads = net.q_heads
     for it in range(cache.iters):
-        hq = net._features(pq, q_vis, q_lr, net.embed_q)                         # (B, N, W, C)
+        hq = _features(net, pq, q_vis, q_lr, net.embed_q)                         # (B, N, W, C)
         for l in range(net.cfg.layers):
             k, v = cache.kv[it][l]
             hq = _cross_cached(net.q_cross[l], temporal(net.q_time[l], hq), k, v)
@@ -141,13 +154,22 @@ class FastWindowPredictor:
     """Drop-in for `model.windows.WindowPredictor` (same `predict` signature and output) that
     encodes the supporting branch once per window and chunks only the query branch.
 
-    Falls back to the plain forward for one-branch models.
+    Falls back to the plain forward for one-branch models. `bf16`: bfloat16 autocast (as
+    `WindowPredictor`); `pure_bf16`: a bfloat16 copy of the weights and bfloat16 activations
+    without autocast (no per-op casts; layer norms and residuals in bfloat16 too, so the result
+    differs from autocast by bfloat16 rounding; log ratios accumulate in float32 either way).
     """
 
     def __init__(self, net: SeuratNet, device: str = "cpu", bf16: bool = False, iters: int | None = None,
-                 chunk: int = 4096):
+                 chunk: int = 4096, pure_bf16: bool = False):
         if int(chunk) < 1:
             raise ValueError(f"chunk={chunk} must be >= 1")
+        self.pure_bf16 = bool(pure_bf16) and supports_fast_path(net)
+        if self.pure_bf16:
+            import copy
+
+            net = copy.deepcopy(net).to(torch.bfloat16).eval()
+            bf16 = False
         self.net = net
         self.device = torch.device(device)
         self.bf16 = bool(bf16)

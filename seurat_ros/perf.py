@@ -34,9 +34,11 @@ import numpy as np
 
 from seurat_ros.errors import SeuratError
 
-SECTIONS: tuple[str, ...] = ("latency", "flops", "replay", "node", "memory")
+SECTIONS: tuple[str, ...] = ("latency", "flops", "speedups", "replay", "node", "memory")
 DTYPES: tuple[str, ...] = ("float32", "bfloat16")
-PREDICTORS: tuple[str, ...] = ("shipped", "fast")
+#: shipped: model.windows.WindowPredictor; fast: model.fast_infer (support once); fast_pure: the
+#: same with bfloat16 weights and activations (its "bfloat16" rows; it has no float32 rows)
+PREDICTORS: tuple[str, ...] = ("shipped", "fast", "fast_pure")
 MAX_QUERIES = 1 << 17          # per window, checked before allocating the synthetic window
 MAX_FRAMES = 1_000_000
 
@@ -87,6 +89,7 @@ class PerfOptions:
              f"--predictors must be from {', '.join(PREDICTORS)}"),
             (all(s in SECTIONS for s in self.sections) and self.sections,
              f"--sections must be from {', '.join(SECTIONS)}"),
+            (bool(variants(self)), "fast_pure needs --dtypes bfloat16"),
             (2 <= self.window <= 64, "--window must be in 2..64"),
             (1 <= self.grid <= 128, "--grid must be in 1..128"),
             (self.iters is None or 1 <= self.iters <= 16, "--iters must be in 1..16"),
@@ -105,6 +108,11 @@ class PerfOptions:
         for ok, why in checks:
             if not ok:
                 raise SeuratError(why)
+
+
+def variants(opt: "PerfOptions") -> list[tuple[str, str]]:
+    """(predictor, dtype) pairs measured, fastest expected last (fast_pure has bfloat16 only)."""
+    return [(k, d) for k in opt.predictors for d in opt.dtypes if not (k == "fast_pure" and d != "bfloat16")]
 
 
 # ============================================================================ small pure helpers
@@ -241,6 +249,10 @@ def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: in
         return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters)
     if kind == "fast":
         return FastWindowPredictor(net, device="cpu", bf16=bf16, iters=iters, chunk=chunk)
+    if kind == "fast_pure":
+        if not bf16:
+            raise SeuratError("fast_pure runs in bfloat16 only")
+        return FastWindowPredictor(net, device="cpu", iters=iters, chunk=chunk, pure_bf16=True)
     raise SeuratError(f"unknown predictor {kind!r}")
 
 
@@ -280,6 +292,8 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
                     return encode_support(mut.net, s_t, sv_t, hw, opt.iters)
             support[dtype] = percentile_stats(time_calls(enc, opt.repeats, opt.warmup))
         for kind in opt.predictors:
+            if kind == "fast_pure" and dtype != "bfloat16":
+                continue
             pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
             med = []
             for n in opt.queries:
@@ -442,7 +456,7 @@ def flops_section(mut: ModelUnderTest, opt: PerfOptions, latency: dict[str, Any]
     for row in (latency or {}).get("rows", []):
         if row["queries"] != n:
             continue
-        path = "fast" if row["predictor"] == "fast" else "forward"
+        path = "forward" if row["predictor"] == "shipped" else "fast"
         # the shipped predictor runs the full forward (support included) once per query chunk
         chunks = 1 if path == "fast" else math.ceil(n / shipped_chunk)
         work = (sum(window_flops(mut.cfg, math.ceil(n / chunks), m, w, iters, path).values()) * chunks
@@ -453,6 +467,57 @@ def flops_section(mut: ModelUnderTest, opt: PerfOptions, latency: dict[str, Any]
                     "fraction_of_matmul": gfs / ceil[row["dtype"]]["gflops"] if row["dtype"] in ceil else None})
     out["efficiency"] = eff
     return out
+
+
+# ============================================================================ speed-ups, one at a time
+def speedups_section(mut: ModelUnderTest, opt: PerfOptions) -> dict[str, Any]:
+    """Each inference speed-up alone at N = flops_queries, with the effect the FLOP count
+    predicts (time ratio to the previous step if time were proportional to matmul FLOPs)."""
+    import torch
+
+    from model.network import ModelConfig, SeuratNet
+
+    n, m, w = opt.flops_queries, opt.grid * opt.grid, opt.window
+    h = opt.image_size
+    q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, w, h, h, seed=5)
+    cfg = mut.cfg
+    iters = opt.iters or cfg.iters
+    shipped_chunk = int(make_predictor("shipped", mut.net, "float32", opt.iters, opt.chunk).chunk)
+    fwd = sum(window_flops(cfg, math.ceil(n / math.ceil(n / shipped_chunk)), m, w, iters, "forward").values())
+    fwd *= math.ceil(n / shipped_chunk)
+    fast = sum(window_flops(cfg, n, m, w, iters, "fast").values())
+    small_cfg = ModelConfig(**{**cfg.to_dict(), "hidden": max(cfg.heads, cfg.hidden // 2)})
+    torch.manual_seed(0)
+    small = SeuratNet(small_cfg).eval()
+    small_fl = sum(window_flops(small_cfg, n, m, w, iters, "fast").values())
+    from model.fast_infer import FastWindowPredictor
+    from model.windows import WindowPredictor
+
+    steps = [  # name, predictor, executed matmul FLOPs
+        ("shipped float32 (baseline)", WindowPredictor(mut.net, iters=opt.iters), fwd),
+        ("shipped + bfloat16 autocast", WindowPredictor(mut.net, bf16=True, iters=opt.iters), fwd),
+        ("support once + cached cross K/V, float32", FastWindowPredictor(mut.net, iters=opt.iters, chunk=opt.chunk), fast),
+        ("  same, queries in chunks of 64 (less batching)",
+         FastWindowPredictor(mut.net, iters=opt.iters, chunk=64), fast),
+        ("support once, bfloat16 autocast", FastWindowPredictor(mut.net, bf16=True, iters=opt.iters, chunk=opt.chunk), fast),
+        ("support once, bfloat16 weights (no autocast)",
+         FastWindowPredictor(mut.net, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), fast),
+        (f"  same, hidden {small_cfg.hidden} instead of {cfg.hidden} (untrained)",
+         FastWindowPredictor(small, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), small_fl),
+    ]
+    ref = steps[0][1].predict(q_uv, q_vis, s_uv, s_vis, h, h)
+    rows = []
+    for name, pred, fl in steps:
+        st = percentile_stats(time_calls(lambda: pred.predict(q_uv, q_vis, s_uv, s_vis, h, h), opt.repeats, opt.warmup))
+        out = pred.predict(q_uv, q_vis, s_uv, s_vis, h, h)
+        diff = float(np.abs(out - ref).max()) if pred.net.cfg.hidden == cfg.hidden else None
+        rows.append({"step": name, "median_ms": st["median_ms"], "p90_ms": st["p90_ms"], "gflop": fl / 1e9,
+                     "max_abs_diff_vs_baseline": diff})
+    base = rows[0]
+    for r in rows:
+        r["speedup_vs_baseline"] = base["median_ms"] / r["median_ms"]
+        r["flop_predicted_speedup"] = base["gflop"] / r["gflop"]
+    return {"queries": n, "support": m, "window": w, "rows": rows}
 
 
 # ============================================================================ replay
@@ -495,9 +560,9 @@ def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: An
 
     bag = make_synth_bag(workdir / "replay_in", opt.replay_frames, opt.replay_queries, opt.image_size, images=True)
     rows = []
-    variants = [("support_tracks", True, k, d) for k in opt.predictors for d in opt.dtypes]
-    variants.append(("image (LK)", False, opt.predictors[-1], opt.dtypes[-1]))
-    for i, (source, use_support, kind, dtype) in enumerate(variants):
+    runs = [("support_tracks", True, k, d) for k, d in variants(opt)]
+    runs.append(("image (LK)", False, *runs[-1][2:]))
+    for i, (source, use_support, kind, dtype) in enumerate(runs):
         pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
 
         def make(pred: Any = pred) -> Any:
@@ -671,8 +736,7 @@ def memory_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> di
 
     scene = make_scene(9, SceneConfig(num_frames=120, num_queries=opt.mem_queries, height=opt.image_size,
                                       width=opt.image_size, render=False))
-    kind = opt.predictors[-1]
-    dtype = opt.dtypes[-1]
+    kind, dtype = variants(opt)[-1]
     pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
     lifter = StreamingLifter(pred, window=opt.window, stride=max(1, opt.window // 2), grid=opt.grid, metric="none")
     outputs = [0]
@@ -704,6 +768,41 @@ def memory_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> di
             "rss_mb_at": {str(k): v for k, v in samples}, "rss_first_mb": first, "rss_last_mb": last,
             "growth": (last - first) / first, "frames_out": outputs[0], "seconds": seconds,
             "fps": opt.mem_frames / seconds, "peak_rss_mb": peak_rss_mb()}
+
+
+def _memory_child(opt: PerfOptions, checkpoint: str, conn: Any) -> None:
+    import torch
+
+    try:
+        torch.set_num_threads(opt.threads)
+        from model.network import load_model
+
+        net, cfg = load_model(checkpoint)
+        conn.send(("ok", memory_section(ModelUnderTest(net, cfg, "child", Path(checkpoint)), opt)))
+    except BaseException as exc:  # noqa: BLE001 - reported by the parent
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        conn.close()
+
+
+def memory_in_child(mut: ModelUnderTest, opt: PerfOptions) -> dict[str, Any]:
+    """`memory_section` in a fresh (spawned) process, so the RSS is the pipeline's alone and not
+    that of the earlier sections' big windows and matmuls."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_memory_child, args=(opt, str(mut.checkpoint), child), daemon=True)
+    p.start()
+    child.close()
+    try:
+        status, payload = parent.recv()
+    except EOFError:
+        status, payload = "error", "the memory process died without a result"
+    p.join(60)
+    if status != "ok":
+        raise SeuratError(f"memory: {payload}")
+    return payload
 
 
 # ============================================================================ targets and the table
@@ -799,6 +898,14 @@ def format_table(res: dict[str, Any]) -> str:
         for e in fl["efficiency"]:
             L.append(f"  {e['predictor']:<8} {e['dtype']:<9} {_fmt(e['executed_gflop'], '.2f')} GFLOP in the window: "
                      f"{_fmt(e['gflops'])} GFLOP/s = {_fmt(None if e['fraction_of_matmul'] is None else 100 * e['fraction_of_matmul'])} % of matmul")
+    sp = res.get("speedups")
+    if sp:
+        L.append("")
+        L.append(f"speed-ups one at a time (N={sp['queries']}, M={sp['support']}): median ms, speed-up vs baseline "
+                 f"(measured / predicted by matmul FLOPs), max |log-ratio diff| vs baseline")
+        for r in sp["rows"]:
+            L.append(f"  {r['step']:<52} {_fmt(r['median_ms']):>8} ms  x{_fmt(r['speedup_vs_baseline'], '.2f')} "
+                     f"/ x{_fmt(r['flop_predicted_speedup'], '.2f')}  diff {_fmt(r['max_abs_diff_vs_baseline'], '.3g')}")
     rp = res.get("replay")
     if rp:
         L.append("")
@@ -823,7 +930,7 @@ def format_table(res: dict[str, Any]) -> str:
         L.append("")
         L.append(f"memory: RSS {_fmt(mem['rss_first_mb'], '.0f')} MiB at frame {res['options']['mem_first']} -> "
                  f"{_fmt(mem['rss_last_mb'], '.0f')} MiB at frame {mem['frames']} ({_fmt(100 * mem['growth'], '+.2f')} %), "
-                 f"{_fmt(mem['fps'])} frames/s, peak RSS of this process {_fmt(mem['peak_rss_mb'], '.0f')} MiB")
+                 f"{_fmt(mem['fps'])} frames/s, peak RSS of the pipeline process {_fmt(mem['peak_rss_mb'], '.0f')} MiB")
     for name, err in res.get("errors", {}).items():
         L.append(f"{name}: error: {err}")
     L.append("")
@@ -850,7 +957,7 @@ def run_perf(opt: PerfOptions) -> dict[str, Any]:
         mut = load_model_under_test(opt.checkpoint, workdir)
         res["model"] = {"source": mut.source, "config": mut.cfg.to_dict(),
                         "parameters": sum(p.numel() for p in mut.net.parameters())}
-        steps = {"latency": len(opt.queries) * len(opt.dtypes) * len(opt.predictors)}
+        steps = {"latency": len(opt.queries) * len(variants(opt))}
         total = sum(steps.get(s, 1) for s in opt.sections)
         with tqdm(total=total, desc="perf", unit="step", disable=not opt.progress, file=sys.stderr) as bar:
             for sec in SECTIONS:
@@ -862,6 +969,8 @@ def run_perf(opt: PerfOptions) -> dict[str, Any]:
                         res["latency"] = latency_section(mut, opt, bar)
                     elif sec == "flops":
                         res["flops"] = flops_section(mut, opt, res.get("latency"))
+                    elif sec == "speedups":
+                        res["speedups"] = speedups_section(mut, opt)
                     elif sec == "replay":
                         res["replay"] = replay_section(mut, opt, workdir, bar)
                     elif sec == "node":
@@ -869,7 +978,7 @@ def run_perf(opt: PerfOptions) -> dict[str, Any]:
                         if res["node"].get("error"):
                             res["errors"]["node"] = res["node"]["error"]
                     elif sec == "memory":
-                        res["memory"] = memory_section(mut, opt, bar)
+                        res["memory"] = memory_in_child(mut, opt)
                 except SeuratError as exc:
                     res["errors"][sec] = str(exc)
                 except Exception as exc:  # noqa: BLE001 - one broken section must not lose the others

@@ -60,6 +60,19 @@ def test_fast_path_matches_forward_tensors() -> None:
         predict_queries(net, q_uv[:, :, :5], q_vis[:, :, :5], encode_support(net, s_uv, s_vis, hw))
 
 
+def test_pure_bf16_close_to_float32() -> None:
+    net = _net(ModelConfig(hidden=32, layers=2, heads=4, iters=2))
+    q_uv, q_vis, s_uv, s_vis = perf.synthetic_window(50, 40, 8, 96, 128, seed=4)
+    ref = WindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    pure = FastWindowPredictor(net, pure_bf16=True)
+    got = pure.predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    assert next(pure.net.parameters()).dtype == torch.bfloat16
+    assert next(net.parameters()).dtype == torch.float32              # the caller's model is untouched
+    assert got.dtype == np.float32 and np.all(got[:, 0] == 0)
+    np.testing.assert_allclose(got, ref, atol=0.1 * max(1.0, np.abs(ref).max()), rtol=0)
+    assert not np.allclose(got, 0)
+
+
 def test_one_branch_model_falls_back() -> None:
     net = _net(ModelConfig(hidden=32, layers=1, heads=2, iters=1, two_branch=False))
     q_uv, q_vis, s_uv, s_vis = perf.synthetic_window(5, 12, 8, 64, 64)
@@ -108,6 +121,8 @@ def test_options_are_checked() -> None:
         perf.PerfOptions(queries=(0,)).validate()
     with pytest.raises(SeuratError, match="sections"):
         perf.PerfOptions(sections=("nope",)).validate()
+    with pytest.raises(SeuratError, match="fast_pure"):
+        perf.PerfOptions(predictors=("fast_pure",), dtypes=("float32",)).validate()
     with pytest.raises(SeuratError, match="mem-first"):
         perf.PerfOptions(mem_frames=10, mem_first=10).validate()
 
@@ -117,7 +132,7 @@ def test_cli_tiny_run_writes_json(tmp_path, capsys) -> None:
     cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2)
     torch.save({"model": _net(cfg).state_dict(), "config": cfg.to_dict()}, ckpt)
     out = tmp_path / "perf.json"
-    rc = main(["perf", "--quick", "--sections", "latency,flops,memory", "--queries", "1,20", "--repeats", "2",
+    rc = main(["perf", "--quick", "--sections", "latency,flops,speedups,memory", "--queries", "1,20", "--repeats", "2",
                "--warmup", "0", "--threads", "1", "--grid", "4", "--matmul-size", "64", "--mem-frames", "30",
                "--mem-first", "10", "--checkpoint", str(ckpt), "--json", str(out), "--no-progress"])
     text = capsys.readouterr().out
@@ -126,9 +141,13 @@ def test_cli_tiny_run_writes_json(tmp_path, capsys) -> None:
     assert res["errors"] == {}
     rows = res["latency"]["rows"]
     assert {(r["predictor"], r["dtype"], r["queries"]) for r in rows} == {
-        (p, d, n) for p in ("shipped", "fast") for d in ("float32", "bfloat16") for n in (1, 20)}
+        (p, d, n) for p in ("shipped", "fast") for d in ("float32", "bfloat16") for n in (1, 20)} | {
+        ("fast_pure", "bfloat16", n) for n in (1, 20)}
     assert all(r["median_ms"] > 0 and r["n"] == 2 for r in rows)
     assert res["flops"]["paths"]["fast"]["relative_difference"] == 0
+    sp = res["speedups"]["rows"]
+    assert len(sp) == 7 and sp[0]["speedup_vs_baseline"] == 1.0
+    assert sp[2]["max_abs_diff_vs_baseline"] < 1e-4                 # support once: the same numbers
     assert res["memory"]["frames"] == 30 and res["memory"]["rss_first_mb"] > 0
     assert len(res["targets"]) >= 5 and ("PASS" in text or "FAIL" in text)
     assert res["machine"]["load_average_start"]

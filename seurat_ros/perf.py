@@ -235,6 +235,12 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
     cfg = PRESETS["cpu"]
     torch.manual_seed(0)
     net = SeuratNet(cfg).eval()
+    with torch.no_grad():  # the heads start at zero: give them weights so outputs (and diffs) are non-trivial
+        for head in (net.s_heads, getattr(net, "q_heads", None)):
+            if head is not None:
+                for lin in (head.ratio, head.pos):
+                    torch.nn.init.normal_(lin.weight, std=0.05)
+                    torch.nn.init.normal_(lin.bias, std=0.02)
     path = workdir / "random_cpu_preset.pt"
     torch.save({"model": net.state_dict(), "config": cfg.to_dict()}, path)
     return ModelUnderTest(net, cfg, "random init (preset cpu; no shipped weights)", path)
@@ -470,9 +476,10 @@ def flops_section(mut: ModelUnderTest, opt: PerfOptions, latency: dict[str, Any]
 
 
 # ============================================================================ speed-ups, one at a time
-def speedups_section(mut: ModelUnderTest, opt: PerfOptions) -> dict[str, Any]:
-    """Each inference speed-up alone at N = flops_queries, with the effect the FLOP count
-    predicts (time ratio to the previous step if time were proportional to matmul FLOPs)."""
+def speedups_section(mut: ModelUnderTest, opt: PerfOptions, ceilings: dict[str, float] | None = None) -> dict[str, Any]:
+    """Each inference speed-up alone at N = flops_queries, with the speed-up predicted if time
+    were matmul FLOPs / the matmul ceiling of the step's dtype (`ceilings`: GFLOP/s by dtype,
+    from the flops section; without them the dtype is ignored)."""
     import torch
 
     from model.network import ModelConfig, SeuratNet
@@ -493,31 +500,35 @@ def speedups_section(mut: ModelUnderTest, opt: PerfOptions) -> dict[str, Any]:
     from model.fast_infer import FastWindowPredictor
     from model.windows import WindowPredictor
 
-    steps = [  # name, predictor, executed matmul FLOPs
-        ("shipped float32 (baseline)", WindowPredictor(mut.net, iters=opt.iters), fwd),
-        ("shipped + bfloat16 autocast", WindowPredictor(mut.net, bf16=True, iters=opt.iters), fwd),
-        ("support once + cached cross K/V, float32", FastWindowPredictor(mut.net, iters=opt.iters, chunk=opt.chunk), fast),
+    f32, bf = "float32", "bfloat16"
+    steps = [  # name, predictor, executed matmul FLOPs, dtype of the matmuls
+        ("shipped float32 (baseline)", WindowPredictor(mut.net, iters=opt.iters), fwd, f32),
+        ("shipped + bfloat16 autocast", WindowPredictor(mut.net, bf16=True, iters=opt.iters), fwd, bf),
+        ("support once + cached cross K/V, float32", FastWindowPredictor(mut.net, iters=opt.iters, chunk=opt.chunk),
+         fast, f32),
         ("  same, queries in chunks of 64 (less batching)",
-         FastWindowPredictor(mut.net, iters=opt.iters, chunk=64), fast),
-        ("support once, bfloat16 autocast", FastWindowPredictor(mut.net, bf16=True, iters=opt.iters, chunk=opt.chunk), fast),
+         FastWindowPredictor(mut.net, iters=opt.iters, chunk=64), fast, f32),
+        ("support once, bfloat16 autocast", FastWindowPredictor(mut.net, bf16=True, iters=opt.iters, chunk=opt.chunk),
+         fast, bf),
         ("support once, bfloat16 weights (no autocast)",
-         FastWindowPredictor(mut.net, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), fast),
+         FastWindowPredictor(mut.net, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), fast, bf),
         (f"  same, hidden {small_cfg.hidden} instead of {cfg.hidden} (untrained)",
-         FastWindowPredictor(small, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), small_fl),
+         FastWindowPredictor(small, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), small_fl, bf),
     ]
+    ceil = {d: (ceilings or {}).get(d, 1.0) for d in (f32, bf)}
     ref = steps[0][1].predict(q_uv, q_vis, s_uv, s_vis, h, h)
     rows = []
-    for name, pred, fl in steps:
+    for name, pred, fl, dtype in steps:
         st = percentile_stats(time_calls(lambda: pred.predict(q_uv, q_vis, s_uv, s_vis, h, h), opt.repeats, opt.warmup))
         out = pred.predict(q_uv, q_vis, s_uv, s_vis, h, h)
         diff = float(np.abs(out - ref).max()) if pred.net.cfg.hidden == cfg.hidden else None
-        rows.append({"step": name, "median_ms": st["median_ms"], "p90_ms": st["p90_ms"], "gflop": fl / 1e9,
-                     "max_abs_diff_vs_baseline": diff})
+        rows.append({"step": name, "dtype": dtype, "median_ms": st["median_ms"], "p90_ms": st["p90_ms"],
+                     "gflop": fl / 1e9, "max_abs_diff_vs_baseline": diff})
     base = rows[0]
     for r in rows:
         r["speedup_vs_baseline"] = base["median_ms"] / r["median_ms"]
-        r["flop_predicted_speedup"] = base["gflop"] / r["gflop"]
-    return {"queries": n, "support": m, "window": w, "rows": rows}
+        r["flop_predicted_speedup"] = (base["gflop"] / ceil[base["dtype"]]) / (r["gflop"] / ceil[r["dtype"]])
+    return {"queries": n, "support": m, "window": w, "rows": rows, "ceilings_used": bool(ceilings)}
 
 
 # ============================================================================ replay
@@ -902,7 +913,8 @@ def format_table(res: dict[str, Any]) -> str:
     if sp:
         L.append("")
         L.append(f"speed-ups one at a time (N={sp['queries']}, M={sp['support']}): median ms, speed-up vs baseline "
-                 f"(measured / predicted by matmul FLOPs), max |log-ratio diff| vs baseline")
+                 f"(measured / predicted by matmul FLOPs{' at each dtype' + chr(39) + 's matmul ceiling' if sp.get('ceilings_used') else ''}), "
+                 f"max |log-ratio diff| vs baseline")
         for r in sp["rows"]:
             L.append(f"  {r['step']:<52} {_fmt(r['median_ms']):>8} ms  x{_fmt(r['speedup_vs_baseline'], '.2f')} "
                      f"/ x{_fmt(r['flop_predicted_speedup'], '.2f')}  diff {_fmt(r['max_abs_diff_vs_baseline'], '.3g')}")
@@ -970,7 +982,8 @@ def run_perf(opt: PerfOptions) -> dict[str, Any]:
                     elif sec == "flops":
                         res["flops"] = flops_section(mut, opt, res.get("latency"))
                     elif sec == "speedups":
-                        res["speedups"] = speedups_section(mut, opt)
+                        ceil = {d: c["gflops"] for d, c in res.get("flops", {}).get("matmul", {}).items()}
+                        res["speedups"] = speedups_section(mut, opt, ceil or None)
                     elif sec == "replay":
                         res["replay"] = replay_section(mut, opt, workdir, bar)
                     elif sec == "node":

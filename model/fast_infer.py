@@ -21,7 +21,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -148,79 +147,3 @@ def predict_queries(net: SeuratNet, q_uv: torch.Tensor, q_vis: torch.Tensor, cac
         dq = heads.ratio(heads.norm(hq)).squeeze(-1)                             # (B, N, W)
         q_lr = q_lr + dq.float() * not_first
     return q_lr
-
-
-class FastWindowPredictor:
-    """Drop-in for `model.windows.WindowPredictor` (same `predict` signature and output) that
-    encodes the supporting branch once per window and chunks only the query branch.
-
-    Falls back to the plain forward for one-branch models. `bf16`: bfloat16 autocast (as
-    `WindowPredictor`); `pure_bf16`: a bfloat16 copy of the weights and bfloat16 activations
-    without autocast (no per-op casts; layer norms and residuals in bfloat16 too, so the result
-    differs from autocast by bfloat16 rounding; log ratios accumulate in float32 either way).
-    """
-
-    def __init__(self, net: SeuratNet, device: str = "cpu", bf16: bool = False, iters: int | None = None,
-                 chunk: int = 4096, pure_bf16: bool = False):
-        if int(chunk) < 1:
-            raise ValueError(f"chunk={chunk} must be >= 1")
-        self.pure_bf16 = bool(pure_bf16) and supports_fast_path(net)
-        if self.pure_bf16:
-            import copy
-
-            net = copy.deepcopy(net).to(torch.bfloat16).eval()
-            bf16 = False
-        self.net = net
-        self.device = torch.device(device)
-        self.bf16 = bool(bf16)
-        self.iters = iters
-        self.chunk = int(chunk)
-        self.nonfinite = 0
-        self.calls = 0
-
-    @classmethod
-    def from_checkpoint(cls, path=None, device: str = "cpu", bf16: bool = False, **kw) -> "FastWindowPredictor":
-        from model.network import load_model
-
-        net, _cfg = load_model(path, device=device)
-        return cls(net, device=device, bf16=bf16, **kw)
-
-    def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
-                height: int, width: int) -> np.ndarray:
-        """q_uv (N, W, 2), q_vis (N, W), s_uv (M, W, 2), s_vis (M, W) -> (N, W) float32 log ratios."""
-        q_uv = np.asarray(q_uv, dtype=np.float32)
-        s_uv = np.asarray(s_uv, dtype=np.float32)
-        if q_uv.ndim != 3 or q_uv.shape[-1] != 2:
-            raise ValueError(f"q_uv must be (N, W, 2), got {q_uv.shape}")
-        n, w, _ = q_uv.shape
-        if s_uv.ndim != 3 or s_uv.shape[1:] != (w, 2):
-            raise ValueError(f"s_uv must be (M, {w}, 2), got {s_uv.shape}")
-        q_vis = np.asarray(q_vis, dtype=bool)
-        s_vis = np.asarray(s_vis, dtype=bool)
-        if q_vis.shape != (n, w) or s_vis.shape != s_uv.shape[:2]:
-            raise ValueError(f"q_vis {q_vis.shape} / s_vis {s_vis.shape} do not match the positions")
-        if n == 0:
-            return np.zeros((0, w), np.float32)
-        self.calls += 1
-        dev = self.device
-        s_uv_t = torch.from_numpy(s_uv)[None].to(dev)                           # (1, M, W, 2)
-        s_vis_t = torch.from_numpy(s_vis)[None].to(dev)                         # (1, M, W)
-        hw = torch.tensor([[float(height), float(width)]], device=dev)           # (1, 2)
-        out = np.empty((n, w), np.float32)
-        fast = supports_fast_path(self.net)
-        with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.bf16):
-            cache = encode_support(self.net, s_uv_t, s_vis_t, hw, self.iters) if fast else None
-            for lo in range(0, n, self.chunk):
-                hi = min(n, lo + self.chunk)
-                qu = torch.from_numpy(q_uv[lo:hi])[None].to(dev)                # (1, n', W, 2)
-                qv = torch.from_numpy(q_vis[lo:hi])[None].to(dev)               # (1, n', W)
-                if cache is not None:
-                    lr = predict_queries(self.net, qu, qv, cache)
-                else:
-                    lr = self.net(qu, qv, s_uv_t, s_vis_t, hw, iters=self.iters)["q_log_ratio"]
-                out[lo:hi] = lr[0].float().cpu().numpy()
-        bad = ~np.isfinite(out)
-        if bad.any():
-            self.nonfinite += int(bad.sum())
-            out[bad] = 0.0
-        return out - out[:, :1]

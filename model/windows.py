@@ -528,16 +528,29 @@ class WindowPredictor:
     """Runs a `SeuratNet` on one window: numpy in, (N, W) float32 log ratios to frame 0 out.
 
     Queries are independent in the network, so they are split in chunks of `chunk` that share
-    the window's supporting tracks (bounded memory for many queries). `bf16` autocasts the
-    forward pass to bfloat16 (CUDA; on CPU it is honoured too but slow). Non-finite outputs are
-    replaced by 0 (no depth change) and counted in `nonfinite`.
+    the window's supporting tracks (bounded memory for many queries). With `fast` (default) and
+    a two-branch model, the supporting branch runs once per window and the query chunks read
+    its cached cross-attention keys/values (`model.fast_infer`; the same numbers as
+    `SeuratNet.forward`); `fast=False` runs the plain forward per chunk. `bf16` autocasts to
+    bfloat16; `pure_bf16` runs a bfloat16 copy of the weights without autocast (fastest on CPUs
+    with AMX). Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
     """
 
-    def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None, chunk: int = 1024):
+    def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None,
+                 chunk: int = 4096, fast: bool = True, pure_bf16: bool = False):
         import torch
+
+        from model.fast_infer import supports_fast_path
 
         if int(chunk) < 1:
             raise ValueError(f"chunk={chunk} must be >= 1")
+        self.fast = bool(fast) and supports_fast_path(net)
+        self.pure_bf16 = bool(pure_bf16) and self.fast
+        if self.pure_bf16:
+            import copy
+
+            net = copy.deepcopy(net).to(torch.bfloat16).eval()
+            bf16 = False
         self.net = net
         self.device = torch.device(device)
         self.bf16 = bool(bf16)
@@ -555,7 +568,10 @@ class WindowPredictor:
 
     def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
                 height: int, width: int) -> np.ndarray:
+        """q_uv (N, W, 2), q_vis (N, W), s_uv (M, W, 2), s_vis (M, W) -> (N, W) float32 log ratios."""
         import torch
+
+        from model.fast_infer import encode_support, predict_queries
 
         q_uv = np.asarray(q_uv, dtype=np.float32)
         s_uv = np.asarray(s_uv, dtype=np.float32)
@@ -577,12 +593,16 @@ class WindowPredictor:
         hw = torch.tensor([[float(height), float(width)]], device=dev)       # (1, 2)
         out = np.empty((n, w), np.float32)
         with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.bf16):
+            cache = encode_support(self.net, s_uv_t, s_vis_t, hw, self.iters) if self.fast else None
             for lo in range(0, n, self.chunk):
                 hi = min(n, lo + self.chunk)
                 qu = torch.from_numpy(q_uv[lo:hi])[None].to(dev)            # (1, n', W, 2)
                 qv = torch.from_numpy(q_vis[lo:hi])[None].to(dev)           # (1, n', W)
-                res = self.net(qu, qv, s_uv_t, s_vis_t, hw, iters=self.iters)
-                out[lo:hi] = res["q_log_ratio"][0].float().cpu().numpy()
+                if cache is not None:
+                    lr = predict_queries(self.net, qu, qv, cache)
+                else:
+                    lr = self.net(qu, qv, s_uv_t, s_vis_t, hw, iters=self.iters)["q_log_ratio"]
+                out[lo:hi] = lr[0].float().cpu().numpy()
         bad = ~np.isfinite(out)
         if bad.any():
             self.nonfinite += int(bad.sum())

@@ -4,7 +4,7 @@ live-node latency over DDS, memory growth). All numbers come from one run on thi
 Sections (each a pure-ish function returning plain dicts, so the JSON is the table):
   latency   per-window latency of the window predictor for N query tracks (W frames, a
             grid x grid supporting grid, every refinement iteration), float32 and bfloat16
-            autocast, the shipped `WindowPredictor` and `model.fast_infer.FastWindowPredictor`
+            autocast, the shipped `WindowPredictor` and its `fast` path (`model.fast_infer`)
   flops     matmul FLOPs of one window, analytic (from the config) and counted
             (`torch.utils.flop_counter.FlopCounterMode`), achieved GFLOP/s, fraction of a
             large matmul's GFLOP/s in the same dtype
@@ -247,18 +247,17 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
 
 
 def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: int) -> Any:
-    from model.fast_infer import FastWindowPredictor
     from model.windows import WindowPredictor
 
     bf16 = dtype == "bfloat16"
     if kind == "shipped":
-        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters)
+        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters, fast=False)
     if kind == "fast":
-        return FastWindowPredictor(net, device="cpu", bf16=bf16, iters=iters, chunk=chunk)
+        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters, chunk=chunk)
     if kind == "fast_pure":
         if not bf16:
             raise SeuratError("fast_pure runs in bfloat16 only")
-        return FastWindowPredictor(net, device="cpu", iters=iters, chunk=chunk, pure_bf16=True)
+        return WindowPredictor(net, device="cpu", iters=iters, chunk=chunk, pure_bf16=True)
     raise SeuratError(f"unknown predictor {kind!r}")
 
 
@@ -497,23 +496,22 @@ def speedups_section(mut: ModelUnderTest, opt: PerfOptions, ceilings: dict[str, 
     torch.manual_seed(0)
     small = SeuratNet(small_cfg).eval()
     small_fl = sum(window_flops(small_cfg, n, m, w, iters, "fast").values())
-    from model.fast_infer import FastWindowPredictor
     from model.windows import WindowPredictor
 
     f32, bf = "float32", "bfloat16"
     steps = [  # name, predictor, executed matmul FLOPs, dtype of the matmuls
-        ("shipped float32 (baseline)", WindowPredictor(mut.net, iters=opt.iters), fwd, f32),
-        ("shipped + bfloat16 autocast", WindowPredictor(mut.net, bf16=True, iters=opt.iters), fwd, bf),
-        ("support once + cached cross K/V, float32", FastWindowPredictor(mut.net, iters=opt.iters, chunk=opt.chunk),
+        ("shipped float32 (baseline)", WindowPredictor(mut.net, iters=opt.iters, fast=False), fwd, f32),
+        ("shipped + bfloat16 autocast", WindowPredictor(mut.net, bf16=True, iters=opt.iters, fast=False), fwd, bf),
+        ("support once + cached cross K/V, float32", WindowPredictor(mut.net, iters=opt.iters, chunk=opt.chunk),
          fast, f32),
         ("  same, queries in chunks of 64 (less batching)",
-         FastWindowPredictor(mut.net, iters=opt.iters, chunk=64), fast, f32),
-        ("support once, bfloat16 autocast", FastWindowPredictor(mut.net, bf16=True, iters=opt.iters, chunk=opt.chunk),
+         WindowPredictor(mut.net, iters=opt.iters, chunk=64), fast, f32),
+        ("support once, bfloat16 autocast", WindowPredictor(mut.net, bf16=True, iters=opt.iters, chunk=opt.chunk),
          fast, bf),
         ("support once, bfloat16 weights (no autocast)",
-         FastWindowPredictor(mut.net, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), fast, bf),
+         WindowPredictor(mut.net, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), fast, bf),
         (f"  same, hidden {small_cfg.hidden} instead of {cfg.hidden} (untrained)",
-         FastWindowPredictor(small, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), small_fl, bf),
+         WindowPredictor(small, pure_bf16=True, iters=opt.iters, chunk=opt.chunk), small_fl, bf),
     ]
     ceil = {d: (ceilings or {}).get(d, 1.0) for d in (f32, bf)}
     ref = steps[0][1].predict(q_uv, q_vis, s_uv, s_vis, h, h)

@@ -2,7 +2,7 @@
 
 - the harness on a tiny model completes and writes valid JSON with every section asked for;
 - the analytic FLOP count equals FlopCounterMode's for both inference paths;
-- `model.fast_infer.FastWindowPredictor` gives the same log ratios as `WindowPredictor`.
+- `WindowPredictor`'s fast path gives the same log ratios as its plain forward.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.fast_infer import FastWindowPredictor, encode_support, predict_queries
+from model.fast_infer import encode_support, predict_queries
 from model.network import ModelConfig, SeuratNet
 from model.windows import WindowPredictor
 from seurat_ros import perf
@@ -38,13 +38,13 @@ def _net(cfg: ModelConfig, seed: int = 0) -> SeuratNet:
 def test_fast_predictor_equals_shipped(bf16: bool, layers: int, iters: int) -> None:
     net = _net(ModelConfig(hidden=32, layers=layers, heads=4, iters=iters))
     q_uv, q_vis, s_uv, s_vis = perf.synthetic_window(70, 40, 8, 96, 128, seed=3)
-    ref = WindowPredictor(net, bf16=bf16, chunk=1000).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
-    fast = FastWindowPredictor(net, bf16=bf16, chunk=23).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    ref = WindowPredictor(net, bf16=bf16, chunk=1000, fast=False).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    fast = WindowPredictor(net, bf16=bf16, chunk=23).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
     assert np.abs(ref[:, 1:]).max() > 1e-3                          # not a trivial output
     tol = 5e-2 if bf16 else 1e-5
     np.testing.assert_allclose(fast, ref, atol=tol, rtol=0)
     # the queries' results do not depend on the chunking
-    again = FastWindowPredictor(net, bf16=bf16, chunk=70).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    again = WindowPredictor(net, bf16=bf16, chunk=70).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
     np.testing.assert_allclose(fast, again, atol=tol, rtol=0)
 
 
@@ -63,8 +63,8 @@ def test_fast_path_matches_forward_tensors() -> None:
 def test_pure_bf16_close_to_float32() -> None:
     net = _net(ModelConfig(hidden=32, layers=2, heads=4, iters=2))
     q_uv, q_vis, s_uv, s_vis = perf.synthetic_window(50, 40, 8, 96, 128, seed=4)
-    ref = WindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
-    pure = FastWindowPredictor(net, pure_bf16=True)
+    ref = WindowPredictor(net, fast=False).predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
+    pure = WindowPredictor(net, pure_bf16=True)
     got = pure.predict(q_uv, q_vis, s_uv, s_vis, 96, 128)
     assert next(pure.net.parameters()).dtype == torch.bfloat16
     assert next(net.parameters()).dtype == torch.float32              # the caller's model is untouched
@@ -76,8 +76,8 @@ def test_pure_bf16_close_to_float32() -> None:
 def test_one_branch_model_falls_back() -> None:
     net = _net(ModelConfig(hidden=32, layers=1, heads=2, iters=1, two_branch=False))
     q_uv, q_vis, s_uv, s_vis = perf.synthetic_window(5, 12, 8, 64, 64)
-    ref = WindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, 64, 64)
-    got = FastWindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, 64, 64)
+    ref = WindowPredictor(net, fast=False).predict(q_uv, q_vis, s_uv, s_vis, 64, 64)
+    got = WindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, 64, 64)
     np.testing.assert_allclose(got, ref, atol=1e-5, rtol=0)
 
 

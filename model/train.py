@@ -52,6 +52,7 @@ class TrainConfig:
     threads: int = 2
     workers: int = 0               # DataLoader worker processes per rank
     time_budget_s: float = 0.0     # > 0: the lr decays to 0 and the run ends within this training time
+    ema: float = 0.999             # exponential moving average of the weights (0: off); validated and exported
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -191,6 +192,39 @@ def make_optim(model: nn.Module, cfg: TrainConfig):
     return opt, sched
 
 
+class Ema:
+    """Exponential moving average of a model's floating-point state (weights and buffers).
+
+    With batch 1 the raw weights carry a large step-to-step noise (e.g. a global offset of all
+    log ratios after a few extreme windows); the average is what gets validated and shipped.
+    The decay ramps up as min(decay, (1 + n) / (10 + n)) over the first updates.
+    """
+
+    def __init__(self, model: nn.Module, decay: float):
+        self.decay = float(decay)
+        self.model = SeuratNet(unwrap(model).cfg)
+        self.model.load_state_dict(unwrap(model).state_dict())
+        self.model.eval().requires_grad_(False)
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        src = unwrap(model).state_dict()
+        for k, v in self.model.state_dict().items():
+            if v.dtype.is_floating_point:
+                v.lerp_(src[k].to(v.device), 1.0 - d)
+        self.updates += 1
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+                "updates": self.updates, "decay": self.decay}
+
+    def load_state_dict(self, d: dict[str, Any]) -> None:
+        self.model.load_state_dict(d["model"])
+        self.updates = int(d["updates"])
+
+
 # --------------------------------------------------------------------------------------------
 # one step / validation
 
@@ -274,15 +308,23 @@ def unwrap(model: nn.Module) -> SeuratNet:
 
 def save_checkpoint(path: Path, model: nn.Module, opt, sched, step: int, mcfg: ModelConfig,
                     dcfg: DataConfig, tcfg: TrainConfig, extra: dict[str, Any] | None = None,
-                    weights_only: bool = False) -> None:
-    """Atomic write of a checkpoint of plain types + tensors (readable with weights_only=True)."""
+                    weights_only: bool = False, ema: "Ema | None" = None) -> None:
+    """Atomic write of a checkpoint of plain types + tensors (readable with weights_only=True).
+
+    weights_only: a model file whose "model" is the EMA weights when `ema` is given (what is
+    validated and shipped); otherwise a full resumable state with "model" the raw weights and
+    "ema" the averaged ones.
+    """
+    shipped = ema.model if (weights_only and ema is not None) else unwrap(model)
     ck: dict[str, Any] = {
-        "model": {k: v.detach().cpu() for k, v in unwrap(model).state_dict().items()},
+        "model": {k: v.detach().cpu() for k, v in shipped.state_dict().items()},
         "config": mcfg.to_dict(), "data": dcfg.to_dict(), "train": tcfg.to_dict(),
         "step": int(step), "extra": dict(extra or {}),
     }
     if not weights_only:
         ck.update(optim=opt.state_dict(), sched=sched.state_dict(), rng=rng_state())
+        if ema is not None:
+            ck["ema"] = ema.state_dict()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(ck, tmp)
@@ -401,6 +443,9 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
         step = int(ck["step"])
         best = float(ck["extra"].get("best", math.inf))
         set_rng_state(ck["rng"])
+    ema = Ema(model, tcfg.ema) if tcfg.ema > 0 else None
+    if resume and last.exists() and ema is not None and "ema" in ck:
+        ema.load_state_dict(ck["ema"])
     if ddp:
         model = nn.parallel.DistributedDataParallel(model, device_ids=[local] if dev.type == "cuda" else None)
 
@@ -432,6 +477,8 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
             dist.all_reduce(t, op=dist.ReduceOp.MAX)
             dt_prev = float(t)
         parts = train_step(model, opt, sched, batch, tcfg, seconds=dt_prev)
+        if ema is not None:
+            ema.update(model)
         step += 1
         bar.update(1)
         if main_proc and (step % tcfg.log_every == 0 or step == tcfg.steps or sched.done()):
@@ -445,7 +492,7 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
         do_val = tcfg.val_every > 0 and (step % tcfg.val_every == 0 or end)
         do_ck = step % tcfg.ckpt_every == 0 or end or step in tcfg.keep_steps
         if main_proc and do_val:
-            last_val = validate(unwrap(model), val_windows, dev, tcfg.bf16)
+            last_val = validate(ema.model if ema is not None else unwrap(model), val_windows, dev, tcfg.bf16)
             append_jsonl(log, {"kind": "val", "step": step, **last_val, "elapsed": time.time() - t0})
             bar.write(f"step {step}: val |log ratio| L1 queries {last_val['val_q_l1']:.4f} "
                       f"(constant depth {last_val['const_q_l1']:.4f}, x{last_val['val_gain']:.2f}), "
@@ -453,13 +500,13 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
             if last_val["val_q_l1"] < best:
                 best = last_val["val_q_l1"]
                 save_checkpoint(out / "best.pt", model, opt, sched, step, mcfg, dcfg, tcfg,
-                                extra={"best": best, **last_val}, weights_only=True)
+                                extra={"best": best, **last_val}, weights_only=True, ema=ema)
         if main_proc and do_ck:
             extra = {"best": best, **last_val}
-            save_checkpoint(last, model, opt, sched, step, mcfg, dcfg, tcfg, extra=extra)
+            save_checkpoint(last, model, opt, sched, step, mcfg, dcfg, tcfg, extra=extra, ema=ema)
             if step in tcfg.keep_steps:
                 save_checkpoint(out / f"step_{step}.pt", model, opt, sched, step, mcfg, dcfg, tcfg,
-                                extra=extra, weights_only=True)
+                                extra=extra, weights_only=True, ema=ema)
             try:
                 plot_curve(log, out / "curve.png")
             except Exception as exc:  # noqa: BLE001 - a plotting failure must not stop training

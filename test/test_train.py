@@ -100,7 +100,7 @@ def test_train_resume_checkpoints(tmp_path):
                train_seeds=seeds, val_seeds=vseeds, progress=False)
     assert s1["step"] == 3
     ck = load_checkpoint(out / "last.pt")                       # weights_only=True
-    assert ck["step"] == 3 and "optim" in ck and "rng" in ck
+    assert ck["step"] == 3 and "optim" in ck and "rng" in ck and ck["ema"]["updates"] == 3
     s2 = train(out, TINY, DCFG, tc, resume=True, make_scene=_toy_make, train_seeds=seeds,
                val_seeds=vseeds, progress=False)
     assert s2["step"] == 6
@@ -112,7 +112,12 @@ def test_train_resume_checkpoints(tmp_path):
     assert (out / "step_3.pt").exists() and (out / "best.pt").exists()
     net, cfg = load_model(out / "best.pt")
     assert cfg == TINY
-    assert load_checkpoint(out / "last.pt")["step"] == 6
+    ck6 = load_checkpoint(out / "last.pt")
+    assert ck6["step"] == 6 and ck6["ema"]["updates"] == 6       # the average resumed too
+    # what is shipped (best.pt) is the averaged model, not the raw weights
+    best = load_checkpoint(out / "best.pt")
+    k = "s_heads.ratio.weight"
+    assert not torch.equal(best["model"][k], ck6["model"][k]) or best["step"] != 6
     from model.train import export_weights
 
     cfg_exp = export_weights(out, tmp_path / "weights")

@@ -48,6 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weight-decay", type=float, default=1e-5)
     p.add_argument("--warmup", type=int, default=1000)
     p.add_argument("--clip", type=float, default=1.0)
+    p.add_argument("--ema", type=float, default=0.999, help="EMA decay of the validated/shipped weights (0: off)")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (AMX on CPU)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--ckpt-every", type=_positive("--ckpt-every"), default=250)
@@ -120,6 +121,8 @@ def run(args) -> int:
         raise SeuratError(f"a step of {tokens} tokens (batch x tracks x frames) is over the limit {MAX_TOKENS}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SeuratError("--device cuda: no CUDA device available")
+    if not 0.0 <= args.ema < 1.0:
+        raise SeuratError(f"--ema must be in [0, 1), got {args.ema}")
     if not (args.lr > 0 and args.clip > 0 and args.weight_decay >= 0 and args.warmup >= 0):
         raise SeuratError("--lr and --clip must be positive, --weight-decay and --warmup non-negative")
     try:
@@ -139,7 +142,7 @@ def run(args) -> int:
                        warmup=args.warmup, clip=args.clip, bf16=args.bf16, seed=args.seed,
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,
                        keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
-                       time_budget_s=max(0.0, args.time_budget) * 60.0)
+                       time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress)

@@ -302,3 +302,27 @@ def test_bench_cli_rejects_bad_arguments(capsys):
     assert main(["bench", "--write-bag", "x", "--method", "oracle"]) == 1
     assert "--seed" in capsys.readouterr().err
     assert main(["bench", "--family", "sideways"]) == 1
+
+
+def test_bench_extra_model_rows(tmp_path, capsys):
+    """`--extra NAME=CKPT,...` adds model rows (ablations) beside the baselines."""
+    from ros_helpers import tiny_checkpoint
+
+    from seurat_ros.commands.bench import parse_extra
+
+    assert parse_extra(["a=x.pt", "b=y.pt,window=0,metric=causal"]) == {
+        "a": {"checkpoint": "x.pt"}, "b": {"checkpoint": "y.pt", "window": 0, "metric": "causal"}}
+    for bad in ("noequals", "a=", "a=x.pt,colour=red", "a=x.pt,window=eight"):
+        with pytest.raises(SeuratError):
+            parse_extra([bad])
+    ck = tiny_checkpoint(tmp_path / "tiny.pt")
+    js = tmp_path / "b.json"
+    rc = main(["bench", "--scenes", "1", "--family", "static", "--frames", "10", "--method", "constant",
+               "--method", "tiny_whole", "--method", "tiny_causal",
+               "--extra", f"tiny_whole={ck},window=0", "--extra", f"tiny_causal={ck},metric=causal",
+               "--json", str(js), "--png", "", "--no-progress"])
+    assert rc == 0, capsys.readouterr().err
+    data = json.loads(js.read_text())
+    assert set(data["results"]) == {"constant", "tiny_whole", "tiny_causal"}
+    assert 0.0 <= data["summary"]["tiny_whole"]["APD(traj)"] <= 1.0
+    assert main(["bench", "--extra", f"x={tmp_path / 'missing.pt'}", "--method", "x"]) == 1

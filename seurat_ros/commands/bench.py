@@ -31,6 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", action="append", metavar="NAME", help="only this method (repeatable)")
     p.add_argument("--oracle-tracker", action="store_true", help="true 2D tracks instead of the noisy tracker")
     p.add_argument("--checkpoint", metavar="PATH", help="model weights for the \"seurat\" method (default: the shipped ones)")
+    p.add_argument("--extra", action="append", default=[], metavar="NAME=CKPT[,window=W,stride=S,metric=M]",
+                   help="another model row, e.g. an ablation: seurat_1branch=runs/abl/best.pt, "
+                        "seurat_whole=runs/whole/best.pt,window=0 (window 0: the whole sequence at once), "
+                        "seurat_causal=model/weights/seurat.pt,metric=causal (repeatable)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="device of the model (default cpu)")
     p.add_argument("--json", default="out/bench.json", metavar="FILE", help="results as JSON (default %(default)s)")
     p.add_argument("--png", default="out/bench.png", metavar="FILE", help="bar chart (default %(default)s)")
@@ -43,7 +47,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # methods and scenes
 
 
-def load_methods(checkpoint: str | None = None, device: str = "cpu") -> dict:
+def parse_extra(specs: list[str]) -> dict[str, dict]:
+    """`NAME=CKPT[,key=value...]` -> {NAME: {"checkpoint": CKPT, key: value}} for
+    `model.predict.register_seurat_methods` (keys: window, stride, grid as int; metric)."""
+    out: dict[str, dict] = {}
+    for spec in specs:
+        name, sep, rest = spec.partition("=")
+        parts = rest.split(",") if sep else []
+        if not name or not parts or not parts[0]:
+            raise SeuratError(f"--extra {spec!r}: expected NAME=CHECKPOINT[,window=W,stride=S,metric=M]")
+        entry: dict = {"checkpoint": parts[0]}
+        for kv in parts[1:]:
+            k, eq, v = kv.partition("=")
+            if not eq or k not in ("window", "stride", "grid", "metric"):
+                raise SeuratError(f"--extra {spec!r}: unknown option {kv!r} (window, stride, grid, metric)")
+            try:
+                entry[k] = v if k == "metric" else int(v)
+            except ValueError:
+                raise SeuratError(f"--extra {spec!r}: {k} must be an integer") from None
+        out[name] = entry
+    return out
+
+
+def load_methods(checkpoint: str | None = None, device: str = "cpu", extra: dict[str, dict] | None = None) -> dict:
     """The registry, after the model registered itself ("seurat" from the shipped weights or
     `checkpoint`, when `model.predict` is in this build and the weights exist)."""
     from model import baselines
@@ -58,10 +84,10 @@ def load_methods(checkpoint: str | None = None, device: str = "cpu") -> dict:
         raise SeuratError(f"--checkpoint {checkpoint}: no such file")
     if predict is not None and hasattr(predict, "register_seurat_methods"):
         try:
-            predict.register_seurat_methods(weights=checkpoint, device=device)
+            predict.register_seurat_methods(extra=extra, weights=checkpoint, device=device)
         except (ValueError, OSError) as exc:
             raise SeuratError(f"cannot load the model: {exc}") from None
-    elif checkpoint is not None:
+    elif checkpoint is not None or extra:
         raise SeuratError("--checkpoint given but the model (model.predict) is not in this build")
     return dict(baselines.METHODS)
 
@@ -175,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     from seurat_ros.commands.eval import write_json
 
     _check_args(args)
-    methods = select_methods(load_methods(args.checkpoint, args.device), args.method)
+    methods = select_methods(load_methods(args.checkpoint, args.device, parse_extra(args.extra)), args.method)
     fams = families()
     if args.family:
         bad = [f for f in args.family if f not in fams]

@@ -364,15 +364,19 @@ def plot_curve(log: Path, png: Path) -> None:
     import matplotlib.pyplot as plt
 
     rows = read_jsonl(log)
-    tr = [(r["step"], r["loss"]) for r in rows if r.get("kind") == "train"]
+    tr = [r for r in rows if r.get("kind") == "train"]
     va = [r for r in rows if r.get("kind") == "val"]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     if tr:
-        s, l = map(np.asarray, zip(*tr))
-        k = max(1, len(l) // 50)
-        sm = np.convolve(l, np.ones(k) / k, mode="valid")
-        ax[0].plot(s, l, alpha=0.3, label="loss")
-        ax[0].plot(s[k - 1:], sm, label=f"mean of {k}")
+        s = np.asarray([r["step"] for r in tr])
+        k = max(1, len(tr) // 15)
+        for key, label in (("loss", "total (all iterations, aux)"), ("loss_q", "queries |log ratio|"),
+                           ("loss_s", "supports |log ratio|")):
+            v = np.asarray([r[key] for r in tr])
+            line, = ax[0].plot(s, v, alpha=0.15)
+            if len(v) >= k:
+                ax[0].plot(s[k - 1:], np.convolve(v, np.ones(k) / k, mode="valid"), color=line.get_color(),
+                           label=f"{label} (mean of {k})")
         ax[0].set_yscale("log")
     ax[0].set_xlabel("step")
     ax[0].set_title("training loss")

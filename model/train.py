@@ -548,6 +548,8 @@ def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "
     vals = [r for r in rows if r.get("kind") == "val"]
     trains = [r for r in rows if r.get("kind") == "train"]
     elapsed = max([r.get("elapsed", 0.0) for r in rows] or [0.0])
+    if (run / "last.pt").is_file():  # the schedule's clock spans resumed sessions
+        elapsed = max(elapsed, float(load_checkpoint(run / "last.pt").get("sched", {}).get("elapsed_s", 0.0)))
     nparams = sum(v.numel() for v in ck["model"].values())
     cfg = {"model": ck["config"], "data": ck.get("data", {}), "train": ck.get("train", {}),
            "step": int(ck["step"]), "validation": ck.get("extra", {}), "params": int(nparams)}
@@ -596,7 +598,7 @@ Window-wise L1 on log ratios of queries and supports (Eq. 8), summed over iterat
 AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} warm-up steps then linear decay to 0
 (by steps or by the wall-time budget of {t.get('time_budget_s', 0) / 60:.0f} min, whichever ends first), grad clip
 {t.get('clip')}, batch {t.get('batch')}, bf16={t.get('bf16')}, {t.get('threads')} CPU thread(s).
-{len(trains) and trains[-1]['step']} steps in {elapsed / 60:.1f} min on a shared 2-core CPU (median {sps:.2f} s/step).
+{len(trains) and trains[-1]['step']} steps in {elapsed / 60:.1f} min of training on a shared 2-core CPU (median {sps:.2f} s/step).
 
 ## Validation (VALIDATION split, {t.get('val_scenes')} scenes x {t.get('val_per_scene')} windows, simulated tracker, 24x24 grid)
 Mean |log ratio error| per window frame of query tracks; "constant depth" predicts ratio 1.

@@ -157,6 +157,8 @@ class Schedule:
         return max(0.0, 1.0 - self.progress())
 
     def done(self) -> bool:
+        if self.budget_s > 0 and self.elapsed_s >= self.budget_s:
+            return True                       # the budget also ends a run still in its warm-up
         return self.step_count >= self.steps or (self.step_count > self.warmup and self.progress() >= 1.0)
 
     def _apply(self) -> None:

@@ -184,3 +184,16 @@ def test_time_budget_schedule_decays_to_zero_and_resumes():
     sch2 = Schedule(torch.optim.SGD([p], lr=1.0), warmup=2, steps=1000, budget_s=10.0)
     sch2.load_state_dict(st)
     assert sch2.done() and sch2.step_count == 10
+
+
+def test_time_budget_ends_a_run_still_in_warm_up():
+    """A budget shorter than the warm-up still ends the run on time (slow whole-sequence runs)."""
+    from model.train import Schedule
+
+    p = torch.nn.Parameter(torch.zeros(1))
+    sch = Schedule(torch.optim.SGD([p], lr=1.0), warmup=1000, steps=5000, budget_s=10.0)
+    n = 0
+    while not sch.done():
+        sch.step(seconds=1.0)
+        n += 1
+    assert n == 10 and sch.step_count < sch.warmup

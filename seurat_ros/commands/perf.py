@@ -50,6 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--matmul-size", type=int, default=None, help="side of the ceiling matmul (default 4096; quick 2048)")
     p.add_argument("--replay-frames", type=int, default=None, help="frames of the replay bag (default 120; quick 32)")
     p.add_argument("--node-frames", type=int, default=None, help="frames published to the node (default 150; quick 60)")
+    p.add_argument("--replay-queries", type=int, default=None, help="query tracks of the replay stream (default 1000)")
+    p.add_argument("--node-queries", type=int, default=None, help="query tracks published to the node (default 1000)")
     p.add_argument("--mem-frames", type=int, default=None, help="frames of the memory stream (default 10000; quick 1500)")
     p.add_argument("--mem-first", type=int, default=None, help="reference frame of the RSS growth (default 1000; quick 300)")
     p.add_argument("--checkpoint", default=None, help="model checkpoint (default: shipped weights, else a random cpu preset)")
@@ -65,7 +67,8 @@ def build_options(args: argparse.Namespace):
     for name, key in (("sections", "sections"), ("queries", "queries"), ("dtypes", "dtypes"),
                       ("predictors", "predictors"), ("repeats", "repeats"), ("warmup", "warmup"),
                       ("matmul_size", "matmul_size"), ("replay_frames", "replay_frames"),
-                      ("node_frames", "node_frames"), ("mem_frames", "mem_frames"), ("mem_first", "mem_first")):
+                      ("node_frames", "node_frames"), ("mem_frames", "mem_frames"), ("mem_first", "mem_first"),
+                      ("replay_queries", "replay_queries"), ("node_queries", "node_queries")):
         v = getattr(args, name)
         if v is not None:
             kw[key] = v

@@ -48,6 +48,7 @@ class DataConfig:
     flip_prob: float = 0.04       # max probability of flipping a visibility flag
     pool: int = 8                 # scenes kept in memory by a stream
     refresh: int = 4              # windows drawn before one pooled scene is replaced
+    p_reverse: float = 0.0        # probability of playing a scene backwards (time-reversal augmentation)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -116,6 +117,29 @@ def log_depth(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     d = np.asarray(depth, dtype=np.float64)
     ok = np.isfinite(d) & (d > 1e-6)
     return np.where(ok, np.log(np.where(ok, d, 1.0)), 0.0).astype(np.float32), ok
+
+
+def reverse_scene(scene: Scene) -> Scene:
+    """The same scene played backwards (tracks-only fields; images and depth maps are dropped).
+
+    Time-reversal augmentation: every depth change appears as often receding as approaching, so
+    the model cannot learn a preferred direction (e.g. from forward-dolly scenes) and drift on
+    near-static cameras. A query's first frame becomes its first visible frame in reversed time.
+    """
+    import dataclasses
+
+    def rev(tr: Tracks) -> Tracks:
+        return Tracks(uv=tr.uv[::-1].copy(), vis=tr.vis[::-1].copy(), alive=tr.alive[::-1].copy(), ids=tr.ids)
+
+    q_gt = rev(scene.query_gt)
+    vis = np.asarray(q_gt.vis, dtype=bool)                                       # (T, N)
+    first = np.where(vis.any(0), vis.argmax(0), scene.num_frames - 1).astype(np.int64)
+    return dataclasses.replace(
+        scene, query=rev(scene.query), query_gt=q_gt, query_first=first,
+        query_depth=scene.query_depth[::-1].copy(), query_xyz=scene.query_xyz[::-1].copy(),
+        support=rev(scene.support), support_gt=rev(scene.support_gt),
+        support_depth=scene.support_depth[::-1].copy(), images=None, depth=None, mono_depth=None,
+        stamps_ns=None, meta={**scene.meta, "reversed": True})
 
 
 def choose_supports(tracks: Tracks, s: int, height: int, width: int, grid: int,
@@ -307,6 +331,8 @@ class WindowStream(torch.utils.data.IterableDataset):
         while True:
             j = int(rng.integers(len(pool)))
             sc = pool[j]
+            if self.cfg.p_reverse > 0 and rng.random() < self.cfg.p_reverse:
+                sc = reverse_scene(sc)
             s = int(rng.integers(0, sc.num_frames - self.cfg.window_len() + 1))
             try:
                 yield make_window(sc, s, self.cfg, rng)

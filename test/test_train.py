@@ -197,3 +197,23 @@ def test_time_budget_ends_a_run_still_in_warm_up():
         sch.step(seconds=1.0)
         n += 1
     assert n == 10 and sch.step_count < sch.warmup
+
+
+def test_reverse_scene_plays_backwards_and_keeps_windows_valid():
+    import numpy as np
+
+    from model.data import DataConfig, make_window, reverse_scene
+    from model.synth import SceneConfig, make_scene
+
+    sc = make_scene(3, SceneConfig(render=False, num_frames=16, num_queries=32))
+    rv = reverse_scene(sc)
+    assert np.array_equal(rv.query_depth, sc.query_depth[::-1])
+    assert np.array_equal(rv.support.uv[0], sc.support.uv[-1], equal_nan=True)
+    vis = np.asarray(rv.query_gt.vis)
+    has = vis.any(0)
+    assert np.all(vis[rv.query_first[has], np.flatnonzero(has)])                 # first visible frame
+    assert reverse_scene(rv).query_depth.tolist() == sc.query_depth.tolist()    # an involution on depth
+    w = make_window(rv, 4, DataConfig(window=8, num_frames=16, num_queries=16, grid=8), np.random.default_rng(0))
+    ok = w["q_mask"].numpy()
+    lr = w["q_lr"].numpy()
+    assert ok.any() and np.isfinite(lr).all()

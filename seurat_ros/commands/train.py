@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     wg.add_argument("--whole-sequence", action="store_true",
                     help="ablation: no sliding windows, the window is the whole sequence")
     p.add_argument("--iters", type=_positive("--iters"), default=None, help="refinement iterations (default: preset)")
+    p.add_argument("--reverse-prob", type=float, default=0.0,
+                   help="probability of playing a training scene backwards (time-reversal augmentation)")
     p.add_argument("--frames", type=_positive("--frames"), default=32, help="frames per synthetic scene")
     p.add_argument("--queries", type=_positive("--queries"), default=128, help="query tracks per window")
     p.add_argument("--grid", type=_positive("--grid"), default=16, help="supporting grid side per window")
@@ -123,6 +125,8 @@ def run(args) -> int:
         raise SeuratError("--device cuda: no CUDA device available")
     if not 0.0 <= args.ema < 1.0:
         raise SeuratError(f"--ema must be in [0, 1), got {args.ema}")
+    if not 0.0 <= args.reverse_prob <= 1.0:
+        raise SeuratError(f"--reverse-prob must be in [0, 1], got {args.reverse_prob}")
     if not (args.lr > 0 and args.clip > 0 and args.weight_decay >= 0 and args.warmup >= 0):
         raise SeuratError("--lr and --clip must be positive, --weight-decay and --warmup non-negative")
     try:
@@ -137,7 +141,7 @@ def run(args) -> int:
     if not args.resume and (out / "last.pt").exists():
         raise SeuratError(f"{out} already holds a run; use --resume or another --out")
     dcfg = DataConfig(window=window, num_frames=args.frames, num_queries=args.queries, grid=args.grid,
-                      grid_max=max(0, args.grid_max))
+                      grid_max=max(0, args.grid_max), p_reverse=args.reverse_prob)
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, weight_decay=args.weight_decay,
                        warmup=args.warmup, clip=args.clip, bf16=args.bf16, seed=args.seed,
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,

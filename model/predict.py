@@ -79,19 +79,28 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = 8, stride: i
     return {"ratio": ratio, "depth": depth}
 
 
+#: options of a bench row that configure the `WindowPredictor` (the rest configure the lifter)
+PREDICTOR_OPTIONS = ("precision", "iters", "symmetric")
+
+
 def make_method(checkpoint: str | Path | None = None, window: int = 8, stride: int = 4, device: str = "cpu",
-                metric: str = "offline", grid: int = 24, predictor: Predictor | None = None):
+                metric: str = "offline", grid: int = 24, predictor: Predictor | None = None,
+                precision: str = "fp32", iters: int | None = None, symmetric: bool = False):
     """A `model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
-    window" ablation). The checkpoint is loaded on first use and kept."""
+    window" ablation). precision / iters / symmetric configure the `WindowPredictor`. The
+    checkpoint is loaded on first use and kept."""
     cache: dict[str, Predictor] = {}
     if predictor is not None:
         cache["p"] = predictor
+    if precision not in WindowPredictor.PRECISIONS:
+        raise ValueError(f"precision {precision!r} is not one of {', '.join(WindowPredictor.PRECISIONS)}")
 
     def method(scene: Scene) -> np.ndarray:
         if "p" not in cache:
-            cache["p"] = WindowPredictor.from_checkpoint(checkpoint, device=device)
+            cache["p"] = WindowPredictor.from_checkpoint(checkpoint, device=device, precision=precision,
+                                                         iters=iters, symmetric=bool(symmetric))
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid)["depth"]
 
     return method
@@ -101,7 +110,8 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
                             device: str = "cpu") -> list[str]:
     """Register "seurat" (the shipped weights, when present) and named extra checkpoints in
     `model.baselines.METHODS`. extra: {name: {"checkpoint": path, "window": 8, "stride": 4,
-    "metric": "offline"}} (window <= 0: whole sequence). Depth is the ratio scale-matched to
+    "metric": "offline", "precision": "fp32", "iters": 4, "symmetric": 0}} (window <= 0: whole
+    sequence). Depth is the ratio scale-matched to
     the scene's mono depth, so per-trajectory / median scaling in the metrics stays meaningful.
     Returns the registered names."""
     from model.baselines import register_method
@@ -116,7 +126,7 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
         ckpt = spec.pop("checkpoint", None)
         if ckpt is None or not Path(ckpt).is_file():
             raise ValueError(f"method {name!r}: checkpoint {ckpt!r} not found")
-        unknown = set(spec) - {"window", "stride", "metric", "grid"}
+        unknown = set(spec) - {"window", "stride", "metric", "grid", *PREDICTOR_OPTIONS}
         if unknown:
             raise ValueError(f"method {name!r}: unknown options {sorted(unknown)}")
         register_method(name, make_method(ckpt, device=device, **spec))

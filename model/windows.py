@@ -524,6 +524,26 @@ class Predictor(Protocol):
                 height: int, width: int) -> np.ndarray: ...
 
 
+def cpu_has_fast_bf16() -> bool:
+    """True when this CPU multiplies bfloat16 natively (AMX or AVX512-BF16; Linux cpuinfo flags)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: str = "cpu") -> str:
+    """"auto" -> bfloat16 weights on a CPU with native bfloat16 (fastest; docs/perf.md), float32
+    otherwise (CUDA included); any other name is checked and returned."""
+    if precision == "auto":
+        return "bf16_weights" if str(device).startswith("cpu") and cpu_has_fast_bf16() else "fp32"
+    if precision not in WindowPredictor.PRECISIONS:
+        raise ValueError(f"precision {precision!r} is not one of auto, {', '.join(WindowPredictor.PRECISIONS)}")
+    return precision
+
+
 class WindowPredictor:
     """Runs a `SeuratNet` on one window: numpy in, (N, W) float32 log ratios to frame 0 out.
 
@@ -533,17 +553,28 @@ class WindowPredictor:
     its cached cross-attention keys/values (`model.fast_infer`; the same numbers as
     `SeuratNet.forward`); `fast=False` runs the plain forward per chunk. `bf16` autocasts to
     bfloat16; `pure_bf16` runs a bfloat16 copy of the weights without autocast (fastest on CPUs
-    with AMX). Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
+    with AMX). `precision` names these: "fp32", "bf16" (autocast) or "bf16_weights" (pure).
+    `symmetric` also runs the time-reversed window and averages the two estimates (test-time
+    augmentation; twice the cost): a bias towards one direction of depth change cancels.
+    Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
     """
 
+    PRECISIONS = ("fp32", "bf16", "bf16_weights")
+
     def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None,
-                 chunk: int = 4096, fast: bool = True, pure_bf16: bool = False):
+                 chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
+                 precision: str | None = None, symmetric: bool = False):
         import torch
 
         from model.fast_infer import supports_fast_path
 
         if int(chunk) < 1:
             raise ValueError(f"chunk={chunk} must be >= 1")
+        if precision is not None:
+            if precision not in self.PRECISIONS:
+                raise ValueError(f"precision {precision!r} is not one of {', '.join(self.PRECISIONS)}")
+            bf16, pure_bf16 = precision == "bf16", precision == "bf16_weights"
+        self.symmetric = bool(symmetric)
         self.fast = bool(fast) and supports_fast_path(net)
         self.pure_bf16 = bool(pure_bf16) and self.fast
         if self.pure_bf16:
@@ -559,6 +590,10 @@ class WindowPredictor:
         self.nonfinite = 0
         self.calls = 0
 
+    @property
+    def precision(self) -> str:
+        return "bf16_weights" if self.pure_bf16 else ("bf16" if self.bf16 else "fp32")
+
     @classmethod
     def from_checkpoint(cls, path=None, device: str = "cpu", bf16: bool = False, **kw) -> "WindowPredictor":
         from model.network import load_model
@@ -569,24 +604,36 @@ class WindowPredictor:
     def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
                 height: int, width: int) -> np.ndarray:
         """q_uv (N, W, 2), q_vis (N, W), s_uv (M, W, 2), s_vis (M, W) -> (N, W) float32 log ratios."""
-        import torch
-
-        from model.fast_infer import encode_support, predict_queries
-
-        q_uv = np.asarray(q_uv, dtype=np.float32)
-        s_uv = np.asarray(s_uv, dtype=np.float32)
+        q_uv = np.ascontiguousarray(q_uv, dtype=np.float32)
+        s_uv = np.ascontiguousarray(s_uv, dtype=np.float32)
         if q_uv.ndim != 3 or q_uv.shape[-1] != 2:
             raise ValueError(f"q_uv must be (N, W, 2), got {q_uv.shape}")
         n, w, _ = q_uv.shape
         if s_uv.ndim != 3 or s_uv.shape[1:] != (w, 2):
             raise ValueError(f"s_uv must be (M, {w}, 2), got {s_uv.shape}")
-        q_vis = np.asarray(q_vis, dtype=bool)
-        s_vis = np.asarray(s_vis, dtype=bool)
+        q_vis = np.ascontiguousarray(q_vis, dtype=bool)
+        s_vis = np.ascontiguousarray(s_vis, dtype=bool)
         if q_vis.shape != (n, w) or s_vis.shape != s_uv.shape[:2]:
             raise ValueError(f"q_vis {q_vis.shape} / s_vis {s_vis.shape} do not match the positions")
         if n == 0:
             return np.zeros((0, w), np.float32)
         self.calls += 1
+        out = self._predict(q_uv, q_vis, s_uv, s_vis, height, width)
+        if self.symmetric:
+            # the reversed window's log ratios r'_k = log d(W-1-k) / d(W-1), so that
+            # log d(t) / d(0) = r'_{W-1-t} - r'_{W-1}
+            flip = lambda a: np.ascontiguousarray(a[:, ::-1])  # noqa: E731 - reverse the W axis
+            rev = self._predict(flip(q_uv), flip(q_vis), flip(s_uv), flip(s_vis), height, width)[:, ::-1]
+            out = 0.5 * (out + (rev - rev[:, :1]))
+        return (out - out[:, :1]).astype(np.float32)
+
+    def _predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
+                 height: int, width: int) -> np.ndarray:
+        import torch
+
+        from model.fast_infer import encode_support, predict_queries
+
+        n, w, _ = q_uv.shape
         dev = self.device
         s_uv_t = torch.from_numpy(s_uv)[None].to(dev)                       # (1, M, W, 2)
         s_vis_t = torch.from_numpy(s_vis)[None].to(dev)                     # (1, M, W)

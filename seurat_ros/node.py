@@ -31,6 +31,7 @@ class NodeParams:
     support_grid: int
     iterations: int
     device: str
+    precision: str
     threads: int
     checkpoint: str
     metric: str
@@ -50,6 +51,8 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "support_grid": (24, "supporting grid size (grid x grid tracks)", (1, 128)),
     "iterations": (0, "iterative refinement steps of the model; 0: the checkpoint's own", (0, 16)),
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
+    "precision": ("auto", "model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else "
+                          "float32), fp32, bf16 (autocast) or bf16_weights", ("auto", "fp32", "bf16", "bf16_weights")),
     "threads": (0, "torch CPU threads; 0: torch's default", (0, 256)),
     "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
     "metric": ("causal", "metric depth from `depth`: causal piecewise median scale matching, or none", ("causal", "none")),
@@ -116,7 +119,7 @@ def build_lifter(params: NodeParams) -> Any:
     """A factory of StreamingLifters sharing the checkpoint's WindowPredictor (a fresh one when the
     stream restarts); StartupError with a one-line reason."""
     try:
-        from model.windows import StreamingLifter, WindowPredictor
+        from model.windows import StreamingLifter, WindowPredictor, resolve_precision
     except ImportError as exc:
         raise StartupError(f"the model is not available in this build ({exc})") from None
     import torch
@@ -127,7 +130,8 @@ def build_lifter(params: NodeParams) -> Any:
         if not torch.cuda.is_available():
             raise StartupError("device 'cuda' requested but torch sees no CUDA device")
     try:
-        predictor = WindowPredictor.from_checkpoint(params.checkpoint or None, device=params.device)
+        predictor = WindowPredictor.from_checkpoint(params.checkpoint or None, device=params.device,
+                                                    precision=resolve_precision(params.precision, params.device))
     except FileNotFoundError as exc:
         where = exc.filename or (str(exc).split(": ", 1)[-1] if str(exc) else params.checkpoint)
         raise StartupError(f"checkpoint not found: {where}") from None

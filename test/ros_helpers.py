@@ -257,6 +257,9 @@ def tiny_checkpoint(path: Path, seed: int = 0) -> Path:
     cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2)
     torch.manual_seed(seed)
     net = SeuratNet(cfg)
+    with torch.no_grad():  # the heads start at zero: give the untrained net non-trivial outputs
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
     torch.save({"model": net.state_dict(), "config": cfg.to_dict()}, path)
     return path
 

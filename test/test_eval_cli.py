@@ -312,7 +312,9 @@ def test_bench_extra_model_rows(tmp_path, capsys):
 
     assert parse_extra(["a=x.pt", "b=y.pt,window=0,metric=causal"]) == {
         "a": {"checkpoint": "x.pt"}, "b": {"checkpoint": "y.pt", "window": 0, "metric": "causal"}}
-    for bad in ("noequals", "a=", "a=x.pt,colour=red", "a=x.pt,window=eight"):
+    assert parse_extra(["c=z.pt,precision=bf16_weights,iters=3,symmetric=1"]) == {
+        "c": {"checkpoint": "z.pt", "precision": "bf16_weights", "iters": 3, "symmetric": 1}}
+    for bad in ("noequals", "a=", "a=x.pt,colour=red", "a=x.pt,window=eight", "a=x.pt,iters=many"):
         with pytest.raises(SeuratError):
             parse_extra([bad])
     ck = tiny_checkpoint(tmp_path / "tiny.pt")
@@ -326,3 +328,5 @@ def test_bench_extra_model_rows(tmp_path, capsys):
     assert set(data["results"]) == {"constant", "tiny_whole", "tiny_causal"}
     assert 0.0 <= data["summary"]["tiny_whole"]["APD(traj)"] <= 1.0
     assert main(["bench", "--extra", f"x={tmp_path / 'missing.pt'}", "--method", "x"]) == 1
+    assert main(["bench", "--extra", f"x={ck},precision=fp8", "--method", "x"]) == 1
+    assert "precision" in capsys.readouterr().err

@@ -124,6 +124,10 @@ def test_node_bad_parameter_is_one_line(data, tmp_path):
     rc = lp.proc.wait(60)
     assert rc == 2
     assert lp.log().strip().splitlines() == [f"lifter: error: checkpoint not found: {tmp_path / 'missing.pt'}"]
+    lp = rh.start_lifter(tmp_path, {"checkpoint": str(data["ckpt"]), "precision": "fp16"})
+    assert lp.proc.wait(60) == 2
+    assert lp.log().strip().splitlines() == [
+        "lifter: error: parameter 'precision'='fp16' must be one of: auto, fp32, bf16, bf16_weights"]
 
 
 def _bad_cloud(f, header):

@@ -131,6 +131,31 @@ def test_window_predictor_shapes_chunking_and_errors():
         WindowPredictor(net).predict(q_uv, q_vis, s_uv[:, :5], s_vis[:, :5], H, W_IMG)
 
 
+def test_window_predictor_precision_names_and_time_symmetric_average():
+    rng = np.random.default_rng(1)
+    net = _tiny_net()
+    q_uv, q_vis, s_uv, s_vis = _window_inputs(rng)
+    full = WindowPredictor(net).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    for name, flags in (("fp32", (False, False)), ("bf16", (True, False)), ("bf16_weights", (False, True))):
+        p = WindowPredictor(net, precision=name)
+        assert p.precision == name and (p.bf16, p.pure_bf16) == flags
+        out = p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+        assert np.abs(out - full).max() < (1e-6 if name == "fp32" else 0.05)
+    with pytest.raises(ValueError, match="precision"):
+        WindowPredictor(net, precision="fp16")
+    # symmetric = mean of the forward estimate and the time-reversed window mapped back to
+    # log d(t)/d(0): r'_{W-1-t} - r'_{W-1}
+    sym = WindowPredictor(net, symmetric=True)
+    got = sym.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    rev = WindowPredictor(net).predict(q_uv[:, ::-1], q_vis[:, ::-1], s_uv[:, ::-1], s_vis[:, ::-1], H, W_IMG)
+    rev = rev[:, ::-1]
+    np.testing.assert_allclose(got, 0.5 * (full + rev - rev[:, :1]), atol=1e-6)
+    assert np.all(got[:, 0] == 0) and sym.calls == 1
+    # reversing the input reverses the symmetric estimate exactly (no direction is preferred)
+    got_r = sym.predict(q_uv[:, ::-1], q_vis[:, ::-1], s_uv[:, ::-1], s_vis[:, ::-1], H, W_IMG)[:, ::-1]
+    np.testing.assert_allclose(got_r - got_r[:, :1], got, atol=1e-5)
+
+
 def _save_ckpt(path, net):
     torch.save({"model": net.state_dict(), "config": net.cfg.to_dict()}, path)
 
@@ -163,3 +188,11 @@ def test_checkpoint_methods_on_a_synth_scene(tmp_path):
         register_seurat_methods(extra={"bad": {"checkpoint": tmp_path / "nope.pt"}})
     with pytest.raises(ValueError):
         register_seurat_methods(extra={"bad": {"checkpoint": ckpt, "colour": 1}})
+    names = register_seurat_methods(extra={"tiny_bf16": {"checkpoint": ckpt, "grid": 6, "precision": "bf16_weights",
+                                                         "iters": 1, "symmetric": 1}},
+                                    weights=tmp_path / "absent.pt")
+    db = baselines.METHODS["tiny_bf16"](scene)
+    assert names == ["tiny_bf16"] and db.shape == d.shape and np.isfinite(db[scene.query.vis]).all()
+    assert not np.allclose(db, d, equal_nan=True)
+    with pytest.raises(ValueError, match="precision"):
+        register_seurat_methods(extra={"bad": {"checkpoint": ckpt, "precision": "int8"}})

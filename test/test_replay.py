@@ -54,7 +54,7 @@ def test_replay_writes_one_output_per_frame_with_input_stamps(data, capsys):
 
 
 def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
-    from model.windows import FrameInput, StreamingLifter, WindowPredictor
+    from model.windows import FrameInput, StreamingLifter, WindowPredictor, resolve_precision
 
     import msg_adapters as ma
 
@@ -63,7 +63,9 @@ def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
     assert rc == 0, err
     got = rh.read_output_bag(out)["/depth_ratios"]
     scene = data["scene"]
-    lifter = StreamingLifter(WindowPredictor.from_checkpoint(str(data["ckpt"])), 8, 4, 24, "causal")
+    # replay's default precision is the node's: "auto"
+    predictor = WindowPredictor.from_checkpoint(str(data["ckpt"]), precision=resolve_precision("auto"))
+    lifter = StreamingLifter(predictor, 8, 4, 24, "causal")
     direct = []
     for t in range(scene.num_frames):
         msgs = dict(rh.scene_frame_messages(ma.ROSBAGS, scene, t))
@@ -77,6 +79,24 @@ def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
         arr = got[o.stamp_ns][1]
         assert np.array_equal(arr["track_id"], o.ids)
         np.testing.assert_allclose(arr["ratio"], o.ratio, rtol=0, atol=1e-6)
+
+
+def test_replay_precision_option(data, capsys):
+    """--precision fp32 and bf16_weights both run; they differ by bfloat16 rounding only."""
+    ratios = {}
+    for prec in ("fp32", "bf16_weights"):
+        out = data["dir"] / f"out_{prec}.mcap"
+        rc, _, err = _replay(capsys, str(data["bag"]), str(out), "--checkpoint", str(data["ckpt"]),
+                             "--precision", prec)
+        assert rc == 0, err
+        got = rh.read_output_bag(out)["/depth_ratios"]
+        ratios[prec] = np.concatenate([got[s][1]["ratio"] for s in sorted(got)])
+    assert np.abs(ratios["fp32"] - 1).max() > 1e-3          # the tiny net changes depth
+    diff = np.abs(np.log(ratios["fp32"]) - np.log(ratios["bf16_weights"]))
+    assert 0 < diff.max() < 0.1
+    with pytest.raises(SystemExit) as exc:  # argparse: usage + one line
+        _replay(capsys, str(data["bag"]), str(data["dir"] / "x.mcap"), "--precision", "fp16")
+    assert exc.value.code == 2 and "--precision" in capsys.readouterr().err
 
 
 def test_replay_image_only_bag_uses_lk_support(data, capsys):

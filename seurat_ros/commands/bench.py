@@ -34,7 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--extra", action="append", default=[], metavar="NAME=CKPT[,window=W,stride=S,metric=M]",
                    help="another model row, e.g. an ablation: seurat_1branch=runs/abl/best.pt, "
                         "seurat_whole=runs/whole/best.pt,window=0 (window 0: the whole sequence at once), "
-                        "seurat_causal=model/weights/seurat.pt,metric=causal (repeatable)")
+                        "seurat_causal=model/weights/seurat.pt,metric=causal, "
+                        "seurat_bf16=model/weights/seurat.pt,precision=bf16_weights (precision fp32 | bf16 | "
+                        "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window) "
+                        "(repeatable)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="device of the model (default cpu)")
     p.add_argument("--json", default="out/bench.json", metavar="FILE", help="results as JSON (default %(default)s)")
     p.add_argument("--png", default="out/bench.png", metavar="FILE", help="bar chart (default %(default)s)")
@@ -47,9 +50,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # methods and scenes
 
 
+#: options of an --extra row: the lifter's, then the predictor's (model.predict.PREDICTOR_OPTIONS)
+EXTRA_KEYS = ("window", "stride", "grid", "metric", "precision", "iters", "symmetric")
+
+
 def parse_extra(specs: list[str]) -> dict[str, dict]:
     """`NAME=CKPT[,key=value...]` -> {NAME: {"checkpoint": CKPT, key: value}} for
-    `model.predict.register_seurat_methods` (keys: window, stride, grid as int; metric)."""
+    `model.predict.register_seurat_methods` (window, stride, grid, iters, symmetric as int;
+    metric; precision fp32 | bf16 | bf16_weights)."""
     out: dict[str, dict] = {}
     for spec in specs:
         name, sep, rest = spec.partition("=")
@@ -59,10 +67,10 @@ def parse_extra(specs: list[str]) -> dict[str, dict]:
         entry: dict = {"checkpoint": parts[0]}
         for kv in parts[1:]:
             k, eq, v = kv.partition("=")
-            if not eq or k not in ("window", "stride", "grid", "metric"):
-                raise SeuratError(f"--extra {spec!r}: unknown option {kv!r} (window, stride, grid, metric)")
+            if not eq or k not in EXTRA_KEYS:
+                raise SeuratError(f"--extra {spec!r}: unknown option {kv!r} ({', '.join(EXTRA_KEYS)})")
             try:
-                entry[k] = v if k == "metric" else int(v)
+                entry[k] = v if k in ("metric", "precision") else int(v)
             except ValueError:
                 raise SeuratError(f"--extra {spec!r}: {k} must be an integer") from None
         out[name] = entry

@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=int, default=4, help="frames between window starts (default 4)")
     p.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped weights)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device (default cpu)")
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "bf16_weights"),
+                   help="model arithmetic, as the node's `precision` parameter: auto (bfloat16 weights on a CPU "
+                        "with AMX/AVX512-BF16, else float32), fp32, bf16 (autocast), bf16_weights (default auto)")
     p.add_argument("--support-grid", type=int, default=24, help="supporting grid size (default 24)")
     p.add_argument("--metric", default="causal", choices=("causal", "none"),
                    help="metric depth from /depth: causal scale matching (default) or none")
@@ -73,7 +76,7 @@ def set_threads(n: int) -> None:
 def build_lifter(args: argparse.Namespace) -> Any:
     """A factory of StreamingLifters for the options (sharing one predictor); SeuratError with a
     one-line reason when unusable."""
-    from model.windows import StreamingLifter, WindowPredictor
+    from model.windows import StreamingLifter, WindowPredictor, resolve_precision
 
     set_threads(getattr(args, "threads", 0))
     if args.device == "cuda":
@@ -84,7 +87,9 @@ def build_lifter(args: argparse.Namespace) -> Any:
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
         raise SeuratError(f"checkpoint {args.checkpoint}: no such file")
     try:
-        predictor = WindowPredictor.from_checkpoint(args.checkpoint, device=args.device)
+        predictor = WindowPredictor.from_checkpoint(args.checkpoint, device=args.device,
+                                                    precision=resolve_precision(getattr(args, "precision", "auto"),
+                                                                                args.device))
     except SeuratError:
         raise
     except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error

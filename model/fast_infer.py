@@ -67,15 +67,33 @@ def _cross_cached(block: Block, hq: torch.Tensor, k: torch.Tensor, v: torch.Tens
     return x.view(b, w, n, c).transpose(1, 2)
 
 
-def _features(net: SeuratNet, p: torch.Tensor, vis: torch.Tensor, lr: torch.Tensor, embed: torch.nn.Module) -> torch.Tensor:
-    """`SeuratNet._features` in the dtype of the embedding's weights (float32 features are cast,
-    so a model converted to bfloat16 runs without autocast): (B, K, W, 2) ... -> (B, K, W, C)."""
-    wdt = embed[0].weight.dtype
-    x = track_features(p, vis, lr, net.cfg)                                      # (B, K, W, F) float32
-    te = time_encoding(p.shape[2], net.cfg.hidden, net.cfg.time_freqs, p.device, torch.float32)
-    if wdt == torch.float32:
-        return embed(x) + te.to(x.dtype)                                         # exactly _features
-    return embed(x.to(wdt)) + te.to(wdt)
+class _Embedding:
+    """`SeuratNet._features` for every refinement iteration of one window, in the dtype of the
+    embedding's weights (float32 features are cast, so a model converted to bfloat16 runs
+    without autocast).
+
+    The track features depend on the iteration only through their last channel, the current log
+    ratio (`track_features` puts it last), so the first linear layer's product with the other
+    channels is computed once: W1 [x; 4 lr] + b1 = (W1' x + b1) + 4 lr w1. Same numbers as
+    `_features` up to float rounding.
+    """
+
+    def __init__(self, net: SeuratNet, p: torch.Tensor, vis: torch.Tensor, embed: torch.nn.Module):
+        self.embed = embed
+        lin1 = embed[0]                                                          # Linear(F, C)
+        wdt = lin1.weight.dtype
+        zero = p.new_zeros(p.shape[:-1])                                         # (B, K, W)
+        x = track_features(p, vis, zero, net.cfg)[..., :-1].to(wdt)              # (B, K, W, F-1)
+        self.base = F.linear(x, lin1.weight[:, :-1], lin1.bias)                  # (B, K, W, C)
+        self.w_lr = lin1.weight[:, -1] * 4.0                                     # (C,) as in track_features
+        te = time_encoding(p.shape[2], net.cfg.hidden, net.cfg.time_freqs, p.device, torch.float32)
+        self.te = te.to(wdt)                                                     # (W, C)
+
+    def __call__(self, lr: torch.Tensor | None) -> torch.Tensor:
+        """lr (B, K, W) float32 current log ratios, None for zeros -> (B, K, W, C)."""
+        h = self.base if lr is None else self.base + lr.to(self.base.dtype).unsqueeze(-1) * self.w_lr
+        h = self.embed[2](self.embed[1](h))                                      # GELU, Linear(C, C)
+        return h + self.te
 
 
 def supports_fast_path(net: SeuratNet) -> bool:
@@ -100,12 +118,13 @@ def encode_support(net: SeuratNet, s_uv: torch.Tensor, s_vis: torch.Tensor, imag
     ps = normalise_positions(s_uv, image_hw)                                     # (B, M, W, 2)
     not_first = torch.ones(w, device=s_uv.device, dtype=dtype)
     not_first[0] = 0.0
-    s_lr = s_uv.new_zeros(b, m, w)
+    s_lr = None                                                                  # (B, M, W) after iteration 0
     layers = net.cfg.layers
+    embed = _Embedding(net, ps, s_vis, net.embed_s)
     kv: list[list[tuple[torch.Tensor, torch.Tensor]]] = []
     for it in range(iters):
         last = it == iters - 1
-        hs = _features(net, ps, s_vis, s_lr, net.embed_s)                         # (B, M, W, C)
+        hs = embed(s_lr)                                                         # (B, M, W, C)
         per_layer = []
         for l in range(layers):
             per_layer.append(_kv(net.q_cross[l], hs))                            # from h_s^{l-1}
@@ -114,8 +133,8 @@ def encode_support(net: SeuratNet, s_uv: torch.Tensor, s_vis: torch.Tensor, imag
             hs = spatial(net.s_space[l], temporal(net.s_time[l], hs))
         kv.append(per_layer)
         if not last:
-            ds, _dps = net.s_heads(hs)
-            s_lr = s_lr + ds.float() * not_first                                 # (B, M, W)
+            ds = net.s_heads.ratio(net.s_heads.norm(hs)).squeeze(-1)             # (B, M, W); no pos head
+            s_lr = ds.float() * not_first if s_lr is None else s_lr + ds.float() * not_first
     return SupportCache(kv, image_hw, w, iters)
 
 
@@ -139,8 +158,9 @@ def predict_queries(net: SeuratNet, q_uv: torch.Tensor, q_vis: torch.Tensor, cac
     if n == 0:
         return q_lr
     heads = net.q_heads
+    embed = _Embedding(net, pq, q_vis, net.embed_q)
     for it in range(cache.iters):
-        hq = _features(net, pq, q_vis, q_lr, net.embed_q)                         # (B, N, W, C)
+        hq = embed(q_lr if it else None)                                         # (B, N, W, C)
         for l in range(net.cfg.layers):
             k, v = cache.kv[it][l]
             hq = _cross_cached(net.q_cross[l], temporal(net.q_time[l], hq), k, v)

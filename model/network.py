@@ -174,9 +174,11 @@ class Attention(nn.Module):
         k, v = self.kv(ctx).view(s, lk, 2, h, c // h).permute(2, 0, 3, 1, 4)      # (S, H, Lk, C/H) each
         if lk <= 16 and lq <= 16 and not (self.training and self.dropout > 0):
             # short sequences (temporal attention over W frames): a plain batched matmul beats the
-            # fused kernel on CPU by ~2x; numerically the same softmax attention
+            # fused kernel on CPU by ~2x; numerically the same softmax attention, written out
+            # because torch's softmax over rows of 8 is 2-6x slower than these elementwise ops
             a = (q @ k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)                  # (S, H, Lq, Lk)
-            o = a.softmax(dim=-1) @ v                                              # (S, H, Lq, C/H)
+            e = (a - a.amax(dim=-1, keepdim=True)).exp()
+            o = (e / e.sum(dim=-1, keepdim=True)) @ v                              # (S, H, Lq, C/H)
         else:
             o = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
         return self.proj(o.transpose(1, 2).reshape(s, lq, c))

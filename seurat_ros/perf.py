@@ -345,8 +345,8 @@ def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, pat
     """Analytic matmul FLOPs of one window (B = 1) by branch and component.
 
     path "forward": `SeuratNet.forward` on all N queries at once; "fast":
-    `model.fast_infer` (support once, cached cross keys/values, last support layer and the query
-    position head skipped). Elementwise work (norms, GELU, softmax, Fourier features) is not
+    `model.fast_infer` (support once, cached cross keys/values, last support layer and the
+    position heads skipped, the embedding's position part once per window). Elementwise work (norms, GELU, softmax, Fourier features) is not
     counted, as in `FlopCounterMode`."""
     it = cfg.iters if iters is None else int(iters)
     c, L = cfg.hidden, cfg.layers
@@ -369,9 +369,17 @@ def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, pat
             add("joint/heads", heads(k * w, 1) + heads(k * w, 2))
         return out
     fast = path == "fast"
+    # fast: the first embedding layer's product with the features other than the log ratio runs
+    # once per window (`fast_infer._Embedding`); the log-ratio column is an elementwise update
+    emb_once = lambda tok: _linear_flops(tok, cfg.in_features - 1, c)  # noqa: E731
+    emb_iter = (lambda tok: _linear_flops(tok, c, c)) if fast else emb  # noqa: E731
+    if fast:
+        add("support/embed", emb_once(m * w))
+        if n > 0:
+            add("query/embed", emb_once(n * w))
     for i in range(it):
         last = i == it - 1
-        add("support/embed", emb(m * w))
+        add("support/embed", emb_iter(m * w))
         for l in range(L):
             if fast and last and l == L - 1:
                 break
@@ -380,14 +388,14 @@ def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, pat
             for part, v in block_flops(cfg, w, m).items():
                 add(f"support/spatial_{part}", v)
         if not (fast and last):
-            add("support/heads", heads(m * w, 1) + heads(m * w, 2))
+            add("support/heads", heads(m * w, 1) + (0 if fast else heads(m * w, 2)))
         for l in range(L):
             # cross: keys/values of the support tokens; once per window and layer either way (B=1)
             if n > 0 or fast:
                 add("support/cross_kv", _linear_flops(m * w, c, 2 * c))
         if n == 0:
             continue
-        add("query/embed", emb(n * w))
+        add("query/embed", emb_iter(n * w))
         for l in range(L):
             for part, v in block_flops(cfg, n, w).items():
                 add(f"query/temporal_{part}", v)

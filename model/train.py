@@ -337,6 +337,25 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig) -> None:
+    """Load the weights of checkpoint `path` (a run's best/last/step file or exported weights)
+    into `model`; ValueError when its architecture differs from `mcfg` (iterations aside)."""
+    if not path.is_file():
+        raise ValueError(f"--init: {path} does not exist")
+    try:
+        ck = load_checkpoint(path)
+    except Exception as exc:  # noqa: BLE001 - corrupt or foreign file
+        raise ValueError(f"--init: cannot read {path}: {exc}") from None
+    if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
+        raise ValueError(f"--init: {path} is not a seurat checkpoint")
+    theirs = {k: v for k, v in dict(ck["config"]).items() if k != "iters"}
+    ours = {k: v for k, v in mcfg.to_dict().items() if k != "iters"}
+    if theirs != ours:
+        diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+        raise ValueError(f"--init: {path} has another architecture ({', '.join(diff)} differ)")
+    model.load_state_dict({k.removeprefix("module."): v for k, v in ck["model"].items()})
+
+
 # --------------------------------------------------------------------------------------------
 # logging / curve
 
@@ -409,8 +428,11 @@ def dist_env() -> tuple[int, int, int]:
 
 def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, resume: bool = False,
           device: str = "cpu", make_scene: Callable | None = None, train_seeds: np.ndarray | None = None,
-          val_seeds: np.ndarray | None = None, progress: bool = True) -> dict[str, Any]:
+          val_seeds: np.ndarray | None = None, progress: bool = True, init: Path | None = None) -> dict[str, Any]:
     """Train (or resume) into directory `out`. Returns a summary dict.
+
+    init: a checkpoint whose weights start a fresh run (fine-tuning: new optimiser and schedule;
+    its model config must match `mcfg` except for the refinement iterations, which own no weights).
 
     make_scene / train_seeds / val_seeds default to the synthetic world's fast path and its
     TRAIN / VALIDATION splits.
@@ -449,6 +471,8 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
         step = int(ck["step"])
         best = float(ck["extra"].get("best", math.inf))
         set_rng_state(ck["rng"])
+    elif init is not None:
+        init_weights(model, Path(init), mcfg)
     ema = Ema(model, tcfg.ema) if tcfg.ema > 0 else None
     if resume and last.exists() and ema is not None and "ema" in ck:
         ema.load_state_dict(ck["ema"])

@@ -217,3 +217,33 @@ def test_reverse_scene_plays_backwards_and_keeps_windows_valid():
     ok = w["q_mask"].numpy()
     lr = w["q_lr"].numpy()
     assert ok.any() and np.isfinite(lr).all()
+
+
+def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
+    """--init: the weights of another run (other iteration count allowed), a fresh schedule from
+    step 0; another architecture is a clear error."""
+    from dataclasses import replace
+
+    tc = TrainConfig(steps=2, batch=1, warmup=1, log_every=1, ckpt_every=2, val_every=0, threads=1, ema=0.0)
+    seeds = np.arange(10, 20)
+    src = tmp_path / "src"
+    train(src, TINY, DCFG, tc, make_scene=_toy_make, train_seeds=seeds, val_seeds=seeds[:1], progress=False)
+    src_w = load_checkpoint(src / "last.pt")["model"]
+    more_iters = replace(TINY, iters=TINY.iters + 1)
+    out = tmp_path / "ft"
+    s = train(out, more_iters, DCFG, TrainConfig(**{**tc.to_dict(), "steps": 1}), make_scene=_toy_make,
+              train_seeds=seeds, val_seeds=seeds[:1], progress=False, init=src / "last.pt")
+    assert s["step"] == 1
+    rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1]
+    got = load_checkpoint(out / "last.pt")["model"]
+    # one small step away from the source weights, far from a fresh initialisation
+    fresh = SeuratNet(more_iters).state_dict()
+    k = "embed_s.0.weight"
+    assert (got[k] - src_w[k]).abs().max() < 0.5 * (fresh[k] - src_w[k]).abs().max()
+    with pytest.raises(ValueError, match="another architecture"):
+        train(tmp_path / "bad", replace(TINY, hidden=TINY.hidden * 2), DCFG, tc, make_scene=_toy_make,
+              train_seeds=seeds, val_seeds=seeds[:1], progress=False, init=src / "last.pt")
+    with pytest.raises(ValueError, match="does not exist"):
+        train(tmp_path / "bad2", TINY, DCFG, tc, make_scene=_toy_make, train_seeds=seeds,
+              val_seeds=seeds[:1], progress=False, init=tmp_path / "nope.pt")

@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ema", type=float, default=0.999, help="EMA decay of the validated/shipped weights (0: off)")
     p.add_argument("--bf16", action="store_true", help="bfloat16 autocast (AMX on CPU)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--init", metavar="CKPT", default=None,
+                   help="start from these weights (fine-tuning: fresh optimiser and schedule; same architecture, "
+                        "the refinement iterations may differ), e.g. model/weights/seurat.pt")
     p.add_argument("--ckpt-every", type=_positive("--ckpt-every"), default=250)
     p.add_argument("--val-every", type=int, default=250, help="0 disables validation")
     p.add_argument("--val-scenes", type=_positive("--val-scenes"), default=16)
@@ -149,7 +152,7 @@ def run(args) -> int:
                        time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, init=Path(args.init) if args.init else None)
     except ValueError as exc:
         raise SeuratError(str(exc)) from exc
     if summary.get("val_q_l1") is not None and "const_q_l1" in summary:

@@ -554,8 +554,9 @@ class WindowPredictor:
     `SeuratNet.forward`); `fast=False` runs the plain forward per chunk. `bf16` autocasts to
     bfloat16; `pure_bf16` runs a bfloat16 copy of the weights without autocast (fastest on CPUs
     with AMX). `precision` names these: "fp32", "bf16" (autocast) or "bf16_weights" (pure).
-    `symmetric` also runs the time-reversed window and averages the two estimates (test-time
-    augmentation; twice the cost): a bias towards one direction of depth change cancels.
+    `symmetric` also runs the time-reversed window and averages the two estimates for the
+    queries visible at both ends of the window (test-time augmentation; up to twice the cost): a
+    bias towards one direction of depth change cancels.
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
     """
 
@@ -622,9 +623,14 @@ class WindowPredictor:
         if self.symmetric:
             # the reversed window's log ratios r'_k = log d(W-1-k) / d(W-1), so that
             # log d(t) / d(0) = r'_{W-1-t} - r'_{W-1}
-            flip = lambda a: np.ascontiguousarray(a[:, ::-1])  # noqa: E731 - reverse the W axis
-            rev = self._predict(flip(q_uv), flip(q_vis), flip(s_uv), flip(s_vis), height, width)[:, ::-1]
-            out = 0.5 * (out + (rev - rev[:, :1]))
+            # only for queries visible at both ends of the window: the reversed window's reference
+            # frame is the last one, meaningless for a track that is occluded or gone there
+            both = q_vis[:, 0] & q_vis[:, -1]
+            if both.any():
+                flip = lambda a: np.ascontiguousarray(a[:, ::-1])  # noqa: E731 - reverse the W axis
+                rev = self._predict(flip(q_uv[both]), flip(q_vis[both]), flip(s_uv), flip(s_vis),
+                                    height, width)[:, ::-1]
+                out[both] = 0.5 * (out[both] + (rev - rev[:, :1]))
         return (out - out[:, :1]).astype(np.float32)
 
     def _predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,

@@ -149,11 +149,15 @@ def test_window_predictor_precision_names_and_time_symmetric_average():
     got = sym.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
     rev = WindowPredictor(net).predict(q_uv[:, ::-1], q_vis[:, ::-1], s_uv[:, ::-1], s_vis[:, ::-1], H, W_IMG)
     rev = rev[:, ::-1]
-    np.testing.assert_allclose(got, 0.5 * (full + rev - rev[:, :1]), atol=1e-6)
+    both = q_vis[:, 0] & q_vis[:, -1]        # only queries visible at both ends are averaged
+    assert both.any() and not both.all()
+    want = full.copy()
+    want[both] = 0.5 * (full + rev - rev[:, :1])[both]
+    np.testing.assert_allclose(got, want, atol=1e-6)
     assert np.all(got[:, 0] == 0) and sym.calls == 1
     # reversing the input reverses the symmetric estimate exactly (no direction is preferred)
     got_r = sym.predict(q_uv[:, ::-1], q_vis[:, ::-1], s_uv[:, ::-1], s_vis[:, ::-1], H, W_IMG)[:, ::-1]
-    np.testing.assert_allclose(got_r - got_r[:, :1], got, atol=1e-5)
+    np.testing.assert_allclose((got_r - got_r[:, :1])[both], got[both], atol=1e-5)
 
 
 def _save_ckpt(path, net):

@@ -615,6 +615,7 @@ window start from the dense tracks, nearest to the centre of each cell of a G x 
 [{d.get('grid')}, {max(d.get('grid', 0), d.get('grid_max', 0))}]; inference uses 24). Inputs: with p={d.get('p_tracker')}
 the scene's simulated tracker output, else the ground-truth tracks plus jitter/drift/visibility-flip augmentation;
 occluded positions replaced by the last visible position (before the first visible frame: the first visible position).
+Time reversal: each scene is played backwards with probability {d.get('p_reverse', 0.0)}.
 Targets: true log depth ratio to the window's first frame (supports), and for queries to the query's first visible frame
 when it starts inside the window (what chaining does at inference).
 

@@ -32,6 +32,7 @@ class NodeParams:
     iterations: int
     device: str
     precision: str
+    symmetric: bool
     threads: int
     checkpoint: str
     metric: str
@@ -53,6 +54,8 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
     "precision": ("auto", "model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else "
                           "float32), fp32, bf16 (autocast) or bf16_weights", ("auto", "fp32", "bf16", "bf16_weights")),
+    "symmetric": (False, "also run every window time-reversed and average (more accurate on near-static "
+                         "cameras, twice the model time)", None),
     "threads": (0, "torch CPU threads; 0: torch's default", (0, 256)),
     "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
     "metric": ("causal", "metric depth from `depth`: causal piecewise median scale matching, or none", ("causal", "none")),
@@ -131,7 +134,8 @@ def build_lifter(params: NodeParams) -> Any:
             raise StartupError("device 'cuda' requested but torch sees no CUDA device")
     try:
         predictor = WindowPredictor.from_checkpoint(params.checkpoint or None, device=params.device,
-                                                    precision=resolve_precision(params.precision, params.device))
+                                                    precision=resolve_precision(params.precision, params.device),
+                                                    symmetric=params.symmetric)
     except FileNotFoundError as exc:
         where = exc.filename or (str(exc).split(": ", 1)[-1] if str(exc) else params.checkpoint)
         raise StartupError(f"checkpoint not found: {where}") from None

@@ -82,7 +82,8 @@ def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
 
 
 def test_replay_precision_option(data, capsys):
-    """--precision fp32 and bf16_weights both run; they differ by bfloat16 rounding only."""
+    """--precision fp32 and bf16_weights both run; they differ by bfloat16 rounding only;
+    --symmetric averages with the time-reversed windows."""
     ratios = {}
     for prec in ("fp32", "bf16_weights"):
         out = data["dir"] / f"out_{prec}.mcap"
@@ -94,6 +95,14 @@ def test_replay_precision_option(data, capsys):
     assert np.abs(ratios["fp32"] - 1).max() > 1e-3          # the tiny net changes depth
     diff = np.abs(np.log(ratios["fp32"]) - np.log(ratios["bf16_weights"]))
     assert 0 < diff.max() < 0.1
+    out = data["dir"] / "out_sym.mcap"
+    rc, _, err = _replay(capsys, str(data["bag"]), str(out), "--checkpoint", str(data["ckpt"]),
+                         "--precision", "fp32", "--symmetric")
+    assert rc == 0, err
+    got = rh.read_output_bag(out)["/depth_ratios"]
+    sym = np.concatenate([got[s][1]["ratio"] for s in sorted(got)])
+    assert sym.shape == ratios["fp32"].shape and np.isfinite(sym).all()
+    assert np.abs(np.log(sym) - np.log(ratios["fp32"])).max() > 1e-4   # the reversed runs count
     with pytest.raises(SystemExit) as exc:  # argparse: usage + one line
         _replay(capsys, str(data["bag"]), str(data["dir"] / "x.mcap"), "--precision", "fp16")
     assert exc.value.code == 2 and "--precision" in capsys.readouterr().err

@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "bf16_weights"),
                    help="model arithmetic, as the node's `precision` parameter: auto (bfloat16 weights on a CPU "
                         "with AMX/AVX512-BF16, else float32), fp32, bf16 (autocast), bf16_weights (default auto)")
+    p.add_argument("--symmetric", action="store_true",
+                   help="as the node's `symmetric` parameter: also run every window time-reversed and average "
+                        "(more accurate on near-static cameras, twice the model time)")
     p.add_argument("--support-grid", type=int, default=24, help="supporting grid size (default 24)")
     p.add_argument("--metric", default="causal", choices=("causal", "none"),
                    help="metric depth from /depth: causal scale matching (default) or none")
@@ -89,7 +92,8 @@ def build_lifter(args: argparse.Namespace) -> Any:
     try:
         predictor = WindowPredictor.from_checkpoint(args.checkpoint, device=args.device,
                                                     precision=resolve_precision(getattr(args, "precision", "auto"),
-                                                                                args.device))
+                                                                                args.device),
+                                                    symmetric=bool(getattr(args, "symmetric", False)))
     except SeuratError:
         raise
     except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error

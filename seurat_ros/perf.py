@@ -620,7 +620,7 @@ def node_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path) -> dict[s
     args = [str(lifter_bin), "--ros-args", "-p", f"checkpoint:={mut.checkpoint}", "-p", f"window:={opt.window}",
             "-p", f"stride:={max(1, opt.window // 2)}", "-p", f"support_grid:={opt.grid}",
             "-p", "qos_reliability:=reliable", "-p", "qos_depth:=100", "-p", "metric:=none",
-            "-p", f"threads:={opt.threads}"]
+            "-p", f"threads:={opt.threads}", "-p", f"iterations:={opt.iters or 0}"]
     with open(log_path, "wb") as fh:
         proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, env=env)
     peak = math.nan

@@ -63,8 +63,11 @@ def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
     assert rc == 0, err
     got = rh.read_output_bag(out)["/depth_ratios"]
     scene = data["scene"]
-    # replay's default precision is the node's: "auto"
-    predictor = WindowPredictor.from_checkpoint(str(data["ckpt"]), precision=resolve_precision("auto"))
+    # replay's defaults are the node's: precision "auto", DEFAULT_ITERATIONS refinement iterations
+    from seurat_ros.node import DEFAULT_ITERATIONS
+
+    predictor = WindowPredictor.from_checkpoint(str(data["ckpt"]), precision=resolve_precision("auto"),
+                                                iters=DEFAULT_ITERATIONS)
     lifter = StreamingLifter(predictor, 8, 4, 24, "causal")
     direct = []
     for t in range(scene.num_frames):

@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 
 from seurat_ros.errors import SeuratError
+from seurat_ros.node import DEFAULT_ITERATIONS
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -45,7 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--window", type=int, default=8, help="window length W (default 8)")
     p.add_argument("--grid", type=int, default=24, help="supporting grid size (default 24 -> 576 tracks)")
-    p.add_argument("--iters", type=int, default=None, help="refinement iterations (default: the checkpoint's)")
+    p.add_argument("--iters", type=int, default=DEFAULT_ITERATIONS,
+                   help=f"refinement iterations, every one measured (default {DEFAULT_ITERATIONS}, the node's default; "
+                        "0: the checkpoint's own)")
     p.add_argument("--chunk", type=int, default=4096, help="query chunk of the fast predictor (default 4096)")
     p.add_argument("--matmul-size", type=int, default=None, help="side of the ceiling matmul (default 4096; quick 2048)")
     p.add_argument("--replay-frames", type=int, default=None, help="frames of the replay bag (default 120; quick 32)")
@@ -72,7 +75,7 @@ def build_options(args: argparse.Namespace):
         v = getattr(args, name)
         if v is not None:
             kw[key] = v
-    kw.update(threads=args.threads, window=args.window, grid=args.grid, iters=args.iters, chunk=args.chunk,
+    kw.update(threads=args.threads, window=args.window, grid=args.grid, iters=args.iters or None, chunk=args.chunk,
               checkpoint=args.checkpoint, workdir=args.workdir, progress=not args.no_progress)
     opt = PerfOptions.quick(**kw) if args.quick else PerfOptions(**kw)
     if args.mem_frames is not None and args.mem_first is None and opt.mem_first >= opt.mem_frames:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from seurat_ros.errors import SeuratError
+from seurat_ros.node import DEFAULT_ITERATIONS
 
 #: pipeline input -> (option, default bag topic, required)
 INPUTS: dict[str, tuple[str, str, bool]] = {
@@ -37,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "bf16_weights"),
                    help="model arithmetic, as the node's `precision` parameter: auto (bfloat16 weights on a CPU "
                         "with AMX/AVX512-BF16, else float32), fp32, bf16 (autocast), bf16_weights (default auto)")
+    p.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS,
+                   help="refinement iterations at inference, as the node's `iterations` parameter; 0: the "
+                        f"checkpoint's own (default {DEFAULT_ITERATIONS})")
     p.add_argument("--symmetric", action="store_true",
                    help="as the node's `symmetric` parameter: also run every window time-reversed and average "
                         "(more accurate on near-static cameras, twice the model time)")
@@ -98,6 +102,11 @@ def build_lifter(args: argparse.Namespace) -> Any:
         raise
     except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error
         raise SeuratError(f"cannot load checkpoint {args.checkpoint or '(shipped)'}: {type(exc).__name__}: {exc}") from None
+    iterations = int(getattr(args, "iterations", DEFAULT_ITERATIONS))
+    if not 0 <= iterations <= 16:
+        raise SeuratError(f"--iterations {iterations} must be in 0..16")
+    if iterations > 0:
+        predictor.iters = iterations
     def make() -> Any:
         return StreamingLifter(predictor, window=args.window, stride=args.stride, grid=args.support_grid,
                                metric=args.metric)

@@ -13,7 +13,7 @@ from typing import Iterator
 import numpy as np
 
 from model.scene import Scene, Tracks
-from model.windows import FrameInput, Predictor, StreamingLifter, WindowPredictor
+from model.windows import FrameInput, Predictor, StreamingLifter, WindowPredictor, resolve_precision
 
 #: the shipped weights
 SEURAT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "seurat.pt"
@@ -94,8 +94,7 @@ def make_method(checkpoint: str | Path | None = None, window: int = 8, stride: i
     cache: dict[str, Predictor] = {}
     if predictor is not None:
         cache["p"] = predictor
-    if precision not in WindowPredictor.PRECISIONS:
-        raise ValueError(f"precision {precision!r} is not one of {', '.join(WindowPredictor.PRECISIONS)}")
+    precision = resolve_precision(precision, device)
 
     def method(scene: Scene) -> np.ndarray:
         if "p" not in cache:
@@ -111,8 +110,8 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
     """Register "seurat" (the shipped weights, when present) and named extra checkpoints in
     `model.baselines.METHODS`. extra: {name: {"checkpoint": path, "window": 8, "stride": 4,
     "metric": "offline", "precision": "fp32", "iters": 4, "symmetric": 0}} (window <= 0: whole
-    sequence). Depth is the ratio scale-matched to
-    the scene's mono depth, so per-trajectory / median scaling in the metrics stays meaningful.
+    sequence). Depth is the ratio scale-matched to the scene's mono depth, so per-trajectory /
+    median scaling in the metrics stays meaningful.
     Returns the registered names."""
     from model.baselines import register_method
 

@@ -21,6 +21,8 @@ EXIT_BAD_PARAMETER = 2
 #: refinement iterations at inference by default: the shipped model was trained with 4, and 3 are
 #: as accurate on the bench (APD 43.8 vs 42.9) at 3/4 of the model time (docs/perf.md)
 DEFAULT_ITERATIONS = 3
+#: values of the `precision` parameter ("auto" and model.windows.WindowPredictor.PRECISIONS)
+PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 
 
 class StartupError(Exception):
@@ -57,7 +59,7 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
                    "(the shipped model was trained with 4; 3 is as accurate and 25 % faster)", (0, 16)),
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
     "precision": ("auto", "model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else "
-                          "float32), fp32, bf16 (autocast) or bf16_weights", ("auto", "fp32", "bf16", "bf16_weights")),
+                          "float32), fp32, bf16 (autocast) or bf16_weights", PRECISION_CHOICES),
     "symmetric": (False, "also run every window time-reversed and average (more accurate on near-static "
                          "cameras, twice the model time)", None),
     "threads": (0, "torch CPU threads; 0: torch's default", (0, 256)),
@@ -139,14 +141,12 @@ def build_lifter(params: NodeParams) -> Any:
     try:
         predictor = WindowPredictor.from_checkpoint(params.checkpoint or None, device=params.device,
                                                     precision=resolve_precision(params.precision, params.device),
-                                                    symmetric=params.symmetric)
+                                                    symmetric=params.symmetric, iters=params.iterations or None)
     except FileNotFoundError as exc:
         where = exc.filename or (str(exc).split(": ", 1)[-1] if str(exc) else params.checkpoint)
         raise StartupError(f"checkpoint not found: {where}") from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
-    if params.iterations > 0:
-        predictor.iters = params.iterations
     def make() -> Any:
         return StreamingLifter(predictor, window=params.window, stride=params.stride, grid=params.support_grid,
                                metric=params.metric)

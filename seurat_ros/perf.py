@@ -346,8 +346,8 @@ def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, pat
 
     path "forward": `SeuratNet.forward` on all N queries at once; "fast":
     `model.fast_infer` (support once, cached cross keys/values, last support layer and the
-    position heads skipped, the embedding's position part once per window). Elementwise work (norms, GELU, softmax, Fourier features) is not
-    counted, as in `FlopCounterMode`."""
+    position heads skipped, the embedding's position part once per window). Elementwise work
+    (norms, GELU, softmax, Fourier features) is not counted, as in `FlopCounterMode`."""
     it = cfg.iters if iters is None else int(iters)
     c, L = cfg.hidden, cfg.layers
     out: dict[str, int] = {}

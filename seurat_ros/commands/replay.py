@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from seurat_ros.errors import SeuratError
-from seurat_ros.node import DEFAULT_ITERATIONS
+from seurat_ros.node import DEFAULT_ITERATIONS, PRECISION_CHOICES
 
 #: pipeline input -> (option, default bag topic, required)
 INPUTS: dict[str, tuple[str, str, bool]] = {
@@ -35,7 +35,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stride", type=int, default=4, help="frames between window starts (default 4)")
     p.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped weights)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device (default cpu)")
-    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16", "bf16_weights"),
+    p.add_argument("--precision", default="auto", choices=PRECISION_CHOICES,
                    help="model arithmetic, as the node's `precision` parameter: auto (bfloat16 weights on a CPU "
                         "with AMX/AVX512-BF16, else float32), fp32, bf16 (autocast), bf16_weights (default auto)")
     p.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS,
@@ -91,22 +91,21 @@ def build_lifter(args: argparse.Namespace) -> Any:
 
         if not torch.cuda.is_available():
             raise SeuratError("--device cuda: torch sees no CUDA device")
+    iterations = int(getattr(args, "iterations", DEFAULT_ITERATIONS))
+    if not 0 <= iterations <= 16:
+        raise SeuratError(f"--iterations {iterations} must be in 0..16")
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
         raise SeuratError(f"checkpoint {args.checkpoint}: no such file")
     try:
         predictor = WindowPredictor.from_checkpoint(args.checkpoint, device=args.device,
                                                     precision=resolve_precision(getattr(args, "precision", "auto"),
                                                                                 args.device),
-                                                    symmetric=bool(getattr(args, "symmetric", False)))
+                                                    symmetric=bool(getattr(args, "symmetric", False)),
+                                                    iters=iterations or None)
     except SeuratError:
         raise
     except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error
         raise SeuratError(f"cannot load checkpoint {args.checkpoint or '(shipped)'}: {type(exc).__name__}: {exc}") from None
-    iterations = int(getattr(args, "iterations", DEFAULT_ITERATIONS))
-    if not 0 <= iterations <= 16:
-        raise SeuratError(f"--iterations {iterations} must be in 0..16")
-    if iterations > 0:
-        predictor.iters = iterations
     def make() -> Any:
         return StreamingLifter(predictor, window=args.window, stride=args.stride, grid=args.support_grid,
                                metric=args.metric)

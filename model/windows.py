@@ -697,6 +697,14 @@ class FrameOutput:
     xyz: np.ndarray | None = None      # (N, 3) float32 metres (NaN: no scale yet); None without depth
 
 
+def _sorted_unique(a: np.ndarray) -> np.ndarray:
+    """np.unique(a) for 1-D integer arrays, by sorting (much faster than np.unique's hashing)."""
+    a = np.sort(a)
+    keep = np.ones(a.size, bool)
+    keep[1:] = a[1:] != a[:-1]
+    return a[keep]
+
+
 def _as_ids(x, name: str) -> np.ndarray:
     a = np.asarray(x)
     if a.ndim != 1:
@@ -706,7 +714,8 @@ def _as_ids(x, name: str) -> np.ndarray:
     if a.size and (int(a.min()) < 0 or int(a.max()) > 0xFFFFFFFF):
         raise ValueError(f"{name} must fit in uint32")
     a = a.astype(np.uint32)
-    if a.size != np.unique(a).size:
+    srt = np.sort(a)  # a sort is ~30x faster than np.unique's hashing for these sizes
+    if (srt[1:] == srt[:-1]).any():
         raise ValueError(f"{name} has duplicate ids")
     return a
 
@@ -885,7 +894,7 @@ class StreamingLifter:
             "buffered_frames": len(self._buffer),
             "held_frames": len(self._held),
             "slot_capacity": int(self._ids.size),
-            "active_tracks": len(self._slot_of),
+            "active_tracks": int(self._act_ids.size),
             "used_slots": int(self._used.sum()),
         }
 
@@ -897,7 +906,8 @@ class StreamingLifter:
         self._buffer: list[_Frame] = []
         self._held: list[tuple[_Frame, np.ndarray]] = []  # offline metric: (frame, uids)
         self._last_win: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._slot_of: dict[int, int] = {}
+        self._act_ids = np.zeros(0, np.uint32)     # (K,) ids of the active tracks, ascending
+        self._act_slots = np.zeros(0, np.int64)    # (K,) their slots
         cap = 0
         self._ids = np.zeros(cap, np.uint32)
         self._uid = np.zeros(cap, np.int64)
@@ -953,26 +963,32 @@ class StreamingLifter:
         self._carry_known[s] = np.nan
         self._base[s] = np.nan
         self._scaler.clear(np.array([s]))
-        self._slot_of[track_id] = s
         return s
 
     def _ingest(self, f: FrameInput) -> _Frame:
         t = self._t
         self._t += 1
-        get = self._slot_of.get
-        slots = np.array([get(i, -1) for i in f.ids.tolist()], dtype=np.int64)
-        for j in np.flatnonzero(slots < 0):
+        # slots of the frame's tracks: active ones by a sorted lookup, new ones get a slot
+        pos = np.searchsorted(self._act_ids, f.ids)                     # (n,)
+        hit = pos < self._act_ids.size
+        hit[hit] = self._act_ids[pos[hit]] == f.ids[hit]
+        slots = np.full(f.ids.size, -1, np.int64)
+        slots[hit] = self._act_slots[pos[hit]]
+        new = np.flatnonzero(~hit)
+        for j in new.tolist():
             slots[j] = self._new_slot(int(f.ids[j]), t)
+        if new.size:
+            ids = np.concatenate([self._act_ids, f.ids[new]])
+            order = np.argsort(ids, kind="stable")
+            self._act_ids, self._act_slots = ids[order], np.concatenate([self._act_slots, slots[new]])[order]
         self._last_seen[slots] = t
         self._last_uv[slots] = f.uv
         # end tracks not seen for too long
-        active = np.fromiter(self._slot_of.values(), dtype=np.int64, count=len(self._slot_of))
-        gone = active[t - self._last_seen[active] > self.max_missing]
-        for s in gone.tolist():
-            self._retired_at[s] = t
-            del self._slot_of[int(self._ids[s])]
-        known = np.fromiter(self._slot_of.values(), dtype=np.int64, count=len(self._slot_of))
-        known = known[np.argsort(self._ids[known], kind="stable")]
+        gone = t - self._last_seen[self._act_slots] > self.max_missing
+        if gone.any():
+            self._retired_at[self._act_slots[gone]] = t
+            self._act_ids, self._act_slots = self._act_ids[~gone], self._act_slots[~gone]
+        known = self._act_slots                                          # (k,) by ascending id
         out_vis = np.zeros(known.size, bool)
         pos = np.searchsorted(self._ids[known], f.ids)  # present tracks are known
         out_vis[pos] = f.vis
@@ -996,7 +1012,7 @@ class StreamingLifter:
     def _window_inputs(self, frames: list[_Frame]):
         """Dense inputs of the window over `frames` (W frames; padding repeats the last)."""
         w = len(frames)
-        q = np.unique(np.concatenate([fr.known for fr in frames]))       # (N,) slots, sorted
+        q = _sorted_unique(np.concatenate([fr.known for fr in frames]))  # (N,) slots, sorted
         n = q.size
         uv = np.zeros((w, n, 2), np.float32)
         vis = np.zeros((w, n), bool)

@@ -558,7 +558,7 @@ def replay_once(bag: Path, out: Path, make_lifter: Callable[[], Any], use_suppor
     from seurat_ros.commands.replay import INPUTS, replay
     from seurat_ros.pipeline import PipelineConfig
 
-    cfg = PipelineConfig(window=window, stride=window // 2 or 1, support_grid=grid, blocking=True)
+    cfg = PipelineConfig(window=window, stride=window // 2 or 1, support_grid=grid, blocking=True, inline=True)
     with open_bag(bag) as reader:
         topics = {name: default for name, (_o, default, _r) in INPUTS.items() if default in reader.topics}
         if not use_support:

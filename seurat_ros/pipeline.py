@@ -18,7 +18,9 @@ released frame is counted and skipped (`duplicate_stamp` / `out_of_order_stamp`)
 Worker. In `blocking` mode (replay) the producer waits for queue room: nothing is dropped and
 the result is deterministic. Otherwise, when the queue is full, the oldest queued frame is
 dropped, the chain restarts at the next window (`StreamingLifter.reset_chain()`), and both are
-counted. Nothing in here raises into the caller: every bad input is logged (throttled) and
+counted. With `inline` (replay) there is no worker thread: each released frame is processed in
+the caller's thread before `on_message` returns, so reading the input and the model's CPU threads
+take turns instead of competing for the cores. Nothing in here raises into the caller: every bad input is logged (throttled) and
 counted in `stats()`.
 """
 from __future__ import annotations
@@ -64,6 +66,7 @@ class PipelineConfig:
     queue_size: int = 16              # frames waiting for the model worker
     use_image_support: bool = True    # LK grid on `image` when `support_tracks` is not published
     blocking: bool = False            # replay: the producer waits, nothing is dropped
+    inline: bool = False              # replay: each frame is processed in the caller's thread (no worker)
     log_period_s: float = 5.0         # throttle of repeated warnings (per reason)
 
     def validate(self) -> None:
@@ -239,7 +242,7 @@ class LifterPipeline:
     """Frame synchronisation, validation, supporting tracks and the model worker.
 
     `lifter` is a `StreamingLifter` (anything with push / flush / reset_chain); `on_output(out,
-    frame_id)` is called from the worker thread with each final `FrameOutput`, once, in stamp
+    frame_id)` is called from the worker thread (inline: the caller's) with each final `FrameOutput`, once, in stamp
     order, and `frame_id` of that frame's camera_info. `log(level, text)` with level in
     debug / info / warn / error.
     """
@@ -272,8 +275,10 @@ class LifterPipeline:
         self._last_out: int | None = None
         self._support_source = "none"
         self._warned_fallback = False
-        self._worker = threading.Thread(target=self._run, name="seurat-lifter-worker", daemon=True)
-        self._worker.start()
+        self._worker: threading.Thread | None = None
+        if not config.inline:
+            self._worker = threading.Thread(target=self._run, name="seurat-lifter-worker", daemon=True)
+            self._worker.start()
 
     # ------------------------------------------------------------------------------ input side
     def on_message(self, topic: str, msg: Any) -> None:
@@ -412,6 +417,13 @@ class LifterPipeline:
         return _Work(slot.stamp, slot.arrival, frame_id, intr.K, h, w, ids, uv, vis, support, gray, depth)
 
     def _enqueue(self, work: _Work) -> None:
+        if self._worker is None:  # inline: the caller's thread does the work now (nothing queues up)
+            if work is not _RESTART:
+                self.counters.add("frames_in")
+            with self._cond:
+                reset, self._chain_broken = self._chain_broken, False
+            self._handle(work, reset)
+            return
         with self._cond:
             if self.config.blocking:
                 while len(self._queue) >= self.config.queue_size and not self._closed:
@@ -444,21 +456,26 @@ class LifterPipeline:
                 self.counters.set("queue_depth", len(self._queue))
                 self._cond.notify_all()
             try:
-                if work is _RESTART:
-                    self._new_lifter()
-                    continue
-                if reset:
-                    self._reset_chain()
-                self._process(work)
-            except Exception as exc:  # noqa: BLE001 - the worker must survive anything
-                self.counters.skip(dg.SKIP_WORKER_ERROR)
-                self._warn("error", dg.SKIP_WORKER_ERROR, f"model step failed at frame {work.stamp}: "
-                           f"{type(exc).__name__}: {exc}; chaining restarts")
-                self._safe_reset()
+                self._handle(work, reset)
             finally:
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+
+    def _handle(self, work: Any, reset: bool) -> None:
+        """One queue item (a frame or the restart marker); never raises."""
+        try:
+            if work is _RESTART:
+                self._new_lifter()
+                return
+            if reset:
+                self._reset_chain()
+            self._process(work)
+        except Exception as exc:  # noqa: BLE001 - the worker must survive anything
+            self.counters.skip(dg.SKIP_WORKER_ERROR)
+            self._warn("error", dg.SKIP_WORKER_ERROR, f"model step failed at frame {work.stamp}: "
+                       f"{type(exc).__name__}: {exc}; chaining restarts")
+            self._safe_reset()
 
     def _new_lifter(self) -> None:
         """End the current stream (its frames are output) and continue with a fresh lifter."""
@@ -575,8 +592,9 @@ class LifterPipeline:
                 self._queue.clear()
             self._closing = True
             self._cond.notify_all()
-        self._worker.join(timeout)
-        if flush and not self._worker.is_alive():
+        if self._worker is not None:
+            self._worker.join(timeout)
+        if flush and (self._worker is None or not self._worker.is_alive()):
             try:
                 outs = self.lifter.flush()
             except Exception as exc:  # noqa: BLE001

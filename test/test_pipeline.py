@@ -226,13 +226,15 @@ def _quiet(level, text):
     pass
 
 
-def test_pipeline_equals_direct_lifter_whatever_the_message_order(model):
+@pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
+def test_pipeline_equals_direct_lifter_whatever_the_message_order(model, inline):
     from model.windows import FrameInput
 
     scene = model["scene"]
     rng = np.random.default_rng(0)
     col = _Collect()
-    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True), col, _quiet)
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True, inline=inline), col, _quiet)
+    assert (pipe._worker is None) == inline                      # inline: no worker thread at all
     for t in range(scene.num_frames):
         msgs = rh.scene_frame_messages(F, scene, t)
         for j in rng.permutation(len(msgs)):
@@ -305,10 +307,12 @@ def test_pipeline_query_fallback_and_close_without_flush(model):
     assert len(col.outs) == 4 and rep.pending_dropped == 6 and rep.flushed == 0
 
 
-def test_pipeline_counts_bad_input_and_never_raises(model):
+@pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
+def test_pipeline_counts_bad_input_and_never_raises(model, inline):
     scene = model["scene"]
     col = _Collect()
-    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True, max_tracks=50), col, _quiet)
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True, inline=inline, max_tracks=50),
+                          col, _quiet)
     for t in range(4):
         for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):
             if topic == "tracks" and t == 1:
@@ -330,12 +334,13 @@ def test_pipeline_counts_bad_input_and_never_raises(model):
         pipe.on_message("nonsense", object())
 
 
-def test_pipeline_resolution_change_is_skipped_then_adopted(model):
+@pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
+def test_pipeline_resolution_change_is_skipped_then_adopted(model, inline):
     from seurat_ros.pipeline import RESOLUTION_SETTLE
 
     scene = model["scene"]
     col = _Collect()
-    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True), col, _quiet)
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True, inline=inline), col, _quiet)
     stamp0 = int(scene.frame_stamps()[0])
     n = 4 + RESOLUTION_SETTLE + 4
     for k in range(n):
@@ -353,7 +358,8 @@ def test_pipeline_resolution_change_is_skipped_then_adopted(model):
     assert len(col.outs) == n - RESOLUTION_SETTLE
 
 
-def test_pipeline_restarts_when_stamps_jump_back(model):
+@pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
+def test_pipeline_restarts_when_stamps_jump_back(model, inline):
     """A looping bag: the second pass starts over with a fresh lifter after RESTART_AFTER old frames."""
     from seurat_ros.pipeline import RESTART_AFTER
 
@@ -365,7 +371,8 @@ def test_pipeline_restarts_when_stamps_jump_back(model):
         made.append(_lifter(model["predictor"]))
         return made[-1]
 
-    pipe = LifterPipeline(factory(), PipelineConfig(blocking=True), col, _quiet, lifter_factory=factory)
+    pipe = LifterPipeline(factory(), PipelineConfig(blocking=True, inline=inline), col, _quiet,
+                          lifter_factory=factory)
     for _ in range(2):
         for t in range(scene.num_frames):
             for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):

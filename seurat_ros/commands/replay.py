@@ -1,7 +1,9 @@
 """`seurat replay IN OUT` (CONTRACT §3): the lifter's pipeline over a bag, exactly as the live node.
 
 The bag's messages go, in recorded order, through the same `LifterPipeline` the node uses, in
-blocking mode (no frame is dropped, so the result equals the node's whenever the node keeps up).
+blocking mode (no frame is dropped, so the result equals the node's whenever the node keeps up)
+and inline (each frame is processed as it is read: reading the bag and the model's threads do
+not compete for the CPU's cores).
 OUT gets `/depth_ratios` and `/points` with the input stamps (as header stamps and log times).
 """
 from __future__ import annotations
@@ -62,7 +64,8 @@ def _pipeline_config(args: argparse.Namespace) -> Any:
     from seurat_ros.pipeline import PipelineConfig
 
     cfg = PipelineConfig(window=args.window, stride=args.stride, support_grid=args.support_grid,
-                         max_tracks=args.max_tracks, use_image_support=not args.no_image_support, blocking=True)
+                         max_tracks=args.max_tracks, use_image_support=not args.no_image_support, blocking=True,
+                         inline=True)
     try:
         cfg.validate()
     except ValueError as exc:

@@ -342,7 +342,7 @@ def _masked_median(x: np.ndarray, count: np.ndarray) -> np.ndarray:
     rows = np.arange(x.shape[0])
     if x.shape[1] == 0:
         return np.full(x.shape[0], np.nan)
-    med = (xs[rows, lo] + xs[rows, hi]) / 2.0
+    med = (xs[rows, lo].astype(np.float64) + xs[rows, hi]) / 2.0
     return np.where(c > 0, med, np.nan)
 
 
@@ -434,14 +434,17 @@ class CausalScaler:
     run so far; occluded frames (and visible frames of a run without a valid pair yet) take
     the last scale the track had (the previous run's), NaN before the first one. With
     max_run >= the run length, the scale at a run's last frame equals the offline scale.
-    State is indexed by slot (grows with `ensure`, reset with `clear`)."""
+    State is indexed by slot (grows with `ensure`, reset with `clear`). `dtype` of the stored
+    pairs: float32 is exact for float32 inputs (the streaming lifter's) and sorts twice as fast;
+    medians are computed in float64 either way."""
 
-    def __init__(self, max_run: int = 256):
+    def __init__(self, max_run: int = 256, dtype: type = np.float64):
         if int(max_run) < 1:
             raise ValueError(f"max_run={max_run} must be >= 1")
         self.max_run = int(max_run)
-        self._d = np.full((0, self.max_run), np.nan)  # (C, R) depth samples of the current run
-        self._r = np.full((0, self.max_run), np.nan)  # (C, R) ratios of the same frames
+        self.dtype = np.dtype(dtype)
+        self._d = np.full((0, self.max_run), np.nan, self.dtype)  # (C, R) depth samples of the current run
+        self._r = np.full((0, self.max_run), np.nan, self.dtype)  # (C, R) ratios of the same frames
         self._n = np.zeros(0, np.int64)  # (C,) valid pairs pushed in the current run
         self._last = np.full(0, np.nan)  # (C,) last scale
 
@@ -454,8 +457,8 @@ class CausalScaler:
         if capacity <= c:
             return
         extra = capacity - c
-        self._d = np.concatenate([self._d, np.full((extra, self.max_run), np.nan)])
-        self._r = np.concatenate([self._r, np.full((extra, self.max_run), np.nan)])
+        self._d = np.concatenate([self._d, np.full((extra, self.max_run), np.nan, self.dtype)])
+        self._r = np.concatenate([self._r, np.full((extra, self.max_run), np.nan, self.dtype)])
         self._n = np.concatenate([self._n, np.zeros(extra, np.int64)])
         self._last = np.concatenate([self._last, np.full(extra, np.nan)])
 
@@ -921,7 +924,7 @@ class StreamingLifter:
         self._base = np.zeros(cap, np.float64)
         self._free: list[int] = []
         self._next_uid = 0
-        self._scaler = CausalScaler(self.max_run)
+        self._scaler = CausalScaler(self.max_run, np.float32)   # ratios and samples are float32 here
 
     def _take_queued(self) -> list[FrameOutput]:
         out, self._queued = self._queued, []

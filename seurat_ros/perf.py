@@ -202,7 +202,16 @@ def machine_info(threads: int) -> dict[str, Any]:
     model = next((ln.split(":", 1)[1].strip() for ln in flags.splitlines() if ln.startswith("model name")), platform.processor())
     return {"cpu": model, "cpus_online": os.cpu_count(), "torch_threads": threads, "torch": torch.__version__,
             "python": platform.python_version(), "amx_bf16": "amx_bf16" in flags, "avx512f": "avx512f" in flags,
+            "avx512_bf16": "avx512_bf16" in flags, "node_default": dict(zip(("predictor", "dtype"), default_variant())),
             "load_average_start": load_average()}
+
+
+def default_variant() -> tuple[str, str]:
+    """(predictor, dtype) of the node's and replay's default `precision:=auto` on this machine:
+    bfloat16 weights where the CPU multiplies bfloat16 natively, else float32."""
+    from model.windows import resolve_precision
+
+    return ("fast_pure", "bfloat16") if resolve_precision("auto") == "bf16_weights" else ("fast", "float32")
 
 
 # ============================================================================ the model under test
@@ -578,7 +587,8 @@ def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: An
     bag = make_synth_bag(workdir / "replay_in", opt.replay_frames, opt.replay_queries, opt.image_size, images=True)
     rows = []
     runs = [("support_tracks", True, k, d) for k, d in variants(opt)]
-    runs.append(("image (LK)", False, *runs[-1][2:]))
+    lk = default_variant() if default_variant() in variants(opt) else runs[-1][2:]
+    runs.append(("image (LK)", False, *lk))                      # LK with the node's default precision
     for i, (source, use_support, kind, dtype) in enumerate(runs):
         pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
 
@@ -858,6 +868,16 @@ def targets(res: dict[str, Any]) -> list[Target]:
         out.append(Target(f"window latency, {n} queries (median ms, best: {r['predictor']} {r['dtype']})" if r
                           else f"window latency, {n} queries (median ms)", r["median_ms"] if r else None, limit, "<="))
     eff = res.get("flops", {}).get("efficiency", [])
+    node = res.get("machine", {}).get("node_default")
+    if node:
+        r = _best(eff, "fraction_of_matmul", max, dtype=node["dtype"], predictor=node["predictor"])
+        if r is not None:
+            out.append(Target(f"node default (precision auto = {node['predictor']} {node['dtype']}): fraction of its "
+                              f"dtype's matmul ceiling, 1000 queries", r["fraction_of_matmul"], 0.30, ">="))
+        r = _best(lat, "median_ms", min, queries=1000, dtype=node["dtype"], predictor=node["predictor"])
+        if r is not None:
+            out.append(Target(f"node default ({node['predictor']} {node['dtype']}): window latency, 1000 queries "
+                              f"(median ms)", r["median_ms"], 133.0, "<="))
     for dtype in DTYPES:
         r = _best(eff, "fraction_of_matmul", max, dtype=dtype)
         if r is not None:
@@ -888,6 +908,11 @@ def format_table(res: dict[str, Any]) -> str:
     m = res.get("machine", {})
     L.append(f"seurat perf  {m.get('cpu', '?')}  torch {m.get('torch', '?')}  threads {m.get('torch_threads')}  "
              f"load {m.get('load_average_start')} -> {m.get('load_average_end')}  model: {res.get('model', {}).get('source')}")
+    if "avx512_bf16" in m:
+        nd = m.get("node_default") or {}
+        L.append(f"  CPU: AMX-BF16 {'yes' if m.get('amx_bf16') else 'no'}, AVX512-BF16 "
+                 f"{'yes' if m.get('avx512_bf16') else 'no'}, AVX512F {'yes' if m.get('avx512f') else 'no'}; "
+                 f"the node's precision:=auto runs {nd.get('predictor')} {nd.get('dtype')} here")
     lat = res.get("latency")
     if lat:
         L.append("")

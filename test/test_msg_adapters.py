@@ -288,6 +288,22 @@ def test_bgr8_is_stored_reversed_and_read_as_rgb():
     assert ma.image_to_gray(msg)[0, 0] == round(0.299 * 10 + 0.587 * 20 + 0.114 * 30)
 
 
+def test_gray_is_itu601_luma_whatever_the_channel_order():
+    f = ma.ROSBAGS
+    rgb = np.random.default_rng(3).integers(0, 256, (17, 23, 3), dtype=np.uint8)
+    expect = rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
+    g_rgb = ma.image_to_gray(ma.make_image(f, f.header(0, "c"), rgb, "rgb8"))
+    g_bgr = ma.image_to_gray(ma.make_image(f, f.header(0, "c"), rgb, "bgr8"))
+    assert g_rgb.shape == (17, 23) and g_rgb.dtype == np.uint8
+    np.testing.assert_array_equal(g_rgb, g_bgr)
+    assert np.abs(g_rgb - expect).max() <= 0.51 + 1e-9           # rounded to the nearest grey level
+    mono = ma.make_image(f, f.header(0, "c"), rgb[..., 1], "mono8")
+    g = ma.image_to_gray(mono)
+    np.testing.assert_array_equal(g, rgb[..., 1])
+    g[0, 0] ^= 1                                                   # an owned copy, not the message's bytes
+    np.testing.assert_array_equal(ma.image_to_gray(mono), rgb[..., 1])
+
+
 @pytest.mark.parametrize("enc,values", [("16UC1", np.array([[0, 1500], [65535, 7]], np.uint16)),
                                         ("32FC1", np.array([[1.25, np.nan], [np.inf, -1.0]], np.float32))])
 def test_big_endian_depth_is_swapped(enc, values):

@@ -116,6 +116,24 @@ def test_targets_pass_and_fail() -> None:
     assert any(v is None for v in got.values())                   # not measured: neither PASS nor FAIL
 
 
+def test_targets_name_the_node_default_configuration() -> None:
+    from model.windows import resolve_precision
+
+    kind, dtype = perf.default_variant()
+    assert (kind, dtype) == (("fast_pure", "bfloat16") if resolve_precision("auto") == "bf16_weights"
+                             else ("fast", "float32"))
+    res = {"machine": {"node_default": {"predictor": "fast", "dtype": "float32"}},
+           "latency": {"rows": [{"predictor": "fast", "dtype": "float32", "queries": 1000, "median_ms": 400.0},
+                                {"predictor": "fast_pure", "dtype": "bfloat16", "queries": 1000, "median_ms": 90.0}]},
+           "flops": {"efficiency": [{"predictor": "fast", "dtype": "float32", "fraction_of_matmul": 0.4},
+                                    {"predictor": "fast_pure", "dtype": "bfloat16", "fraction_of_matmul": 0.1}]}}
+    got = {t.name: t.passed for t in perf.targets(res)}
+    node = {k: v for k, v in got.items() if k.startswith("node default")}
+    assert len(node) == 2
+    assert [v for k, v in node.items() if "latency" in k] == [False]  # the default's own 400 ms, not the best 90
+    assert [v for k, v in node.items() if "ceiling" in k] == [True]
+
+
 def test_options_are_checked() -> None:
     with pytest.raises(SeuratError, match="queries"):
         perf.PerfOptions(queries=(0,)).validate()

@@ -424,6 +424,22 @@ def test_causal_scaler_max_run_bounds_the_history():
     np.testing.assert_allclose(vals, [1, 1.5, 2, 3, 10])  # median of the last 3 samples
 
 
+def test_causal_scaler_float32_storage_is_exact_for_float32_inputs():
+    rng = np.random.default_rng(5)
+    t, n = 40, 30
+    ratio = rng.uniform(0.5, 2.0, (t, n)).astype(np.float32)
+    samples = rng.uniform(1.0, 9.0, (t, n)).astype(np.float32)
+    samples[rng.random((t, n)) < 0.2] = np.nan
+    vis = rng.random((t, n)) > 0.15
+    out = {}
+    for dt in (np.float64, np.float32):
+        sc = CausalScaler(max_run=7, dtype=dt)
+        sc.ensure(n)
+        out[dt] = np.stack([sc.step(np.arange(n), ratio[i], vis[i], samples[i]) for i in range(t)])
+    assert np.isfinite(out[np.float64]).mean() > 0.8
+    np.testing.assert_array_equal(out[np.float32], out[np.float64])
+
+
 @pytest.mark.parametrize("metric", ["causal", "offline"])
 def test_streaming_metric_depth_matches_truth_and_the_pure_functions(metric):
     t_all, window, stride = 30, 8, 4

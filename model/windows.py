@@ -527,6 +527,38 @@ class Predictor(Protocol):
                 height: int, width: int) -> np.ndarray: ...
 
 
+#: glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MALLOC_KEPT: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
+
+    A window allocates hundreds of activation tensors of 0.1-4 MB. With glibc's defaults most
+    of them are mapped fresh from the kernel (or the heap top is trimmed after they are freed),
+    so every window touches new pages: ~29 000 minor page faults per 1000-query window at 3
+    iterations, ~90 ms of a ~410 ms window on a 2-core VM. With the trim threshold raised and
+    the mmap threshold at glibc's maximum (32 MiB), later windows reuse the same pages (0 page
+    faults, 22 % faster there, the same peak RSS; docs/perf.md). Process-wide and idempotent;
+    the same effect as MALLOC_TRIM_THRESHOLD_ / MALLOC_MMAP_THRESHOLD_ in the environment.
+    False where the C library is not glibc (nothing is changed).
+    """
+    global _MALLOC_KEPT
+    if _MALLOC_KEPT is None:
+        try:
+            import ctypes
+            import ctypes.util
+
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            mallopt = libc.mallopt
+            mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+            _MALLOC_KEPT = bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)) and bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20))
+        except (OSError, AttributeError):
+            _MALLOC_KEPT = False
+    return _MALLOC_KEPT
+
+
 def cpu_has_fast_bf16() -> bool:
     """True when this CPU multiplies bfloat16 natively (AMX or AVX512-BF16; Linux cpuinfo flags)."""
     try:
@@ -561,6 +593,7 @@ class WindowPredictor:
     queries visible at both ends of the window (test-time augmentation; up to twice the cost): a
     bias towards one direction of depth change cancels.
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
+    On the CPU the constructor calls `keep_freed_memory()` (process-wide; see there).
     """
 
     PRECISIONS = ("fp32", "bf16", "bf16_weights")
@@ -574,6 +607,8 @@ class WindowPredictor:
 
         if int(chunk) < 1:
             raise ValueError(f"chunk={chunk} must be >= 1")
+        if str(device).startswith("cpu"):
+            keep_freed_memory()  # no fresh pages (page faults) for every window's activations
         if precision is not None:
             if precision not in self.PRECISIONS:
                 raise ValueError(f"precision {precision!r} is not one of {', '.join(self.PRECISIONS)}")

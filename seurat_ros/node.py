@@ -18,9 +18,11 @@ from typing import Any, Sequence
 
 NODE_NAME = "lifter"
 EXIT_BAD_PARAMETER = 2
-#: refinement iterations at inference by default: the shipped model was trained with 4, and 3 are
-#: as accurate on the bench (APD 43.8 vs 42.9) at 3/4 of the model time (docs/perf.md)
-DEFAULT_ITERATIONS = 3
+#: refinement iterations at inference by default: the shipped model was trained with 4, and its
+#: first iteration alone is the most accurate on the bench (APD 45.9, against 44.9 / 43.9 / 42.9
+#: with 2 / 3 / 4; later iterations add small spurious depth changes on static and shaking
+#: cameras) at about a third of the model time (docs/perf.md, docs/bench.txt)
+DEFAULT_ITERATIONS = 1
 #: values of the `precision` parameter ("auto" and model.windows.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 
@@ -56,7 +58,8 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "stride": (4, "frames between window starts (S), 1..window", (1, 64)),
     "support_grid": (24, "supporting grid size (grid x grid tracks)", (1, 128)),
     "iterations": (DEFAULT_ITERATIONS, "refinement iterations of the model at inference; 0: the checkpoint's own "
-                   "(the shipped model was trained with 4; 3 is as accurate and 25 % faster)", (0, 16)),
+                   "(the shipped model was trained with 4; 1 is the most accurate on the bench and ~3x faster)",
+                   (0, 16)),
     "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
     "precision": ("auto", "model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else "
                           "float32), fp32, bf16 (autocast) or bf16_weights", PRECISION_CHOICES),

@@ -202,7 +202,8 @@ def machine_info(threads: int) -> dict[str, Any]:
     model = next((ln.split(":", 1)[1].strip() for ln in flags.splitlines() if ln.startswith("model name")), platform.processor())
     return {"cpu": model, "cpus_online": os.cpu_count(), "torch_threads": threads, "torch": torch.__version__,
             "python": platform.python_version(), "amx_bf16": "amx_bf16" in flags, "avx512f": "avx512f" in flags,
-            "avx512_bf16": "avx512_bf16" in flags, "node_default": dict(zip(("predictor", "dtype"), default_variant())),
+            "avx512_bf16": "avx512_bf16" in flags,
+            "node_default": dict(zip(("predictor", "dtype"), default_variant())),
             "load_average_start": load_average()}
 
 

@@ -20,8 +20,8 @@ the result is deterministic. Otherwise, when the queue is full, the oldest queue
 dropped, the chain restarts at the next window (`StreamingLifter.reset_chain()`), and both are
 counted. With `inline` (replay) there is no worker thread: each released frame is processed in
 the caller's thread before `on_message` returns, so reading the input and the model's CPU threads
-take turns instead of competing for the cores. Nothing in here raises into the caller: every bad input is logged (throttled) and
-counted in `stats()`.
+take turns instead of competing for the cores. Nothing in here raises into the caller: every bad
+input is logged (throttled) and counted in `stats()`.
 """
 from __future__ import annotations
 
@@ -242,9 +242,9 @@ class LifterPipeline:
     """Frame synchronisation, validation, supporting tracks and the model worker.
 
     `lifter` is a `StreamingLifter` (anything with push / flush / reset_chain); `on_output(out,
-    frame_id)` is called from the worker thread (inline: the caller's) with each final `FrameOutput`, once, in stamp
-    order, and `frame_id` of that frame's camera_info. `log(level, text)` with level in
-    debug / info / warn / error.
+    frame_id)` is called from the worker thread (inline: the caller's) with each final
+    `FrameOutput`, once, in stamp order, and `frame_id` of that frame's camera_info.
+    `log(level, text)` with level in debug / info / warn / error.
     """
 
     def __init__(self, lifter: Lifter, config: PipelineConfig,
@@ -473,7 +473,8 @@ class LifterPipeline:
             self._process(work)
         except Exception as exc:  # noqa: BLE001 - the worker must survive anything
             self.counters.skip(dg.SKIP_WORKER_ERROR)
-            self._warn("error", dg.SKIP_WORKER_ERROR, f"model step failed at frame {work.stamp}: "
+            at = f"frame {work.stamp}" if work is not _RESTART else "a stream restart"
+            self._warn("error", dg.SKIP_WORKER_ERROR, f"model step failed at {at}: "
                        f"{type(exc).__name__}: {exc}; chaining restarts")
             self._safe_reset()
 

@@ -200,3 +200,39 @@ def test_checkpoint_methods_on_a_synth_scene(tmp_path):
     assert not np.allclose(db, d, equal_nan=True)
     with pytest.raises(ValueError, match="precision"):
         register_seurat_methods(extra={"bad": {"checkpoint": ckpt, "precision": "int8"}})
+
+
+_FAULTS_SCRIPT = """
+import resource, sys
+import numpy as np, torch
+import model.windows as mw
+if sys.argv[1] == "keep":
+    assert mw.keep_freed_memory() and mw.keep_freed_memory()      # idempotent
+else:
+    mw._MALLOC_KEPT = False                                       # glibc's defaults stay
+torch.set_num_threads(1)
+p = mw.WindowPredictor.from_checkpoint(None, precision="fp32", iters=1)
+rng = np.random.default_rng(0)
+q, s = rng.uniform(0, 256, (1000, 8, 2)).astype(np.float32), rng.uniform(0, 256, (576, 8, 2)).astype(np.float32)
+args = (q, np.ones((1000, 8), bool), s, np.ones((576, 8), bool), 256, 256)
+p.predict(*args); p.predict(*args)
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(3):
+    p.predict(*args)
+print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 3)
+"""
+
+
+@pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="glibc malloc, Linux rusage")
+def test_keep_freed_memory_stops_page_faults_per_window():
+    import subprocess
+    import sys
+
+    faults = {}
+    for mode in ("keep", "default"):
+        res = subprocess.run([sys.executable, "-c", _FAULTS_SCRIPT, mode], capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0, res.stderr[-2000:]
+        faults[mode] = float(res.stdout.split()[-1])
+    # glibc's defaults map fresh pages for the window's activations (thousands of faults per
+    # window); kept memory is reused (a few dozen)
+    assert faults["keep"] * 10 < faults["default"], faults

@@ -918,7 +918,7 @@ def format_table(res: dict[str, Any]) -> str:
     if lat:
         L.append("")
         L.append(f"per-window latency (W={res['options']['window']}, support {res['options']['grid']}^2, "
-                 f"{lat['iters']} iterations)")
+                 f"{lat['iters']} iteration{'s' if lat['iters'] != 1 else ''})")
         L.append(f"  {'predictor':<9} {'dtype':<9} {'N':>6} {'median ms':>10} {'p90 ms':>9} {'fit ms':>9} {'runs':>5}")
         for r in lat["rows"]:
             L.append(f"  {r['predictor']:<9} {r['dtype']:<9} {r['queries']:>6} {_fmt(r['median_ms']):>10} "
@@ -930,7 +930,7 @@ def format_table(res: dict[str, Any]) -> str:
     fl = res.get("flops")
     if fl:
         L.append("")
-        L.append(f"FLOPs of one window (N={fl['queries']}, M={fl['support']}, W={fl['window']}, {fl['iters']} iterations)")
+        L.append(f"FLOPs of one window (N={fl['queries']}, M={fl['support']}, W={fl['window']}, {fl['iters']} iteration{'s' if fl['iters'] != 1 else ''})")
         for p, d in fl["paths"].items():
             rel = d["relative_difference"]
             L.append(f"  {p:<8} analytic {_fmt(d['analytic_gflop'], '.2f')} GFLOP, FlopCounterMode "

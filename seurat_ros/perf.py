@@ -28,7 +28,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -284,6 +284,27 @@ def time_calls(fn: Callable[[], Any], repeats: int, warmup: int) -> list[float]:
     return out
 
 
+def time_round_robin(fns: Mapping[Any, Callable[[], Any]], repeats: Mapping[Any, int] | int,
+                     warmup: int) -> dict[Any, list[float]]:
+    """Seconds of calls of every fn, interleaved: `warmup` untimed rounds, then rounds of one
+    call of each fn until each has its `repeats` (an int for all, or per key). On a machine whose
+    speed drifts (a shared VM: 20-30 % within minutes), every fn sees the same drift, so their
+    medians compare; timed back to back, each would see its own."""
+    keys = list(fns)
+    want = {k: int(repeats if isinstance(repeats, int) else repeats[k]) for k in keys}
+    for _ in range(warmup):
+        for k in keys:
+            fns[k]()
+    out: dict[Any, list[float]] = {k: [] for k in keys}
+    for r in range(max(want.values(), default=0)):
+        for k in keys:
+            if r < want[k]:
+                t0 = time.perf_counter()
+                fns[k]()
+                out[k].append(time.perf_counter() - t0)
+    return out
+
+
 def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> dict[str, Any]:
     """Per-window latency rows for every (predictor, dtype, N), the support-only cost of the fast
     path, and the fitted fixed + per-query cost."""
@@ -295,35 +316,40 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     m = opt.grid * opt.grid
     rows: list[dict[str, Any]] = []
     fits: dict[str, dict[str, float]] = {}
-    support: dict[str, dict[str, float]] = {}
+    fns: dict[tuple, Callable[[], Any]] = {}     # every configuration, timed round-robin
+    reps: dict[tuple, int] = {}
+    windows = {n: synthetic_window(n, m, opt.window, h, w_img, seed=n) for n in opt.queries}
     for dtype in opt.dtypes:
         if "fast" in opt.predictors and supports_fast_path(mut.net):
             _q, _qv, s_uv, s_vis = synthetic_window(1, m, opt.window, h, w_img, seed=1)
             s_t, sv_t = torch.from_numpy(s_uv)[None], torch.from_numpy(s_vis)[None]
             hw = torch.tensor([[float(h), float(w_img)]])
 
-            def enc() -> Any:
+            def enc(dtype: str = dtype, s_t: Any = s_t, sv_t: Any = sv_t, hw: Any = hw) -> Any:
                 with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bfloat16"):
                     return encode_support(mut.net, s_t, sv_t, hw, opt.iters)
-            support[dtype] = percentile_stats(time_calls(enc, opt.repeats, opt.warmup))
+            fns[("support", dtype)], reps[("support", dtype)] = enc, opt.repeats
         for kind in opt.predictors:
             if kind == "fast_pure" and dtype != "bfloat16":
                 continue
             pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
-            med = []
             for n in opt.queries:
-                q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, opt.window, h, w_img, seed=n)
-                reps = opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
-                ts = time_calls(lambda: pred.predict(q_uv, q_vis, s_uv, s_vis, h, w_img), reps, opt.warmup)
-                st = percentile_stats(ts)
-                rows.append({"predictor": kind, "dtype": dtype, "queries": n, "support": m, "window": opt.window,
-                             **st})
-                med.append(st["median_ms"])
-                if bar is not None:
-                    bar.set_postfix_str(f"{kind} {dtype} N={n}: {st['median_ms']:.1f} ms")
-                    bar.update(1)
-            fixed, per = fit_linear(opt.queries, med)
-            fits[f"{kind}/{dtype}"] = {"fixed_ms": fixed, "per_query_us": per * 1e3}
+                fns[(kind, dtype, n)] = lambda pred=pred, win=windows[n]: pred.predict(*win, h, w_img)
+                reps[(kind, dtype, n)] = opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
+    if bar is not None:
+        bar.set_postfix_str(f"{len(fns)} configurations, round-robin")
+    timed = time_round_robin(fns, reps, opt.warmup)
+    support = {k[1]: percentile_stats(ts) for k, ts in timed.items() if k[0] == "support"}
+    for kind, dtype in [(k, d) for d in opt.dtypes for k in opt.predictors if not (k == "fast_pure" and d != "bfloat16")]:
+        med = []
+        for n in opt.queries:
+            st = percentile_stats(timed[(kind, dtype, n)])
+            rows.append({"predictor": kind, "dtype": dtype, "queries": n, "support": m, "window": opt.window, **st})
+            med.append(st["median_ms"])
+            if bar is not None:
+                bar.update(1)
+        fixed, per = fit_linear(opt.queries, med)
+        fits[f"{kind}/{dtype}"] = {"fixed_ms": fixed, "per_query_us": per * 1e3}
     for r in rows:
         f = fits[f"{r['predictor']}/{r['dtype']}"]
         r["fit_ms"] = f["fixed_ms"] + f["per_query_us"] * 1e-3 * r["queries"]
@@ -440,20 +466,20 @@ def counted_flops(net: Any, n: int, m: int, w: int, iters: int | None, path: str
     return int(fc.get_total_flops())
 
 
-def matmul_ceiling(dtype: str, size: int, repeats: int) -> dict[str, float]:
-    """GFLOP/s of a size x size x size matmul in dtype (median of repeats after one warm-up)."""
+def matmul_call(dtype: str, size: int) -> Callable[[], Any]:
+    """One size x size x size matmul in dtype (the machine's ceiling), as a call to time."""
     import torch
 
     dt = torch.bfloat16 if dtype == "bfloat16" else torch.float32
     g = torch.Generator().manual_seed(0)
     a = torch.randn(size, size, generator=g).to(dt)
     b = torch.randn(size, size, generator=g).to(dt)
-    ts = time_calls(lambda: torch.mm(a, b), repeats, 1)
-    med = float(np.median(ts))
-    return {"size": size, "median_s": med, "gflops": 2.0 * size ** 3 / med / 1e9}
+    return lambda: torch.mm(a, b)
 
 
-def flops_section(mut: ModelUnderTest, opt: PerfOptions, latency: dict[str, Any] | None) -> dict[str, Any]:
+def flops_section(mut: ModelUnderTest, opt: PerfOptions) -> dict[str, Any]:
+    """Analytic and counted FLOPs of a window; the model's GFLOP/s at N = flops_queries against the
+    matmul ceiling of its dtype, timed round-robin with it."""
     n, m, w = opt.flops_queries, opt.grid * opt.grid, opt.window
     iters = opt.iters or mut.cfg.iters
     out: dict[str, Any] = {"queries": n, "support": m, "window": w, "iters": iters, "paths": {}}
@@ -469,25 +495,32 @@ def flops_section(mut: ModelUnderTest, opt: PerfOptions, latency: dict[str, Any]
     f1 = sum(window_flops(mut.cfg, 1, m, w, iters, "fast").values())
     out["fast_fixed_gflop"] = f0 / 1e9
     out["fast_per_query_mflop"] = (f1 - f0) / 1e6
+    # the ceiling and the model's windows round-robin: their ratio must not depend on when each
+    # was timed on a machine whose speed drifts
+    win = synthetic_window(n, m, w, opt.image_size, opt.image_size, seed=n)
+    fns: dict[tuple, Callable[[], Any]] = {("matmul", d): matmul_call(d, opt.matmul_size) for d in opt.dtypes}
+    for kind, dtype in variants(opt):
+        pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
+        fns[(kind, dtype)] = lambda pred=pred: pred.predict(*win, opt.image_size, opt.image_size)
+    timed = time_round_robin(fns, opt.matmul_repeats, 1)
     ceil = {}
     for dtype in opt.dtypes:
-        ceil[dtype] = matmul_ceiling(dtype, opt.matmul_size, opt.matmul_repeats)
+        med = float(np.median(timed[("matmul", dtype)]))
+        ceil[dtype] = {"size": opt.matmul_size, "median_s": med, "gflops": 2.0 * opt.matmul_size ** 3 / med / 1e9}
     out["matmul"] = ceil
     shipped_chunk = int(make_predictor("shipped", mut.net, "float32", opt.iters, opt.chunk).chunk)
     out["shipped_chunk"] = shipped_chunk
     eff = []
-    for row in (latency or {}).get("rows", []):
-        if row["queries"] != n:
-            continue
-        path = "forward" if row["predictor"] == "shipped" else "fast"
+    for kind, dtype in variants(opt):
+        path = "forward" if kind == "shipped" else "fast"
         # the shipped predictor runs the full forward (support included) once per query chunk
         chunks = 1 if path == "fast" else math.ceil(n / shipped_chunk)
         work = (sum(window_flops(mut.cfg, math.ceil(n / chunks), m, w, iters, path).values()) * chunks
                 if path == "forward" else sum(window_flops(mut.cfg, n, m, w, iters, "fast").values()))
-        gfs = work / (row["median_ms"] / 1e3) / 1e9
-        eff.append({"predictor": row["predictor"], "dtype": row["dtype"], "queries": n,
-                    "executed_gflop": work / 1e9, "gflops": gfs,
-                    "fraction_of_matmul": gfs / ceil[row["dtype"]]["gflops"] if row["dtype"] in ceil else None})
+        median_ms = float(np.median(timed[(kind, dtype)])) * 1e3
+        gfs = work / (median_ms / 1e3) / 1e9
+        eff.append({"predictor": kind, "dtype": dtype, "queries": n, "median_ms": median_ms,
+                    "executed_gflop": work / 1e9, "gflops": gfs, "fraction_of_matmul": gfs / ceil[dtype]["gflops"]})
     out["efficiency"] = eff
     return out
 
@@ -938,8 +971,9 @@ def format_table(res: dict[str, Any]) -> str:
         L.append(f"  fast path: fixed {_fmt(fl['fast_fixed_gflop'], '.2f')} GFLOP + {_fmt(fl['fast_per_query_mflop'], '.2f')} MFLOP/query")
         for d, c in fl["matmul"].items():
             L.append(f"  matmul {c['size']}^3 {d:<9} {_fmt(c['gflops'])} GFLOP/s")
+        L.append("  (the windows below timed round-robin with the matmuls above)")
         for e in fl["efficiency"]:
-            L.append(f"  {e['predictor']:<8} {e['dtype']:<9} {_fmt(e['executed_gflop'], '.2f')} GFLOP in the window: "
+            L.append(f"  {e['predictor']:<8} {e['dtype']:<9} {_fmt(e.get('median_ms'))} ms, {_fmt(e['executed_gflop'], '.2f')} GFLOP in the window: "
                      f"{_fmt(e['gflops'])} GFLOP/s = {_fmt(None if e['fraction_of_matmul'] is None else 100 * e['fraction_of_matmul'])} % of matmul")
     sp = res.get("speedups")
     if sp:
@@ -1012,7 +1046,7 @@ def run_perf(opt: PerfOptions) -> dict[str, Any]:
                     if sec == "latency":
                         res["latency"] = latency_section(mut, opt, bar)
                     elif sec == "flops":
-                        res["flops"] = flops_section(mut, opt, res.get("latency"))
+                        res["flops"] = flops_section(mut, opt)
                     elif sec == "speedups":
                         ceil = {d: c["gflops"] for d, c in res.get("flops", {}).get("matmul", {}).items()}
                         res["speedups"] = speedups_section(mut, opt, ceil or None)

@@ -177,3 +177,11 @@ def test_cli_bad_input(tmp_path, capsys) -> None:
     assert main(["perf", "--checkpoint", str(tmp_path / "missing.pt"), "--sections", "latency",
                  "--json", str(tmp_path / "y.json"), "--no-progress"]) == 1
     assert not (tmp_path / "y.json").exists() or json.loads((tmp_path / "y.json").read_text())["errors"]
+
+
+def test_round_robin_interleaves_and_counts() -> None:
+    calls: list[str] = []
+    fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
+    ts = perf.time_round_robin(fns, {"a": 3, "b": 1}, warmup=1)
+    assert calls == ["a", "b", "a", "b", "a", "a"]            # warm-up round, then one call of each per round
+    assert [len(ts["a"]), len(ts["b"])] == [3, 1] and all(t >= 0 for t in ts["a"] + ts["b"])

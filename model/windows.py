@@ -752,8 +752,7 @@ def _as_ids(x, name: str) -> np.ndarray:
     if a.size and (int(a.min()) < 0 or int(a.max()) > 0xFFFFFFFF):
         raise ValueError(f"{name} must fit in uint32")
     a = a.astype(np.uint32)
-    srt = np.sort(a)  # a sort is ~30x faster than np.unique's hashing for these sizes
-    if (srt[1:] == srt[:-1]).any():
+    if _sorted_unique(a).size != a.size:
         raise ValueError(f"{name} has duplicate ids")
     return a
 

@@ -318,6 +318,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     fits: dict[str, dict[str, float]] = {}
     fns: dict[tuple, Callable[[], Any]] = {}     # every configuration, timed round-robin
     reps: dict[tuple, int] = {}
+    configs: list[tuple[str, str]] = []           # (predictor, dtype) in the order they are reported
     windows = {n: synthetic_window(n, m, opt.window, h, w_img, seed=n) for n in opt.queries}
     for dtype in opt.dtypes:
         if "fast" in opt.predictors and supports_fast_path(mut.net):
@@ -333,6 +334,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
             if kind == "fast_pure" and dtype != "bfloat16":
                 continue
             pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
+            configs.append((kind, dtype))
             for n in opt.queries:
                 fns[(kind, dtype, n)] = lambda pred=pred, win=windows[n]: pred.predict(*win, h, w_img)
                 reps[(kind, dtype, n)] = opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
@@ -340,7 +342,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
         bar.set_postfix_str(f"{len(fns)} configurations, round-robin")
     timed = time_round_robin(fns, reps, opt.warmup)
     support = {k[1]: percentile_stats(ts) for k, ts in timed.items() if k[0] == "support"}
-    for kind, dtype in [(k, d) for d in opt.dtypes for k in opt.predictors if not (k == "fast_pure" and d != "bfloat16")]:
+    for kind, dtype in configs:
         med = []
         for n in opt.queries:
             st = percentile_stats(timed[(kind, dtype, n)])
@@ -621,7 +623,8 @@ def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: An
     bag = make_synth_bag(workdir / "replay_in", opt.replay_frames, opt.replay_queries, opt.image_size, images=True)
     rows = []
     runs = [("support_tracks", True, k, d) for k, d in variants(opt)]
-    lk = default_variant() if default_variant() in variants(opt) else runs[-1][2:]
+    node = default_variant()
+    lk = node if node in variants(opt) else runs[-1][2:]
     runs.append(("image (LK)", False, *lk))                      # LK with the node's default precision
     for i, (source, use_support, kind, dtype) in enumerate(runs):
         pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)

@@ -203,7 +203,7 @@ def test_checkpoint_methods_on_a_synth_scene(tmp_path):
 
 
 _FAULTS_SCRIPT = """
-import resource, sys
+import json, resource, sys
 import numpy as np, torch
 import model.windows as mw
 if sys.argv[1] == "keep":
@@ -216,15 +216,18 @@ rng = np.random.default_rng(0)
 q, s = rng.uniform(0, 256, (1000, 8, 2)).astype(np.float32), rng.uniform(0, 256, (576, 8, 2)).astype(np.float32)
 args = (q, np.ones((1000, 8), bool), s, np.ones((576, 8), bool), 256, 256)
 p.predict(*args); p.predict(*args)
-f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(3):
+faults = []
+for _ in range(8):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     p.predict(*args)
-print((resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0) / 3)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print(json.dumps(faults))
 """
 
 
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="glibc malloc, Linux rusage")
 def test_keep_freed_memory_stops_page_faults_per_window():
+    import json
     import subprocess
     import sys
 
@@ -232,7 +235,10 @@ def test_keep_freed_memory_stops_page_faults_per_window():
     for mode in ("keep", "default"):
         res = subprocess.run([sys.executable, "-c", _FAULTS_SCRIPT, mode], capture_output=True, text=True, timeout=300)
         assert res.returncode == 0, res.stderr[-2000:]
-        faults[mode] = float(res.stdout.split()[-1])
-    # glibc's defaults map fresh pages for the window's activations (thousands of faults per
-    # window); kept memory is reused (a few dozen)
-    assert faults["keep"] * 10 < faults["default"], faults
+        faults[mode] = json.loads(res.stdout.strip().splitlines()[-1])
+    # With memory kept, a warmed-up window reuses the pages of the last one: most windows fault
+    # in nothing (an occasional 2 MB arena growth is 500 faults). glibc's defaults map fresh
+    # pages for part of the activations (thousands of faults per window on a 2-core VM; fewer
+    # where its dynamic mmap threshold has grown), so they fault more overall.
+    assert float(np.median(faults["keep"])) <= 64, faults
+    assert sum(faults["keep"]) * 3 < sum(faults["default"]), faults

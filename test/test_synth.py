@@ -1,7 +1,6 @@
 """The synthetic world (model/synth.py): geometry, tracks, noise, rendering."""
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -212,16 +211,17 @@ def test_other_sizes_and_no_objects():
     np.testing.assert_allclose(sc.K[0, 2], (200 - 1) / 2) 
 
 
-def test_fast_path_speed():
-    make_scene(0, FAST)
-    times = []
-    for seed in range(10):
-        t0 = time.process_time()
-        make_scene(seed, FAST)
-        times.append(time.process_time() - t0)
-    med = 1e3 * float(np.median(times))
-    print(f"make_scene(render=False): median {med:.1f} ms CPU over 10 scenes (target < 50 ms)")
-    assert med < 500.0          # generous sanity bound; the requirement is checked by --bench
+def test_bench_command_prints_its_figures(capsys):
+    # the speed target (< 50 ms CPU per tracks-only scene) is checked by `python -m model.synth
+    # --bench`, not by a timed test: this checks that the command measures and prints
+    from model.synth import main
+
+    assert main(["--bench", "-n", "3", "--render-n", "0"]) == 0
+    out = capsys.readouterr().out
+    fast = out.splitlines()[0]
+    assert fast.startswith("make_scene(render=False): CPU median ") and "supporting tracks median" in fast
+    ms = float(fast.split("CPU median ")[1].split(" ms")[0])
+    assert np.isfinite(ms) and ms > 0, fast
 
 
 # ----------------------------------------------------------------------------------- rendering

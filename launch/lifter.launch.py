@@ -15,6 +15,7 @@ ARGS = {
     "namespace": ("", "namespace of the camera topics"),
     "window": ("8", "frames per sliding window"),
     "stride": ("4", "frames between window starts"),
+    "support_grid": ("16", "supporting grid size (grid x grid tracks; the paper uses 24)"),
     "iterations": ("1", "refinement iterations at inference (0: the checkpoint's own)"),
     "device": ("cpu", "cpu or cuda"),
     "precision": ("auto", "auto, fp32, bf16 or bf16_weights"),
@@ -39,6 +40,7 @@ def generate_launch_description() -> LaunchDescription:
         parameters=[{
             "window": ParameterValue(lc["window"], value_type=int),
             "stride": ParameterValue(lc["stride"], value_type=int),
+            "support_grid": ParameterValue(lc["support_grid"], value_type=int),
             "iterations": ParameterValue(lc["iterations"], value_type=int),
             "device": ParameterValue(lc["device"], value_type=str),
             "precision": ParameterValue(lc["precision"], value_type=str),

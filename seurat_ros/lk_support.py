@@ -94,7 +94,11 @@ def lk_forward_backward(
 class LKSupportTracker:
     """Grid tracks seeded every `stride` frames on the image stream, tracked with pyramidal LK."""
 
-    def __init__(self, grid: int = 24, window: int = 8, stride: int = 4, win_size: int = 15, max_level: int = 3,
+    #: LK patch side: 11 px costs ~half of 15 px per point (LK is per-point work) and scored APD
+    #: 41.0 against 41.5 over 10 synthetic test bags with the node's own grid (docs/perf.md)
+    WIN_SIZE = 11
+
+    def __init__(self, grid: int = 24, window: int = 8, stride: int = 4, win_size: int = WIN_SIZE, max_level: int = 3,
                  fb_max_px: float = 1.0) -> None:
         if grid < 1 or window < 1 or stride < 1:
             raise ValueError(f"grid, window and stride must be >= 1, got {grid}, {window}, {stride}")

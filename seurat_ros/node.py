@@ -23,6 +23,11 @@ EXIT_BAD_PARAMETER = 2
 #: with 2 / 3 / 4; later iterations add small spurious depth changes on static and shaking
 #: cameras) at about a third of the model time (docs/perf.md, docs/bench.txt)
 DEFAULT_ITERATIONS = 1
+#: supporting grid side by default (grid x grid tracks). The paper uses 24 x 24; the shipped model
+#: was trained on grids drawn from 16..24, and 16 x 16 is as accurate on the bench (APD 46.5
+#: against 45.9 at 24 x 24, 1 iteration) at about two thirds of the model time and under half of
+#: the Lucas-Kanade time when the node tracks its own grid (docs/perf.md, docs/bench.txt)
+DEFAULT_SUPPORT_GRID = 16
 #: values of the `precision` parameter ("auto" and model.windows.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 
@@ -56,7 +61,8 @@ class NodeParams:
 PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "window": (8, "frames per sliding window (W)", (2, 64)),
     "stride": (4, "frames between window starts (S), 1..window", (1, 64)),
-    "support_grid": (24, "supporting grid size (grid x grid tracks)", (1, 128)),
+    "support_grid": (DEFAULT_SUPPORT_GRID, "supporting grid size (grid x grid tracks; the paper uses 24, 16 is as "
+                     "accurate with the shipped model and faster)", (1, 128)),
     "iterations": (DEFAULT_ITERATIONS, "refinement iterations of the model at inference; 0: the checkpoint's own "
                    "(the shipped model was trained with 4; 1 is the most accurate on the bench and ~3x faster)",
                    (0, 16)),

@@ -33,6 +33,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from seurat_ros.errors import SeuratError
+from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
 SECTIONS: tuple[str, ...] = ("latency", "flops", "speedups", "replay", "node", "memory")
 DTYPES: tuple[str, ...] = ("float32", "bfloat16")
@@ -51,7 +52,8 @@ class PerfOptions:
     predictors: tuple[str, ...] = PREDICTORS
     sections: tuple[str, ...] = SECTIONS
     window: int = 8
-    grid: int = 24
+    grid: int = DEFAULT_SUPPORT_GRID  # the node's default
+    paper_grid: int | None = 24       # the node's default configuration is also swept at this grid (None: not)
     iters: int | None = None          # None: the checkpoint's own
     repeats: int = 20                 # timed windows per configuration (after warm-up)
     warmup: int = 3
@@ -91,7 +93,8 @@ class PerfOptions:
              f"--sections must be from {', '.join(SECTIONS)}"),
             (bool(variants(self)), "fast_pure needs --dtypes bfloat16"),
             (2 <= self.window <= 64, "--window must be in 2..64"),
-            (1 <= self.grid <= 128, "--grid must be in 1..128"),
+            (1 <= self.grid <= 128 and (self.paper_grid is None or 1 <= self.paper_grid <= 128),
+             "--grid must be in 1..128"),
             (self.iters is None or 1 <= self.iters <= 16, "--iters must be in 1..16"),
             (1 <= self.repeats <= 10000 and 0 <= self.warmup <= 1000, "--repeats >= 1 and --warmup >= 0"),
             (1 <= self.threads <= 256, "--threads must be in 1..256"),
@@ -320,6 +323,16 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     reps: dict[tuple, int] = {}
     configs: list[tuple[str, str]] = []           # (predictor, dtype) in the order they are reported
     windows = {n: synthetic_window(n, m, opt.window, h, w_img, seed=n) for n in opt.queries}
+    # the node's default configuration again at the paper's grid (the issue's 24 x 24 sweep)
+    ref_grid = opt.paper_grid if opt.paper_grid not in (None, opt.grid) else None
+    ref_variant = default_variant() if default_variant() in variants(opt) else None
+    if ref_grid is not None and ref_variant is not None:
+        m_ref = ref_grid * ref_grid
+        ref_windows = {n: synthetic_window(n, m_ref, opt.window, h, w_img, seed=n) for n in opt.queries}
+        pred = make_predictor(ref_variant[0], mut.net, ref_variant[1], opt.iters, opt.chunk)
+        for n in opt.queries:
+            fns[("paper",) + ref_variant + (n,)] = lambda pred=pred, win=ref_windows[n]: pred.predict(*win, h, w_img)
+            reps[("paper",) + ref_variant + (n,)] = opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
     for dtype in opt.dtypes:
         if "fast" in opt.predictors and supports_fast_path(mut.net):
             _q, _qv, s_uv, s_vis = synthetic_window(1, m, opt.window, h, w_img, seed=1)
@@ -352,10 +365,19 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
                 bar.update(1)
         fixed, per = fit_linear(opt.queries, med)
         fits[f"{kind}/{dtype}"] = {"fixed_ms": fixed, "per_query_us": per * 1e3}
-    for r in rows:
-        f = fits[f"{r['predictor']}/{r['dtype']}"]
-        r["fit_ms"] = f["fixed_ms"] + f["per_query_us"] * 1e-3 * r["queries"]
-    return {"rows": rows, "fit": fits, "support_only": support,
+        for r in rows[-len(opt.queries):]:
+            r["fit_ms"] = fixed + per * r["queries"]
+    paper_rows: list[dict[str, Any]] = []
+    if ref_grid is not None and ref_variant is not None:
+        for n in opt.queries:
+            st = percentile_stats(timed[("paper",) + ref_variant + (n,)])
+            paper_rows.append({"predictor": ref_variant[0], "dtype": ref_variant[1], "queries": n,
+                               "support": ref_grid * ref_grid, "window": opt.window, **st})
+        fixed, per = fit_linear(opt.queries, [r["median_ms"] for r in paper_rows])
+        for r in paper_rows:
+            r["fit_ms"] = fixed + per * r["queries"]
+        fits[f"{ref_variant[0]}/{ref_variant[1]} at {ref_grid}^2"] = {"fixed_ms": fixed, "per_query_us": per * 1e3}
+    return {"rows": rows, "paper_grid_rows": paper_rows, "paper_grid": ref_grid, "fit": fits, "support_only": support,
             "iters": opt.iters or mut.cfg.iters, "chunk_fast": opt.chunk}
 
 
@@ -900,6 +922,7 @@ def targets(res: dict[str, Any]) -> list[Target]:
     """The issue's targets, evaluated on the best configuration measured."""
     out: list[Target] = []
     lat = res.get("latency", {}).get("rows", [])
+    paper = res.get("latency", {}).get("paper_grid_rows", [])
     for n, limit in ((1000, 133.0), (10000, 1000.0)):
         r = _best(lat, "median_ms", min, queries=n)
         out.append(Target(f"window latency, {n} queries (median ms, best: {r['predictor']} {r['dtype']})" if r
@@ -915,6 +938,11 @@ def targets(res: dict[str, Any]) -> list[Target]:
         if r is not None:
             out.append(Target(f"node default ({node['predictor']} {node['dtype']}): window latency, 1000 queries "
                               f"(median ms)", r["median_ms"], 133.0, "<="))
+        for n, limit in ((1000, 133.0), (10000, 1000.0)):
+            r = _best(paper, "median_ms", min, queries=n)
+            if r is not None:
+                out.append(Target(f"node default at the paper's {math.isqrt(r['support'])}^2 grid: window latency, {n} "
+                                  f"queries (median ms)", r["median_ms"], limit, "<="))
     for dtype in DTYPES:
         r = _best(eff, "fraction_of_matmul", max, dtype=dtype)
         if r is not None:
@@ -959,6 +987,12 @@ def format_table(res: dict[str, Any]) -> str:
         for r in lat["rows"]:
             L.append(f"  {r['predictor']:<9} {r['dtype']:<9} {r['queries']:>6} {_fmt(r['median_ms']):>10} "
                      f"{_fmt(r['p90_ms']):>9} {_fmt(r['fit_ms']):>9} {r['n']:>5}")
+        if lat.get("paper_grid_rows"):
+            L.append(f"  the node's default configuration at the paper's {lat['paper_grid']}^2 grid "
+                     f"({lat['paper_grid'] ** 2} supporting tracks):")
+            for r in lat["paper_grid_rows"]:
+                L.append(f"  {r['predictor']:<9} {r['dtype']:<9} {r['queries']:>6} {_fmt(r['median_ms']):>10} "
+                         f"{_fmt(r['p90_ms']):>9} {_fmt(r['fit_ms']):>9} {r['n']:>5}")
         for k, f in lat["fit"].items():
             L.append(f"  fit {k:<18} fixed {_fmt(f['fixed_ms'])} ms + {_fmt(f['per_query_us'], '.2f')} us/query")
         for d, s in lat.get("support_only", {}).items():

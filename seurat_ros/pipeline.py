@@ -37,6 +37,7 @@ import numpy as np
 import msg_adapters as ma
 from seurat_ros import diagnostics as dg
 from seurat_ros.lk_support import LKSupportTracker, inside_image
+from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
 REQUIRED_TOPICS: tuple[str, ...] = ("tracks", "camera_info")
 OPTIONAL_TOPICS: tuple[str, ...] = ("support_tracks", "image", "depth")
@@ -60,7 +61,7 @@ class Lifter(Protocol):
 class PipelineConfig:
     window: int = 8
     stride: int = 4
-    support_grid: int = 24
+    support_grid: int = DEFAULT_SUPPORT_GRID
     max_tracks: int = 4096            # query tracks per frame (checked before allocation)
     max_pending: int = 8              # incomplete frames held by the synchroniser
     queue_size: int = 16              # frames waiting for the model worker

@@ -74,3 +74,17 @@ def test_launch_file_declares_the_lifter():
     assert "generate_launch_description" in funcs
     consts = {n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)}
     assert {"seurat_ros", "lifter", "window", "stride", "device", "checkpoint"} <= consts
+
+
+def test_launch_defaults_are_the_nodes():
+    from seurat_ros.node import PARAMETERS
+
+    tree = ast.parse((ROOT / "launch" / "lifter.launch.py").read_text())
+    args = next(ast.literal_eval(n.value) for n in ast.walk(tree)
+                if isinstance(n, ast.Assign) and any(getattr(t, "id", None) == "ARGS" for t in n.targets))
+    shared = set(args) & set(PARAMETERS)
+    assert {"window", "stride", "support_grid", "iterations", "precision"} <= shared
+    for name in shared:
+        default = PARAMETERS[name][0]
+        want = str(default).lower() if isinstance(default, bool) else str(default)
+        assert args[name][0] == want, (name, args[name][0], default)

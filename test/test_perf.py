@@ -130,6 +130,10 @@ def test_targets_name_the_node_default_configuration() -> None:
     got = {t.name: t.passed for t in perf.targets(res)}
     node = {k: v for k, v in got.items() if k.startswith("node default")}
     assert len(node) == 2
+    res["latency"]["paper_grid_rows"] = [{"predictor": "fast", "dtype": "float32", "queries": 1000, "support": 576,
+                                          "median_ms": 120.0}]
+    got = {t.name: t.passed for t in perf.targets(res)}
+    assert got["node default at the paper's 24^2 grid: window latency, 1000 queries (median ms)"] is True
     assert [v for k, v in node.items() if "latency" in k] == [False]  # the default's own 400 ms, not the best 90
     assert [v for k, v in node.items() if "ceiling" in k] == [True]
 
@@ -161,7 +165,12 @@ def test_cli_tiny_run_writes_json(tmp_path, capsys) -> None:
     assert {(r["predictor"], r["dtype"], r["queries"]) for r in rows} == {
         (p, d, n) for p in ("shipped", "fast") for d in ("float32", "bfloat16") for n in (1, 20)} | {
         ("fast_pure", "bfloat16", n) for n in (1, 20)}
-    assert all(r["median_ms"] > 0 and r["n"] == 2 for r in rows)
+    assert all(r["median_ms"] > 0 and r["n"] == 2 and r["support"] == 16 for r in rows)
+    # the node's default configuration again at the paper's 24 x 24 grid, with its own targets
+    paper = res["latency"]["paper_grid_rows"]
+    assert [(r["predictor"], r["dtype"], r["queries"], r["support"]) for r in paper] == [
+        (*perf.default_variant(), n, 576) for n in (1, 20)]
+    assert "the node's default configuration at the paper's 24^2 grid" in text
     assert res["flops"]["paths"]["fast"]["relative_difference"] == 0
     sp = res["speedups"]["rows"]
     assert len(sp) == 7 and sp[0]["speedup_vs_baseline"] == 1.0

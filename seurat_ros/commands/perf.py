@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from seurat_ros.errors import SeuratError
-from seurat_ros.node import DEFAULT_ITERATIONS
+from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -45,7 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=None, help="untimed windows first (default 3; quick 1)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     p.add_argument("--window", type=int, default=8, help="window length W (default 8)")
-    p.add_argument("--grid", type=int, default=24, help="supporting grid size (default 24 -> 576 tracks)")
+    p.add_argument("--grid", type=int, default=DEFAULT_SUPPORT_GRID,
+                   help=f"supporting grid size (default {DEFAULT_SUPPORT_GRID}, the node's default)")
+    p.add_argument("--paper-grid", type=int, default=24,
+                   help="the latency sweep of the node's default configuration runs again at this grid (default 24, "
+                        "the paper's; 0: not)")
     p.add_argument("--iters", type=int, default=DEFAULT_ITERATIONS,
                    help=f"refinement iterations, every one measured (default {DEFAULT_ITERATIONS}, the node's default; "
                         "0: the checkpoint's own)")
@@ -75,7 +79,7 @@ def build_options(args: argparse.Namespace):
         v = getattr(args, name)
         if v is not None:
             kw[key] = v
-    kw.update(threads=args.threads, window=args.window, grid=args.grid, iters=args.iters or None, chunk=args.chunk,
+    kw.update(threads=args.threads, window=args.window, grid=args.grid, paper_grid=args.paper_grid or None, iters=args.iters or None, chunk=args.chunk,
               checkpoint=args.checkpoint, workdir=args.workdir, progress=not args.no_progress)
     opt = PerfOptions.quick(**kw) if args.quick else PerfOptions(**kw)
     if args.mem_frames is not None and args.mem_first is None and opt.mem_first >= opt.mem_frames:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from seurat_ros.errors import SeuratError
-from seurat_ros.node import DEFAULT_ITERATIONS, PRECISION_CHOICES
+from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID, PRECISION_CHOICES
 
 #: pipeline input -> (option, default bag topic, required)
 INPUTS: dict[str, tuple[str, str, bool]] = {
@@ -46,7 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--symmetric", action="store_true",
                    help="as the node's `symmetric` parameter: also run every window time-reversed and average "
                         "(more accurate on near-static cameras, twice the model time)")
-    p.add_argument("--support-grid", type=int, default=24, help="supporting grid size (default 24)")
+    p.add_argument("--support-grid", type=int, default=DEFAULT_SUPPORT_GRID,
+                   help=f"supporting grid size, as the node's `support_grid` parameter (default {DEFAULT_SUPPORT_GRID})")
     p.add_argument("--metric", default="causal", choices=("causal", "none"),
                    help="metric depth from /depth: causal scale matching (default) or none")
     p.add_argument("--max-tracks", type=int, default=4096, help="query tracks per frame (default 4096)")

@@ -19,6 +19,7 @@ C hidden channels, H heads, D = C/H.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -32,7 +33,6 @@ from model.network import (
     spatial,
     temporal,
     time_encoding,
-    track_features,
 )
 
 
@@ -67,6 +67,50 @@ def _cross_cached(block: Block, hq: torch.Tensor, k: torch.Tensor, v: torch.Tens
     return x.view(b, w, n, c).transpose(1, 2)
 
 
+def feature_order(cfg) -> list[int]:
+    """Columns of `track_features` (without the last, the log ratio) in the order
+    `grouped_features` computes them: every Fourier sine, every Fourier cosine, then the raw
+    displacement, the position and the visibility. Fd = cfg.disp_freqs, Fp = cfg.pos_freqs."""
+    fd, fp = cfg.disp_freqs, cfg.pos_freqs
+    # track_features: fourier(d0) [dim j: sin k, cos k] (4 Fd), fourier(dprev) (4 Fd),
+    # 8 d0 (2), 2 p (2), fourier(p) (4 Fp), vis (1)
+    blocks = [(0, fd), (4 * fd, fd), (8 * fd + 4, fp)]                      # (offset, octaves) of the Fourier blocks
+    sin = [off + j * 2 * f + k for off, f in blocks for j in range(2) for k in range(f)]
+    cos = [off + j * 2 * f + f + k for off, f in blocks for j in range(2) for k in range(f)]
+    return sin + cos + [8 * fd, 8 * fd + 1, 8 * fd + 2, 8 * fd + 3, 8 * fd + 4 + 4 * fp]
+
+
+def grouped_features(p: torch.Tensor, vis: torch.Tensor, cfg) -> torch.Tensor:
+    """`track_features(p, vis, 0, cfg)[..., :-1]`, the columns in `feature_order(cfg)`: the same
+    values from one sine and one cosine call over every Fourier argument, written feature-major
+    into one buffer (concatenating a few channels along the last axis is ~1/3 of
+    `track_features`' time). p (B, K, W, 2), vis (B, K, W) -> (B, K, W, F-1), a transposed view
+    of a (F-1, B*K*W) tensor."""
+    b, k, w, _ = p.shape
+    t = b * k * w
+    fd, fp = cfg.disp_freqs, cfg.pos_freqs
+    a = 4 * fd + 2 * fp                                                          # Fourier arguments
+    pt = p.permute(3, 0, 1, 2).reshape(2, 1, b * k, w)                           # (2, 1, B*K, W)
+    d0 = pt - pt[..., :1]
+    dprev = torch.zeros_like(pt)
+    torch.sub(pt[..., 1:], pt[..., :-1], out=dprev[..., 1:])
+
+    def freqs(octaves: int, base: float) -> torch.Tensor:                        # as network.fourier, (F, 1, 1)
+        return (base * math.pi * (2.0 ** torch.arange(octaves, device=p.device, dtype=p.dtype)))[:, None, None]
+
+    arg = p.new_empty(a, t)
+    torch.mul(d0, freqs(fd, 4.0), out=arg[:2 * fd].view(2, fd, b * k, w))
+    torch.mul(dprev, freqs(fd, 16.0), out=arg[2 * fd:4 * fd].view(2, fd, b * k, w))
+    torch.mul(pt, freqs(fp, 1.0), out=arg[4 * fd:].view(2, fp, b * k, w))
+    x = p.new_empty(2 * a + 5, t)                                                # (F-1, B*K*W)
+    torch.sin(arg, out=x[:a])
+    torch.cos(arg, out=x[a:2 * a])
+    torch.mul(d0.reshape(2, t), 8.0, out=x[2 * a:2 * a + 2])
+    torch.mul(pt.reshape(2, t), 2.0, out=x[2 * a + 2:2 * a + 4])
+    x[2 * a + 4] = vis.to(p.dtype).reshape(t) * 2.0 - 1.0
+    return x.t().view(b, k, w, -1)
+
+
 class _Embedding:
     """`SeuratNet._features` for every refinement iteration of one window, in the dtype of the
     embedding's weights (float32 features are cast, so a model converted to bfloat16 runs
@@ -74,17 +118,18 @@ class _Embedding:
 
     The track features depend on the iteration only through their last channel, the current log
     ratio (`track_features` puts it last), so the first linear layer's product with the other
-    channels is computed once: W1 [x; 4 lr] + b1 = (W1' x + b1) + 4 lr w1. Same numbers as
-    `_features` up to float rounding.
+    channels is computed once: W1 [x; 4 lr] + b1 = (W1' x + b1) + 4 lr w1. x comes from
+    `grouped_features` (the same values, columns reordered, the weight's columns with them).
+    Same numbers as `_features` up to float rounding.
     """
 
     def __init__(self, net: SeuratNet, p: torch.Tensor, vis: torch.Tensor, embed: torch.nn.Module):
         self.embed = embed
         lin1 = embed[0]                                                          # Linear(F, C)
         wdt = lin1.weight.dtype
-        zero = p.new_zeros(p.shape[:-1])                                         # (B, K, W)
-        x = track_features(p, vis, zero, net.cfg)[..., :-1].to(wdt)              # (B, K, W, F-1)
-        self.base = F.linear(x, lin1.weight[:, :-1], lin1.bias)                  # (B, K, W, C)
+        x = grouped_features(p, vis, net.cfg).to(wdt)                            # (B, K, W, F-1)
+        order = torch.tensor(feature_order(net.cfg), device=p.device)
+        self.base = F.linear(x, lin1.weight[:, order], lin1.bias)                # (B, K, W, C)
         self.w_lr = lin1.weight[:, -1] * 4.0                                     # (C,) as in track_features
         te = time_encoding(p.shape[2], net.cfg.hidden, net.cfg.time_freqs, p.device, torch.float32)
         self.te = te.to(wdt)                                                     # (W, C)

@@ -288,11 +288,14 @@ def time_calls(fn: Callable[[], Any], repeats: int, warmup: int) -> list[float]:
 
 
 def time_round_robin(fns: Mapping[Any, Callable[[], Any]], repeats: Mapping[Any, int] | int,
-                     warmup: int) -> dict[Any, list[float]]:
+                     warmup: int, settle: int = 0) -> dict[Any, list[float]]:
     """Seconds of calls of every fn, interleaved: `warmup` untimed rounds, then rounds of one
     call of each fn until each has its `repeats` (an int for all, or per key). On a machine whose
     speed drifts (a shared VM: 20-30 % within minutes), every fn sees the same drift, so their
-    medians compare; timed back to back, each would see its own."""
+    medians compare; timed back to back, each would see its own. `settle` untimed calls of a fn
+    go right before each of its timed calls, so it is timed in its own steady state (caches
+    and allocator warm) rather than right after a different fn (a 4096^3 matmul leaves a model
+    window ~20 % slower than it runs back to back)."""
     keys = list(fns)
     want = {k: int(repeats if isinstance(repeats, int) else repeats[k]) for k in keys}
     for _ in range(warmup):
@@ -302,6 +305,8 @@ def time_round_robin(fns: Mapping[Any, Callable[[], Any]], repeats: Mapping[Any,
     for r in range(max(want.values(), default=0)):
         for k in keys:
             if r < want[k]:
+                for _ in range(settle):
+                    fns[k]()
                 t0 = time.perf_counter()
                 fns[k]()
                 out[k].append(time.perf_counter() - t0)
@@ -526,7 +531,7 @@ def flops_section(mut: ModelUnderTest, opt: PerfOptions) -> dict[str, Any]:
     for kind, dtype in variants(opt):
         pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
         fns[(kind, dtype)] = lambda pred=pred: pred.predict(*win, opt.image_size, opt.image_size)
-    timed = time_round_robin(fns, opt.matmul_repeats, 1)
+    timed = time_round_robin(fns, opt.matmul_repeats, 1, settle=1)
     ceil = {}
     for dtype in opt.dtypes:
         med = float(np.median(timed[("matmul", dtype)]))

@@ -48,6 +48,22 @@ def test_fast_predictor_equals_shipped(bf16: bool, layers: int, iters: int) -> N
     np.testing.assert_allclose(fast, again, atol=tol, rtol=0)
 
 
+@pytest.mark.parametrize("disp_freqs,pos_freqs", [(8, 4), (3, 5)])
+def test_grouped_features_are_track_features_reordered(disp_freqs: int, pos_freqs: int) -> None:
+    from model.fast_infer import feature_order, grouped_features
+    from model.network import normalise_positions, track_features
+
+    cfg = ModelConfig(hidden=32, layers=1, heads=2, disp_freqs=disp_freqs, pos_freqs=pos_freqs)
+    q_uv, q_vis, _s, _sv = perf.synthetic_window(13, 4, 8, 96, 128, seed=5)
+    p = normalise_positions(torch.from_numpy(q_uv)[None], torch.tensor([[96.0, 128.0]]))
+    vis = torch.from_numpy(q_vis)[None].float()
+    vis[0, 3, 2:5] = 0.0                                              # some occluded frames
+    ref = track_features(p, vis, torch.zeros(p.shape[:-1]), cfg)[..., :-1]
+    order = feature_order(cfg)
+    assert sorted(order) == list(range(cfg.in_features - 1))           # a permutation of every column
+    torch.testing.assert_close(grouped_features(p, vis, cfg), ref[..., order], atol=0, rtol=0)
+
+
 def test_fast_path_matches_forward_tensors() -> None:
     net = _net(ModelConfig(hidden=32, layers=2, heads=2, iters=2))
     q_uv, q_vis, s_uv, s_vis = (torch.from_numpy(a)[None] for a in perf.synthetic_window(9, 30, 6, 64, 80))
@@ -194,3 +210,12 @@ def test_round_robin_interleaves_and_counts() -> None:
     ts = perf.time_round_robin(fns, {"a": 3, "b": 1}, warmup=1)
     assert calls == ["a", "b", "a", "b", "a", "a"]            # warm-up round, then one call of each per round
     assert [len(ts["a"]), len(ts["b"])] == [3, 1] and all(t >= 0 for t in ts["a"] + ts["b"])
+
+
+def test_round_robin_settles_each_fn_before_timing_it() -> None:
+    calls: list[str] = []
+    fns = {"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}
+    ts = perf.time_round_robin(fns, 2, warmup=0, settle=1)
+    # every timed call follows an untimed call of the same fn, not a call of the other one
+    assert calls == ["a", "a", "b", "b", "a", "a", "b", "b"]
+    assert [len(ts["a"]), len(ts["b"])] == [2, 2]

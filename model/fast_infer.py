@@ -12,7 +12,10 @@ the query batch is split, which changes matmul blocking at the ulp level), but:
 * in the last iteration the supporting branch's last layer and heads are skipped: nothing reads
   them (queries attend to h_s^{l-1}, and the supporting log ratios of the last iteration are not
   returned here);
-* the query position head (auxiliary output) is not evaluated.
+* the query position head (auxiliary output) is not evaluated;
+* on the CPU in float32, each block's output projection and second MLP layer are fused with
+  their residual add, and the first MLP layer with its GELU (oneDNN linear post-ops, the ones
+  torch.compile's CPU backend emits): one pass over the activations instead of two or three.
 
 Notation as in `model/network.py`: B batch (1 here), N queries, M supporting tracks, W frames,
 C hidden channels, H heads, D = C/H.
@@ -30,10 +33,53 @@ from model.network import (
     SeuratNet,
     check_inputs,
     normalise_positions,
-    spatial,
-    temporal,
     time_encoding,
 )
+
+
+#: oneDNN linear with a fused element-wise post-op (absent from builds without oneDNN)
+_LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+
+
+def _fused(x: torch.Tensor) -> bool:
+    """Whether the fused oneDNN linears apply to x: float32 on the CPU, not under autocast."""
+    return (_LINEAR_POINTWISE is not None and x.device.type == "cpu" and x.dtype == torch.float32
+            and torch.backends.mkldnn.is_available() and not torch.is_autocast_enabled("cpu"))
+
+
+def _linear_add(x: torch.Tensor, lin: torch.nn.Linear, res: torch.Tensor) -> torch.Tensor:
+    """res + lin(x), the add fused into the linear where `_fused` allows."""
+    if _fused(x) and lin.bias is not None:
+        return _LINEAR_POINTWISE.binary(x, res, lin.weight, lin.bias, "add")
+    return res + lin(x)
+
+
+def _mlp_add(block: Block, x: torch.Tensor) -> torch.Tensor:
+    """x + block.mlp(block.norm2(x)) (inference: dropout is the identity), fused where `_fused` allows."""
+    mlp = block.mlp
+    y = block.norm2(x)
+    if _fused(y) and mlp.fc1.bias is not None:
+        return _linear_add(_LINEAR_POINTWISE(y, mlp.fc1.weight, mlp.fc1.bias, "gelu", [], "none"), mlp.fc2, x)
+    return x + mlp(y)
+
+
+def _self_block(block: Block, x: torch.Tensor) -> torch.Tensor:
+    """`Block.forward` without a context: x (S, L, C) -> (S, L, C)."""
+    x = _linear_add(block.attn.core(block.norm1(x)), block.attn.proj, x)
+    return _mlp_add(block, x)
+
+
+def _temporal(block: Block, h: torch.Tensor) -> torch.Tensor:
+    """`network.temporal`: attention over the W frames of each track, h (B, K, W, C) -> (B, K, W, C)."""
+    b, k, w, c = h.shape
+    return _self_block(block, h.reshape(b * k, w, c)).view(b, k, w, c)
+
+
+def _spatial(block: Block, h: torch.Tensor) -> torch.Tensor:
+    """`network.spatial`: attention over the K points of each frame, h (B, K, W, C) -> (B, K, W, C)."""
+    b, k, w, c = h.shape
+    x = h.transpose(1, 2).reshape(b * w, k, c)                                   # (B*W, K, C)
+    return _self_block(block, x).view(b, w, k, c).transpose(1, 2)
 
 
 @dataclass
@@ -62,8 +108,8 @@ def _cross_cached(block: Block, hq: torch.Tensor, k: torch.Tensor, v: torch.Tens
     x = hq.transpose(1, 2).reshape(b * w, n, c)                                  # (B*W, N, C)
     q = block.attn.q(block.norm1(x)).view(b * w, n, h, c // h).transpose(1, 2)   # (B*W, H, N, D)
     o = F.scaled_dot_product_attention(q, k, v)                                  # (B*W, H, N, D)
-    x = x + block.attn.proj(o.transpose(1, 2).reshape(b * w, n, c))
-    x = x + block.mlp(block.norm2(x))
+    x = _linear_add(o.transpose(1, 2).reshape(b * w, n, c), block.attn.proj, x)
+    x = _mlp_add(block, x)
     return x.view(b, w, n, c).transpose(1, 2)
 
 
@@ -175,7 +221,7 @@ def encode_support(net: SeuratNet, s_uv: torch.Tensor, s_vis: torch.Tensor, imag
             per_layer.append(_kv(net.q_cross[l], hs))                            # from h_s^{l-1}
             if last and l == layers - 1:
                 break                                                            # nobody reads it
-            hs = spatial(net.s_space[l], temporal(net.s_time[l], hs))
+            hs = _spatial(net.s_space[l], _temporal(net.s_time[l], hs))
         kv.append(per_layer)
         if not last:
             ds = net.s_heads.ratio(net.s_heads.norm(hs)).squeeze(-1)             # (B, M, W); no pos head
@@ -208,7 +254,7 @@ def predict_queries(net: SeuratNet, q_uv: torch.Tensor, q_vis: torch.Tensor, cac
         hq = embed(q_lr if it else None)                                         # (B, N, W, C)
         for l in range(net.cfg.layers):
             k, v = cache.kv[it][l]
-            hq = _cross_cached(net.q_cross[l], temporal(net.q_time[l], hq), k, v)
+            hq = _cross_cached(net.q_cross[l], _temporal(net.q_time[l], hq), k, v)
         dq = heads.ratio(heads.norm(hq)).squeeze(-1)                             # (B, N, W)
         q_lr = q_lr + dq.float() * not_first
     return q_lr

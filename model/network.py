@@ -166,6 +166,10 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
         """x (S, Lq, C), ctx (S, Lk, C) or None (self-attention) -> (S, Lq, C)."""
+        return self.proj(self.core(x, ctx))
+
+    def core(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+        """The attention before the output projection: x (S, Lq, C), ctx (S, Lk, C) or None -> (S, Lq, C)."""
         ctx = x if ctx is None else ctx
         s, lq, c = x.shape
         lk = ctx.shape[1]
@@ -181,7 +185,7 @@ class Attention(nn.Module):
             o = (e / e.sum(dim=-1, keepdim=True)) @ v                              # (S, H, Lq, C/H)
         else:
             o = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return self.proj(o.transpose(1, 2).reshape(s, lq, c))
+        return o.transpose(1, 2).reshape(s, lq, c)
 
 
 class Block(nn.Module):

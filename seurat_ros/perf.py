@@ -472,7 +472,8 @@ def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, pat
 
 def counted_flops(net: Any, n: int, m: int, w: int, iters: int | None, path: str) -> int:
     """Matmul FLOPs of one window counted by `torch.utils.flop_counter.FlopCounterMode` (the CPU
-    flash-attention kernel registered with the same formula as the CUDA ones)."""
+    flash-attention kernel registered with the same formula as the CUDA ones, the fast path's
+    fused oneDNN linears with a linear's)."""
     import torch
     from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
@@ -486,7 +487,14 @@ def counted_flops(net: Any, n: int, m: int, w: int, iters: int | None, path: str
     def cpu_flash(query_shape, key_shape, value_shape, *_a, out_shape=None, **_kw) -> int:  # noqa: ANN001
         return sdpa_flop_count(query_shape, key_shape, value_shape)
 
+    def linear_pointwise(input_shape, second, third, *rest, out_shape=None, **_kw) -> int:  # noqa: ANN001
+        # (input, weight, bias, attr, scalars, algorithm), or .binary (input, other, weight, bias, attr)
+        weight = third if rest and not isinstance(rest[0], str) else second
+        return 2 * math.prod(input_shape[:-1]) * weight[0] * weight[1]
+
     mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_flash}
+    if hasattr(torch.ops.mkldnn, "_linear_pointwise"):
+        mapping[torch.ops.mkldnn._linear_pointwise] = linear_pointwise
     with torch.inference_mode(), FlopCounterMode(display=False, custom_mapping=mapping) as fc:
         if path == "fast":
             predict_queries(net, qu, qv, encode_support(net, su, sv, hw, iters))

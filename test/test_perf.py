@@ -64,6 +64,23 @@ def test_grouped_features_are_track_features_reordered(disp_freqs: int, pos_freq
     torch.testing.assert_close(grouped_features(p, vis, cfg), ref[..., order], atol=0, rtol=0)
 
 
+def test_fused_linears_change_nothing(monkeypatch) -> None:
+    import model.fast_infer as fi
+
+    if fi._LINEAR_POINTWISE is None or not torch.backends.mkldnn.is_available():
+        pytest.skip("this torch build has no oneDNN linear post-ops")
+    net = _net(ModelConfig(hidden=32, layers=2, heads=2, iters=2))
+    win = perf.synthetic_window(40, 30, 8, 64, 80, seed=2)
+    x = torch.zeros(3, 4)
+    assert fi._fused(x) and not fi._fused(x.double())
+    with torch.autocast("cpu", torch.bfloat16):
+        assert not fi._fused(x)                                       # autocast keeps the plain modules
+    fused = WindowPredictor(net, chunk=1000).predict(*win, 64, 80)
+    monkeypatch.setattr(fi, "_LINEAR_POINTWISE", None)
+    plain = WindowPredictor(net, chunk=1000).predict(*win, 64, 80)
+    np.testing.assert_allclose(fused, plain, atol=1e-6, rtol=0)
+
+
 def test_fast_path_matches_forward_tensors() -> None:
     net = _net(ModelConfig(hidden=32, layers=2, heads=2, iters=2))
     q_uv, q_vis, s_uv, s_vis = (torch.from_numpy(a)[None] for a in perf.synthetic_window(9, 30, 6, 64, 80))

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 from model.network import (
     Block,
+    ModelConfig,
     SeuratNet,
     check_inputs,
     normalise_positions,
@@ -113,7 +114,7 @@ def _cross_cached(block: Block, hq: torch.Tensor, k: torch.Tensor, v: torch.Tens
     return x.view(b, w, n, c).transpose(1, 2)
 
 
-def feature_order(cfg) -> list[int]:
+def feature_order(cfg: ModelConfig) -> list[int]:
     """Columns of `track_features` (without the last, the log ratio) in the order
     `grouped_features` computes them: every Fourier sine, every Fourier cosine, then the raw
     displacement, the position and the visibility. Fd = cfg.disp_freqs, Fp = cfg.pos_freqs."""
@@ -126,7 +127,7 @@ def feature_order(cfg) -> list[int]:
     return sin + cos + [8 * fd, 8 * fd + 1, 8 * fd + 2, 8 * fd + 3, 8 * fd + 4 + 4 * fp]
 
 
-def grouped_features(p: torch.Tensor, vis: torch.Tensor, cfg) -> torch.Tensor:
+def grouped_features(p: torch.Tensor, vis: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
     """`track_features(p, vis, 0, cfg)[..., :-1]`, the columns in `feature_order(cfg)`: the same
     values from one sine and one cosine call over every Fourier argument, written feature-major
     into one buffer (concatenating a few channels along the last axis is ~1/3 of

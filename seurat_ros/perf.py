@@ -94,7 +94,7 @@ class PerfOptions:
             (bool(variants(self)), "fast_pure needs --dtypes bfloat16"),
             (2 <= self.window <= 64, "--window must be in 2..64"),
             (1 <= self.grid <= 128 and (self.paper_grid is None or 1 <= self.paper_grid <= 128),
-             "--grid must be in 1..128"),
+             "--grid and --paper-grid must be in 1..128"),
             (self.iters is None or 1 <= self.iters <= 16, "--iters must be in 1..16"),
             (1 <= self.repeats <= 10000 and 0 <= self.warmup <= 1000, "--repeats >= 1 and --warmup >= 0"),
             (1 <= self.threads <= 256, "--threads must be in 1..256"),

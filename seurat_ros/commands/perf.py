@@ -79,8 +79,8 @@ def build_options(args: argparse.Namespace):
         v = getattr(args, name)
         if v is not None:
             kw[key] = v
-    kw.update(threads=args.threads, window=args.window, grid=args.grid, paper_grid=args.paper_grid or None, iters=args.iters or None, chunk=args.chunk,
-              checkpoint=args.checkpoint, workdir=args.workdir, progress=not args.no_progress)
+    kw.update(threads=args.threads, window=args.window, grid=args.grid, paper_grid=args.paper_grid or None,
+              iters=args.iters or None, chunk=args.chunk, checkpoint=args.checkpoint, workdir=args.workdir, progress=not args.no_progress)
     opt = PerfOptions.quick(**kw) if args.quick else PerfOptions(**kw)
     if args.mem_frames is not None and args.mem_first is None and opt.mem_first >= opt.mem_frames:
         opt.mem_first = max(1, opt.mem_frames // 10)

@@ -22,17 +22,20 @@ C hidden channels, H heads, D = C/H.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
 from model.network import (
+    DISP0_BASE,
+    DISPPREV_BASE,
+    POS_BASE,
     Block,
     ModelConfig,
     SeuratNet,
     check_inputs,
+    fourier_freqs,
     normalise_positions,
     time_encoding,
 )
@@ -142,13 +145,13 @@ def grouped_features(p: torch.Tensor, vis: torch.Tensor, cfg: ModelConfig) -> to
     dprev = torch.zeros_like(pt)
     torch.sub(pt[..., 1:], pt[..., :-1], out=dprev[..., 1:])
 
-    def freqs(octaves: int, base: float) -> torch.Tensor:                        # as network.fourier, (F, 1, 1)
-        return (base * math.pi * (2.0 ** torch.arange(octaves, device=p.device, dtype=p.dtype)))[:, None, None]
+    def freqs(octaves: int, base: float) -> torch.Tensor:                        # (F, 1, 1)
+        return fourier_freqs(octaves, base, p.device, p.dtype)[:, None, None]
 
     arg = p.new_empty(a, t)
-    torch.mul(d0, freqs(fd, 4.0), out=arg[:2 * fd].view(2, fd, b * k, w))
-    torch.mul(dprev, freqs(fd, 16.0), out=arg[2 * fd:4 * fd].view(2, fd, b * k, w))
-    torch.mul(pt, freqs(fp, 1.0), out=arg[4 * fd:].view(2, fp, b * k, w))
+    torch.mul(d0, freqs(fd, DISP0_BASE), out=arg[:2 * fd].view(2, fd, b * k, w))
+    torch.mul(dprev, freqs(fd, DISPPREV_BASE), out=arg[2 * fd:4 * fd].view(2, fd, b * k, w))
+    torch.mul(pt, freqs(fp, POS_BASE), out=arg[4 * fd:].view(2, fp, b * k, w))
     x = p.new_empty(2 * a + 5, t)                                                # (F-1, B*K*W)
     torch.sin(arg, out=x[:a])
     torch.cos(arg, out=x[a:2 * a])

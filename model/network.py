@@ -93,9 +93,18 @@ PRESETS: dict[str, ModelConfig] = {
 # embedding
 
 
+#: base frequencies of the Fourier features: displacement to frame 0, to the previous frame, position
+DISP0_BASE, DISPPREV_BASE, POS_BASE = 4.0, 16.0, 1.0
+
+
+def fourier_freqs(octaves: int, base: float, device, dtype) -> torch.Tensor:
+    """(octaves,) frequencies base * 2^k * pi of `fourier`."""
+    return base * math.pi * (2.0 ** torch.arange(octaves, device=device, dtype=dtype))
+
+
 def fourier(x: torch.Tensor, octaves: int, base: float = 1.0) -> torch.Tensor:
     """x (..., D) -> (..., 2*D*octaves): sin/cos of x * base * 2^k * pi, k < octaves."""
-    freqs = base * math.pi * (2.0 ** torch.arange(octaves, device=x.device, dtype=x.dtype))  # (F,)
+    freqs = fourier_freqs(octaves, base, x.device, x.dtype)       # (F,)
     xf = x.unsqueeze(-1) * freqs                                   # (..., D, F)
     return torch.cat([xf.sin(), xf.cos()], dim=-1).flatten(-2)     # (..., D*2F)
 
@@ -126,11 +135,11 @@ def track_features(p: torch.Tensor, vis: torch.Tensor, log_ratio: torch.Tensor, 
     d0 = p - p[:, :, :1]                                           # (B, K, W, 2) to first frame
     dprev = torch.cat([torch.zeros_like(p[:, :, :1]), p[:, :, 1:] - p[:, :, :-1]], dim=2)
     feats = [
-        fourier(d0, cfg.disp_freqs, base=4.0),
-        fourier(dprev, cfg.disp_freqs, base=16.0),
+        fourier(d0, cfg.disp_freqs, base=DISP0_BASE),
+        fourier(dprev, cfg.disp_freqs, base=DISPPREV_BASE),
         d0 * 8.0,
         p * 2.0,
-        fourier(p, cfg.pos_freqs, base=1.0),
+        fourier(p, cfg.pos_freqs, base=POS_BASE),
         vis.to(p.dtype).unsqueeze(-1) * 2.0 - 1.0,
         log_ratio.to(p.dtype).unsqueeze(-1) * 4.0,
     ]

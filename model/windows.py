@@ -539,8 +539,8 @@ def keep_freed_memory() -> bool:
     of them are mapped fresh from the kernel (or the heap top is trimmed after they are freed),
     so every window touches new pages: ~29 000 minor page faults per 1000-query window at 3
     iterations, ~90 ms of a ~410 ms window on a 2-core VM. With the trim threshold raised and
-    the mmap threshold at glibc's maximum (32 MiB), later windows reuse the same pages (0 page
-    faults, 22 % faster there, the same peak RSS; docs/perf.md). Process-wide and idempotent;
+    the mmap threshold at glibc's maximum (32 MiB), later windows reuse the same pages (a few
+    dozen page faults, 10-25 % faster there, peak RSS 5-20 MiB higher; docs/perf.md). Process-wide and idempotent;
     the same effect as MALLOC_TRIM_THRESHOLD_ / MALLOC_MMAP_THRESHOLD_ in the environment.
     False where the C library is not glibc (nothing is changed).
     """

@@ -313,6 +313,22 @@ def time_round_robin(fns: Mapping[Any, Callable[[], Any]], repeats: Mapping[Any,
     return out
 
 
+def _repeats(opt: PerfOptions, n: int) -> int:
+    """Timed windows of a latency configuration with n queries (at most 20 at 10 000 queries)."""
+    return opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
+
+
+def _sweep_rows(timed: Mapping[tuple, list[float]], key: tuple, kind: str, dtype: str, support: int,
+                opt: PerfOptions) -> tuple[list[dict[str, Any]], dict[str, float]]:
+    """The latency rows of one configuration (timed[key + (n,)] for every n) and their linear fit."""
+    rows = [{"predictor": kind, "dtype": dtype, "queries": n, "support": support, "window": opt.window,
+             **percentile_stats(timed[key + (n,)])} for n in opt.queries]
+    fixed, per = fit_linear(opt.queries, [r["median_ms"] for r in rows])
+    for r in rows:
+        r["fit_ms"] = fixed + per * r["queries"]
+    return rows, {"fixed_ms": fixed, "per_query_us": per * 1e3}
+
+
 def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> dict[str, Any]:
     """Per-window latency rows for every (predictor, dtype, N), the support-only cost of the fast
     path, and the fitted fixed + per-query cost."""
@@ -330,14 +346,15 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     windows = {n: synthetic_window(n, m, opt.window, h, w_img, seed=n) for n in opt.queries}
     # the node's default configuration again at the paper's grid (the issue's 24 x 24 sweep)
     ref_grid = opt.paper_grid if opt.paper_grid not in (None, opt.grid) else None
-    ref_variant = default_variant() if default_variant() in variants(opt) else None
-    if ref_grid is not None and ref_variant is not None:
-        m_ref = ref_grid * ref_grid
-        ref_windows = {n: synthetic_window(n, m_ref, opt.window, h, w_img, seed=n) for n in opt.queries}
+    ref_variant = default_variant()
+    if ref_variant not in variants(opt):
+        ref_grid = None
+    if ref_grid is not None:
+        ref_windows = {n: synthetic_window(n, ref_grid * ref_grid, opt.window, h, w_img, seed=n) for n in opt.queries}
         pred = make_predictor(ref_variant[0], mut.net, ref_variant[1], opt.iters, opt.chunk)
         for n in opt.queries:
             fns[("paper",) + ref_variant + (n,)] = lambda pred=pred, win=ref_windows[n]: pred.predict(*win, h, w_img)
-            reps[("paper",) + ref_variant + (n,)] = opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
+            reps[("paper",) + ref_variant + (n,)] = _repeats(opt, n)
     for dtype in opt.dtypes:
         if "fast" in opt.predictors and supports_fast_path(mut.net):
             _q, _qv, s_uv, s_vis = synthetic_window(1, m, opt.window, h, w_img, seed=1)
@@ -355,33 +372,20 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
             configs.append((kind, dtype))
             for n in opt.queries:
                 fns[(kind, dtype, n)] = lambda pred=pred, win=windows[n]: pred.predict(*win, h, w_img)
-                reps[(kind, dtype, n)] = opt.repeats if n < 10000 else max(1, min(opt.repeats, 20))
+                reps[(kind, dtype, n)] = _repeats(opt, n)
     if bar is not None:
         bar.set_postfix_str(f"{len(fns)} configurations, round-robin")
     timed = time_round_robin(fns, reps, opt.warmup)
     support = {k[1]: percentile_stats(ts) for k, ts in timed.items() if k[0] == "support"}
     for kind, dtype in configs:
-        med = []
-        for n in opt.queries:
-            st = percentile_stats(timed[(kind, dtype, n)])
-            rows.append({"predictor": kind, "dtype": dtype, "queries": n, "support": m, "window": opt.window, **st})
-            med.append(st["median_ms"])
-            if bar is not None:
-                bar.update(1)
-        fixed, per = fit_linear(opt.queries, med)
-        fits[f"{kind}/{dtype}"] = {"fixed_ms": fixed, "per_query_us": per * 1e3}
-        for r in rows[-len(opt.queries):]:
-            r["fit_ms"] = fixed + per * r["queries"]
+        cfg_rows, fits[f"{kind}/{dtype}"] = _sweep_rows(timed, (kind, dtype), kind, dtype, m, opt)
+        rows += cfg_rows
+        if bar is not None:
+            bar.update(len(cfg_rows))
     paper_rows: list[dict[str, Any]] = []
-    if ref_grid is not None and ref_variant is not None:
-        for n in opt.queries:
-            st = percentile_stats(timed[("paper",) + ref_variant + (n,)])
-            paper_rows.append({"predictor": ref_variant[0], "dtype": ref_variant[1], "queries": n,
-                               "support": ref_grid * ref_grid, "window": opt.window, **st})
-        fixed, per = fit_linear(opt.queries, [r["median_ms"] for r in paper_rows])
-        for r in paper_rows:
-            r["fit_ms"] = fixed + per * r["queries"]
-        fits[f"{ref_variant[0]}/{ref_variant[1]} at {ref_grid}^2"] = {"fixed_ms": fixed, "per_query_us": per * 1e3}
+    if ref_grid is not None:
+        paper_rows, fits[f"{ref_variant[0]}/{ref_variant[1]} at {ref_grid}^2"] = _sweep_rows(
+            timed, ("paper",) + ref_variant, *ref_variant, ref_grid * ref_grid, opt)
     return {"rows": rows, "paper_grid_rows": paper_rows, "paper_grid": ref_grid, "fit": fits, "support_only": support,
             "iters": opt.iters or mut.cfg.iters, "chunk_fast": opt.chunk}
 
@@ -931,12 +935,16 @@ def _best(rows: Iterable[dict[str, Any]], key: str, pick: Callable[..., Any], **
     return pick(sel, key=lambda r: r[key]) if sel else None
 
 
+#: (queries, per-window latency limit in ms) of the issue's targets
+LATENCY_LIMITS_MS: tuple[tuple[int, float], ...] = ((1000, 133.0), (10000, 1000.0))
+
+
 def targets(res: dict[str, Any]) -> list[Target]:
     """The issue's targets, evaluated on the best configuration measured."""
     out: list[Target] = []
     lat = res.get("latency", {}).get("rows", [])
     paper = res.get("latency", {}).get("paper_grid_rows", [])
-    for n, limit in ((1000, 133.0), (10000, 1000.0)):
+    for n, limit in LATENCY_LIMITS_MS:
         r = _best(lat, "median_ms", min, queries=n)
         out.append(Target(f"window latency, {n} queries (median ms, best: {r['predictor']} {r['dtype']})" if r
                           else f"window latency, {n} queries (median ms)", r["median_ms"] if r else None, limit, "<="))
@@ -951,7 +959,7 @@ def targets(res: dict[str, Any]) -> list[Target]:
         if r is not None:
             out.append(Target(f"node default ({node['predictor']} {node['dtype']}): window latency, 1000 queries "
                               f"(median ms)", r["median_ms"], 133.0, "<="))
-        for n, limit in ((1000, 133.0), (10000, 1000.0)):
+        for n, limit in LATENCY_LIMITS_MS:
             r = _best(paper, "median_ms", min, queries=n)
             if r is not None:
                 out.append(Target(f"node default at the paper's {math.isqrt(r['support'])}^2 grid: window latency, {n} "
@@ -997,15 +1005,15 @@ def format_table(res: dict[str, Any]) -> str:
         L.append(f"per-window latency (W={res['options']['window']}, support {res['options']['grid']}^2, "
                  f"{lat['iters']} iteration{'s' if lat['iters'] != 1 else ''})")
         L.append(f"  {'predictor':<9} {'dtype':<9} {'N':>6} {'median ms':>10} {'p90 ms':>9} {'fit ms':>9} {'runs':>5}")
-        for r in lat["rows"]:
-            L.append(f"  {r['predictor']:<9} {r['dtype']:<9} {r['queries']:>6} {_fmt(r['median_ms']):>10} "
-                     f"{_fmt(r['p90_ms']):>9} {_fmt(r['fit_ms']):>9} {r['n']:>5}")
+
+        def row_line(r: dict[str, Any]) -> str:
+            return (f"  {r['predictor']:<9} {r['dtype']:<9} {r['queries']:>6} {_fmt(r['median_ms']):>10} "
+                    f"{_fmt(r['p90_ms']):>9} {_fmt(r['fit_ms']):>9} {r['n']:>5}")
+        L.extend(row_line(r) for r in lat["rows"])
         if lat.get("paper_grid_rows"):
             L.append(f"  the node's default configuration at the paper's {lat['paper_grid']}^2 grid "
                      f"({lat['paper_grid'] ** 2} supporting tracks):")
-            for r in lat["paper_grid_rows"]:
-                L.append(f"  {r['predictor']:<9} {r['dtype']:<9} {r['queries']:>6} {_fmt(r['median_ms']):>10} "
-                         f"{_fmt(r['p90_ms']):>9} {_fmt(r['fit_ms']):>9} {r['n']:>5}")
+            L.extend(row_line(r) for r in lat["paper_grid_rows"])
         for k, f in lat["fit"].items():
             L.append(f"  fit {k:<18} fixed {_fmt(f['fixed_ms'])} ms + {_fmt(f['per_query_us'], '.2f')} us/query")
         for d, s in lat.get("support_only", {}).items():

@@ -49,6 +49,11 @@ class DataConfig:
     pool: int = 8                 # scenes kept in memory by a stream
     refresh: int = 4              # windows drawn before one pooled scene is replaced
     p_reverse: float = 0.0        # probability of playing a scene backwards (time-reversal augmentation)
+    world: str = "varied"         # "varied": every image shape, frame rate, tracker noise (SceneConfig.varied);
+                                  # "room": the 256x256, 30 Hz world with one tracker-noise setting
+    families: tuple = ()          # camera families the training scenes draw from; () = all
+    chain: int = 1                # windows per sample; > 1 adds the loss on their chained ratio (Eq. 9)
+    stride: int = 4               # S between the chained windows
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -59,6 +64,10 @@ class DataConfig:
 
     def window_len(self) -> int:
         return self.num_frames if self.window <= 0 else self.window
+
+    def span(self) -> int:
+        """Frames one sample covers: W, or W + (chain - 1) S for chained windows."""
+        return self.window_len() + max(0, self.chain - 1) * self.stride
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,12 +143,15 @@ def reverse_scene(scene: Scene) -> Scene:
     q_gt = rev(scene.query_gt)
     vis = np.asarray(q_gt.vis, dtype=bool)                                       # (T, N)
     first = np.where(vis.any(0), vis.argmax(0), scene.num_frames - 1).astype(np.int64)
+    meta = {**scene.meta, "reversed": True}
+    if "query_tracked_own" in meta:
+        meta["query_tracked_own"] = np.asarray(meta["query_tracked_own"])[::-1].copy()
     return dataclasses.replace(
         scene, query=rev(scene.query), query_gt=q_gt, query_first=first,
         query_depth=scene.query_depth[::-1].copy(), query_xyz=scene.query_xyz[::-1].copy(),
         support=rev(scene.support), support_gt=rev(scene.support_gt),
         support_depth=scene.support_depth[::-1].copy(), images=None, depth=None, mono_depth=None,
-        stamps_ns=None, meta={**scene.meta, "reversed": True})
+        stamps_ns=None, meta=meta)
 
 
 def choose_supports(tracks: Tracks, s: int, height: int, width: int, grid: int,
@@ -184,8 +196,16 @@ def choose_queries(first: np.ndarray, vis: np.ndarray, s: int, w: int, n: int,
 # one window
 
 
+def tracked_own(scene: Scene) -> np.ndarray:
+    """(T, N) bool: frames where the reported query track still follows its own point (False
+    after the simulated tracker stuck it to another surface; `model.synth_noise`)."""
+    own = scene.meta.get("query_tracked_own")
+    return np.ones(scene.query.vis.shape, bool) if own is None else np.asarray(own, bool)
+
+
 def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
-                use_tracker: bool | None = None, grid: int | None = None) -> dict[str, torch.Tensor]:
+                use_tracker: bool | None = None, grid: int | None = None,
+                qi: np.ndarray | None = None) -> dict[str, torch.Tensor]:
     """Cut the training window [s, s+W) of `scene`. Returns tensors (no batch axis):
 
     q_uv (N, W, 2), q_vis (N, W), q_ref (N,) long, q_lr (N, W) target log depth minus log depth
@@ -209,7 +229,8 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
     # -- queries -------------------------------------------------------------------------------
     first = np.asarray(scene.query_first, dtype=np.int64)
     qvis_in = np.asarray(q_in.vis, dtype=bool) & (np.arange(t_all)[:, None] >= first[None, :])
-    qi = choose_queries(first, qvis_in, s, w, cfg.num_queries, rng)
+    if qi is None:
+        qi = choose_queries(first, qvis_in, s, w, cfg.num_queries, rng)
     q_uv = fill_occluded(q_in.uv[:e, qi], qvis_in[:e, qi])[s:]                # (W, N, 2)
     q_vis = qvis_in[s:e, qi]
     if not use_tracker:
@@ -218,6 +239,8 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
     ld, ok = log_depth(scene.query_depth[s:e, qi])                              # (W, N)
     ok &= np.asarray(scene.query_gt.alive[s:e, qi], dtype=bool)                 # the point exists there
     ok &= np.asarray(scene.query_depth[s:e, qi]) >= MIN_DEPTH
+    if use_tracker:                                  # not scored where the track follows another surface
+        ok &= tracked_own(scene)[s:e, qi]
     ref = np.clip(first[qi] - s, 0, w - 1)                                      # (N,)
     ok_ref = np.take_along_axis(ok, ref[None, :], axis=0)[0]                    # (N,)
     q_mask = ok & ok_ref[None, :] & (np.arange(w)[:, None] >= ref[None, :])
@@ -265,6 +288,40 @@ def collate(samples: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
 
 
+def make_chain(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """`cfg.chain` windows at s, s+S, ... with the same queries, each with its own supports (as
+    inference re-initialises them), and the targets of their chained ratio (drift control).
+
+    Returns the window tensors of `make_window` with a leading window axis K, plus
+    c_lr (N, F) true log depth at span frame f minus that at c_ref, c_ref (N,) long the query's
+    first frame in the span (0 for a query known before it), c_mask (N, F) bool, F = cfg.span().
+    """
+    k_win, stride, w, span = cfg.chain, cfg.stride, cfg.window_len(), cfg.span()
+    if not 1 <= stride <= w - 1:
+        raise ValueError(f"chained windows need 1 <= stride < window, got S={stride}, W={w}")
+    use_tracker = bool(rng.random() < cfg.p_tracker)
+    grid = cfg.grid if cfg.grid_max <= cfg.grid else int(rng.integers(cfg.grid, cfg.grid_max + 1))
+    first = np.asarray(scene.query_first, dtype=np.int64)
+    q_in = scene.query if use_tracker else scene.query_gt
+    qvis_in = np.asarray(q_in.vis, dtype=bool) & (np.arange(scene.num_frames)[:, None] >= first[None, :])
+    qi = choose_queries(first, qvis_in, s, span, cfg.num_queries, rng)
+    wins = [make_window(scene, s + k * stride, cfg, rng, use_tracker=use_tracker, grid=grid, qi=qi)
+            for k in range(k_win)]
+    out = collate(wins)
+    e = s + span
+    ld, ok = log_depth(scene.query_depth[s:e, qi])                              # (F, N)
+    ok &= np.asarray(scene.query_gt.alive[s:e, qi], dtype=bool) & (np.asarray(scene.query_depth[s:e, qi]) >= MIN_DEPTH)
+    if use_tracker:
+        ok &= tracked_own(scene)[s:e, qi]
+    ref = np.clip(first[qi] - s, 0, span - 1)
+    ok_ref = np.take_along_axis(ok, ref[None, :], axis=0)[0]
+    ld_ref = np.take_along_axis(ld, ref[None, :], axis=0)[0]
+    mask = ok & ok_ref[None, :] & (np.arange(span)[:, None] >= ref[None, :])
+    out.update(c_lr=torch.from_numpy(np.ascontiguousarray(((ld - ld_ref[None]) * mask).T.astype(np.float32))),
+               c_ref=torch.from_numpy(ref.astype(np.int64)), c_mask=torch.from_numpy(np.ascontiguousarray(mask.T)))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # scene source and streams
 
@@ -273,9 +330,13 @@ def scene_factory(cfg: DataConfig, oracle: bool = False) -> Callable[[int], Scen
     """seed -> tracks-only synthetic scene (the synthetic world's fast path)."""
     from model.synth import SceneConfig, TrackerNoise, make_scene
 
-    noise = TrackerNoise.oracle() if oracle else TrackerNoise()
-    sc = SceneConfig(render=False, num_frames=cfg.num_frames, num_queries=cfg.scene_queries,
-                     tracker_noise=noise)
+    kw = dict(render=False, num_frames=cfg.num_frames, num_queries=cfg.scene_queries, families=tuple(cfg.families))
+    if cfg.world == "varied":
+        sc = SceneConfig.varied(**kw, **({"tracker_noise": TrackerNoise.oracle()} if oracle else {}))
+    elif cfg.world == "room":
+        sc = SceneConfig(**kw, tracker_noise=TrackerNoise.oracle() if oracle else TrackerNoise())
+    else:
+        raise ValueError(f"unknown training world {cfg.world!r} (varied | room)")
 
     def make(seed: int) -> Scene:
         return make_scene(int(seed), sc)
@@ -323,7 +384,7 @@ class WindowStream(torch.utils.data.IterableDataset):
                 seed = int(seeds[order[pos]])
                 pos += 1
                 sc = self.make(seed)
-                if sc.num_frames >= self.cfg.window_len():
+                if sc.num_frames >= self.cfg.span():
                     return sc
 
         pool = [next_scene() for _ in range(max(1, self.cfg.pool))]
@@ -333,9 +394,9 @@ class WindowStream(torch.utils.data.IterableDataset):
             sc = pool[j]
             if self.cfg.p_reverse > 0 and rng.random() < self.cfg.p_reverse:
                 sc = reverse_scene(sc)
-            s = int(rng.integers(0, sc.num_frames - self.cfg.window_len() + 1))
+            s = int(rng.integers(0, sc.num_frames - self.cfg.span() + 1))
             try:
-                yield make_window(sc, s, self.cfg, rng)
+                yield make_chain(sc, s, self.cfg, rng) if self.cfg.chain > 1 else make_window(sc, s, self.cfg, rng)
             except ValueError:
                 pool[j] = next_scene()
                 continue

@@ -1,10 +1,21 @@
 """The synthetic world: a procedural, deterministic stand-in for Kubric MOVi-F.
 
-`make_scene(seed, cfg)` builds one scene: a pinhole camera moving in a textured room (floor,
-walls, ceiling) with 3-10 moving solids (boxes, spheres, cylinders and non-rigid deforming
-ellipsoids), and returns a `model.scene.Scene` with query tracks (TAPVid-style), dense
-supporting tracks, their truth (2D, visibility from a depth test, depth, 3D) and, when
-`cfg.render`, RGB images, true depth maps and an imperfect per-frame "monocular" depth.
+`make_scene(seed, cfg)` builds one scene and returns a `model.scene.Scene` with query tracks
+(TAPVid-style), dense supporting tracks, their truth (2D, visibility from a depth test, depth,
+3D) and, when `cfg.render`, RGB images, true depth maps and an imperfect per-frame "monocular"
+depth. The families (`CAMERA_FAMILIES`, grouped in `FAMILY_GROUPS`) cover what robots see:
+
+- a textured room (floor, walls, ceiling) with moving solids (boxes, spheres, cylinders,
+  non-rigid deforming ellipsoids) and articulated people and animals (`model.synth_bodies`),
+  watched by a static camera ("static"; "studio": mostly people, animals and a deforming blob),
+  a dolly, an orbit, handheld shake, a panning camera, or a handheld camera whose motion is
+  mostly rotation ("handheld");
+- a street ("driving"): depth 2-250 m, a ground plane, forward ego-motion at road speeds, cars
+  and trucks parked, passing and overtaking, poles and building blocks at the sides, pedestrians.
+
+Image size and aspect ratio (`SceneConfig.image_sizes`: 1:1, 4:3, 16:9, portrait), field of
+view and frame rate (`frame_rates`; motion is defined per second) are drawn per scene, and so
+are the tracker's noise strengths (`TrackerNoise.family()`, `model.synth_noise`).
 
 Everything is analytic ray casting (`model.synth_geometry`). The tracks-only path
 (`render=False`) casts rays only at track pixels; the render path computes exactly the same
@@ -22,42 +33,31 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from model import synth_world as world_parts
 from model.scene import Scene, Tracks
 from model.synth_geometry import (KIND_BOX, KIND_CYLINDER, KIND_ELLIPSOID, KIND_NAMES, ROOM, World,
                                   first_hit, look_at, object_normals, object_points, occluded,
                                   occluded_frame_major,
                                   pixel_rays, project, rotvec_to_matrix)
+from model.synth_noise import TrackerNoise, apply_tracker_noise, stick_to_neighbours, validate_noise
 
-CAMERA_FAMILIES = ("static", "dolly", "orbit", "shake", "rotation")
+CAMERA_FAMILIES = ("static", "dolly", "orbit", "shake", "rotation", "handheld", "studio", "driving")
+#: families by what the camera does (the bench reports each group; the leave-one-out study holds one out)
+FAMILY_GROUPS = {"static camera": ("static", "studio"), "handheld": ("shake", "rotation", "handheld"),
+                 "moving camera": ("dolly", "orbit"), "outdoor": ("driving",)}
+#: how often a seed draws each family (static cameras: 28 % of the scenes)
+FAMILY_WEIGHTS = {"static": 0.14, "dolly": 0.1, "orbit": 0.1, "shake": 0.1, "rotation": 0.1,
+                  "handheld": 0.12, "studio": 0.14, "driving": 0.2}
+#: (height, width) of the varied-camera world: 1:1, 4:3, 16:9, 3:4 and 9:16 portrait
+IMAGE_SIZES = ((256, 256), (240, 320), (192, 256), (180, 320), (216, 384), (320, 240), (320, 180))
+FRAME_RATES = (10.0, 15.0, 24.0, 30.0, 30.0, 60.0)
 SPLITS = {"train": range(0, 1_000_000), "val": range(1_000_000, 1_010_000),
           "test": range(2_000_000, 2_010_000)}
 
-NEAR_Z = 0.1            # metres: a point closer to (or behind) the camera ends its track
+NEAR_Z = world_parts.NEAR_Z
 MAX_FRAMES = 10_000
 MAX_PIXELS = 4096 * 4096
 MAX_QUERIES = 100_000
-
-
-@dataclass
-class TrackerNoise:
-    """Turns true tracks into realistic tracker output. `TrackerNoise.oracle()` disables it.
-
-    jitter_px: per-frame Gaussian position noise (x3 while occluded).
-    drift_px_per_frame: std of the per-frame step of a random-walk drift (0 at the query frame).
-    vis_flip_prob: per-frame probability that the reported visibility is wrong.
-    lost_prob_per_frame: per-frame probability that the tracker loses a track for good
-    (alive is false from there on).
-    """
-
-    jitter_px: float = 0.5
-    drift_px_per_frame: float = 0.05
-    vis_flip_prob: float = 0.02
-    lost_prob_per_frame: float = 0.003
-    enabled: bool = True
-
-    @classmethod
-    def oracle(cls) -> "TrackerNoise":
-        return cls(enabled=False)
 
 
 @dataclass
@@ -75,6 +75,17 @@ class SceneConfig:
     object_query_fraction: float = 0.6   # share of queries on objects (the rest on the background)
     max_support_factor: int = 12         # at most this many times the initial grid of support tracks
     progress: bool = False               # tqdm bar while rendering
+    image_sizes: tuple = ()              # ((H, W), ...): drawn per scene (overrides height, width)
+    frame_rates: tuple = ()              # (fps, ...): drawn per scene; () = 30 Hz
+    families: tuple = ()                 # families a seed may draw (FAMILY_WEIGHTS); () = all
+    bodies: bool = True                  # articulated people / animals in the room families
+
+    @classmethod
+    def varied(cls, **kw) -> "SceneConfig":
+        """The world the model is trained and benchmarked on: every image shape, frame rate and
+        tracker-noise strength."""
+        kw.setdefault("tracker_noise", TrackerNoise.family())
+        return cls(image_sizes=IMAGE_SIZES, frame_rates=FRAME_RATES, **kw)
 
 
 def validate_config(cfg: SceneConfig) -> None:
@@ -98,13 +109,15 @@ def validate_config(cfg: SceneConfig) -> None:
         raise ValueError(f"mono_depth_strength must be finite and >= 0, got {cfg.mono_depth_strength}")
     if not (0.0 <= cfg.object_query_fraction <= 1.0):
         raise ValueError(f"object_query_fraction must be in [0, 1], got {cfg.object_query_fraction}")
-    n = cfg.tracker_noise
-    for name in ("jitter_px", "drift_px_per_frame", "vis_flip_prob", "lost_prob_per_frame"):
-        v = getattr(n, name)
-        if not (np.isfinite(v) and v >= 0.0):
-            raise ValueError(f"tracker_noise.{name} must be finite and >= 0, got {v}")
-    if n.vis_flip_prob > 1.0 or n.lost_prob_per_frame > 1.0:
-        raise ValueError("tracker_noise probabilities must be <= 1")
+    validate_noise(cfg.tracker_noise)
+    for h, w in cfg.image_sizes:
+        if not (16 <= h and 16 <= w and h * w <= MAX_PIXELS):
+            raise ValueError(f"image size {h}x{w} out of range (>= 16, <= {MAX_PIXELS} pixels)")
+    if any(not (1.0 <= float(f) <= 240.0) for f in cfg.frame_rates):
+        raise ValueError(f"frame_rates must be in [1, 240] Hz, got {cfg.frame_rates}")
+    bad = [f for f in cfg.families if f not in CAMERA_FAMILIES]
+    if bad:
+        raise ValueError(f"unknown camera family {bad[0]!r}; expected one of {CAMERA_FAMILIES}")
 
 
 def scene_seeds(split: str, n: int) -> list[int]:
@@ -130,178 +143,50 @@ def _rngs(seed: int) -> dict[str, np.random.Generator]:
             for k, name in enumerate(("geometry", "noise", "texture", "mono"))}
 
 
-# ----------------------------------------------------------------------------------- camera
-def _smooth_noise(rng: np.random.Generator, T: int, dims: int, amplitude: float) -> np.ndarray:
-    """(T, dims) smooth, zero-mean-ish wobble: a few sinusoids per dimension (handheld feel)."""
-    t = np.arange(T, dtype=np.float64)[:, None]
-    out = np.zeros((T, dims))
-    for _ in range(3):
-        freq = rng.uniform(0.02, 0.25, size=dims)      # cycles per frame
-        phase = rng.uniform(0, 2 * np.pi, size=dims)
-        out += rng.normal(0, 1, size=dims) * np.sin(2 * np.pi * freq * t + phase)
-    return amplitude * out / np.sqrt(3.0)
-
-
-def _camera(rng: np.random.Generator, family: str, T: int, room_hi_z: float, cam_h: float
-            ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Camera poses over T frames: (R_wc (T,3,3), centre (T,3), info)."""
-    t = np.arange(T, dtype=np.float64)
-    c0 = np.array([rng.uniform(-0.5, 0.5), 0.0, rng.uniform(-0.5, 0.5)])
-    yaw0 = rng.uniform(-0.3, 0.3)
-    pitch0 = rng.uniform(0.05, 0.3)                    # looking slightly down at the floor
-    fwd0 = np.array([np.sin(yaw0) * np.cos(pitch0), np.sin(pitch0), np.cos(yaw0) * np.cos(pitch0)])
-    info: dict = {"shake": False}
-    if family == "static":
-        c = np.repeat(c0[None], T, 0)
-        R = np.repeat(look_at(c0, c0 + fwd0)[None], T, 0)
-    elif family == "dolly":
-        travel_max = max(1.0, room_hi_z - 6.0 - c0[2])
-        speed = min(rng.uniform(0.15, 0.5), travel_max / max(T - 1, 1))
-        yaw_rate = rng.uniform(-0.01, 0.01)
-        yaw = yaw0 * 0.3 + yaw_rate * t
-        heading = np.stack([np.sin(yaw), 0 * yaw, np.cos(yaw)], -1)     # (T, 3)
-        c = c0 + np.cumsum(np.concatenate([np.zeros((1, 3)), heading[:-1] * speed]), 0)
-        look = heading + np.array([0.0, np.sin(pitch0) * 0.5, 0.0])
-        R = look_at(c, c + look)
-        info.update(speed_m_per_frame=float(speed))
-    elif family == "orbit":
-        radius = rng.uniform(3.0, 8.0)
-        target = c0 + radius * np.array([np.sin(yaw0), 0.0, np.cos(yaw0)]) + np.array([0, cam_h * 0.5, 0])
-        rate = rng.choice([-1, 1]) * rng.uniform(0.6, 2.5) * np.pi / 180.0
-        ang = yaw0 + np.pi + rate * t                              # angle of camera around target
-        c = np.stack([target[0] + radius * np.sin(ang), np.zeros(T), target[2] + radius * np.cos(ang)], -1)
-        R = look_at(c, np.broadcast_to(target, c.shape))
-        info.update(orbit_target=target.tolist(), orbit_radius=float(radius), orbit_rate_rad=float(rate))
-    elif family == "shake":
-        c = c0 + _smooth_noise(rng, T, 3, rng.uniform(0.02, 0.06))
-        rv = _smooth_noise(rng, T, 3, rng.uniform(0.005, 0.02))
-        R = look_at(c0, c0 + fwd0)[None] @ rotvec_to_matrix(rv)
-        info["shake"] = True
-    elif family == "rotation":
-        pan = rng.choice([-1, 1]) * rng.uniform(0.4, 2.0) * np.pi / 180.0
-        tilt = rng.uniform(-0.3, 0.3) * np.pi / 180.0
-        yaw = yaw0 + pan * t
-        pitch = pitch0 + tilt * t
-        fwd = np.stack([np.sin(yaw) * np.cos(pitch), np.sin(pitch), np.cos(yaw) * np.cos(pitch)], -1)
-        c = np.repeat(c0[None], T, 0)
-        R = look_at(c, c + fwd)
-        info.update(pan_rad_per_frame=float(pan))
-    else:
-        raise ValueError(f"unknown camera family {family!r}")
-    # scenes mix families: a main motion plus a little handheld shake
-    if family in ("dolly", "orbit") and rng.random() < 0.5:
-        c = c + _smooth_noise(rng, T, 3, rng.uniform(0.005, 0.02))
-        R = R @ rotvec_to_matrix(_smooth_noise(rng, T, 3, rng.uniform(0.002, 0.006)))
-        info["shake"] = True
-    elif family == "rotation" and rng.random() < 0.5:
-        R = R @ rotvec_to_matrix(_smooth_noise(rng, T, 3, rng.uniform(0.002, 0.006)))
-        info["shake"] = True
-    return R, c, info
-
-
-# ----------------------------------------------------------------------------------- objects
-def _reflect(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Bounce positions into [lo, hi] (a triangle wave), elementwise."""
-    span = np.maximum(hi - lo, 1e-9)
-    y = np.mod(x - lo, 2 * span)
-    return lo + np.where(y > span, 2 * span - y, y)
-
-
-def _objects(rng: np.random.Generator, world_cam: tuple[np.ndarray, np.ndarray], K: np.ndarray,
-             hw: tuple[int, int], room_lo: np.ndarray, room_hi: np.ndarray, n_obj: int, T: int
-             ) -> tuple[list, list]:
-    """Sample n_obj solids and their motion. Returns per-object arrays and a description list."""
-    cam_R, cam_c = world_cam
-    H, W = hw
-    t = np.arange(T, dtype=np.float64)
-    floor = room_hi[1]
-    objs = []
-    info = []
-    for i in range(n_obj):
-        kind_name = "deform" if i == 0 else rng.choice(["box", "sphere", "cylinder", "deform"],
-                                                      p=[0.32, 0.26, 0.24, 0.18])
-        for _attempt in range(20):
-            # size
-            if kind_name == "box":
-                kind, size0 = KIND_BOX, rng.uniform(0.15, 0.8, size=3)
-            elif kind_name == "sphere":
-                kind, size0 = KIND_ELLIPSOID, np.full(3, rng.uniform(0.2, 0.8))
-            elif kind_name == "cylinder":
-                r = rng.uniform(0.15, 0.6)
-                kind, size0 = KIND_CYLINDER, np.array([r, rng.uniform(0.2, 0.9), r])
-            else:
-                kind, size0 = KIND_ELLIPSOID, rng.uniform(0.2, 0.7, size=3)
-            if kind_name == "deform":
-                amp = rng.uniform(0.1, 0.35, size=3)
-                period = rng.uniform(8.0, 30.0, size=3)
-                phase = rng.uniform(0, 2 * np.pi, size=3)
-                size = size0[None] * (1.0 + amp[None] * np.sin(2 * np.pi * t[:, None] / period + phase))
-            else:
-                size = np.repeat(size0[None], T, 0)
-            on_floor = rng.random() < 0.6
-            # initial position: inside the first view
-            u = rng.uniform(0.1, 0.9) * W
-            v = rng.uniform(0.15, 0.9) * H
-            depth = rng.uniform(2.0, min(14.0, room_hi[2] - cam_c[0, 2] - 2.0))
-            ray = cam_R[0] @ (np.linalg.inv(K) @ np.array([u, v, 1.0]))
-            p0 = cam_c[0] + depth * ray
-            # motion: still, slow or fast; toward / away from the camera and lateral
-            speed = rng.choice([0.0, rng.uniform(0.005, 0.03), rng.uniform(0.03, 0.12)], p=[0.25, 0.4, 0.35])
-            dirn = rng.normal(size=3)
-            if on_floor:
-                dirn[1] = 0.0
-            dirn /= max(np.linalg.norm(dirn), 1e-9)
-            vel = speed * dirn
-            bound = float(np.max(size)) if kind == KIND_ELLIPSOID else float(np.linalg.norm(size0) if kind == KIND_BOX
-                                                                           else np.hypot(size0[0], size0[1]))
-            lo = room_lo + bound + 0.05
-            hi = room_hi - bound - 0.05
-            if np.any(lo >= hi):
-                continue
-            p = _reflect(p0[None] + vel[None] * t[:, None], lo, hi)                   # (T, 3)
-            # rotation: axis + speed (floor objects spin about the vertical)
-            w_speed = rng.choice([0.0, rng.uniform(0.5, 2.0), rng.uniform(2.0, 8.0)], p=[0.3, 0.4, 0.3]) * np.pi / 180
-            axis = np.array([0.0, 1.0, 0.0]) if (on_floor and kind != KIND_ELLIPSOID) else rng.normal(size=3)
-            axis /= np.linalg.norm(axis)
-            R0 = rotvec_to_matrix(np.array([0.0, rng.uniform(-np.pi, np.pi), 0.0]) if on_floor
-                                  else rng.normal(size=3))
-            Rt = R0[None] @ rotvec_to_matrix(axis[None] * w_speed * t[:, None])       # (T, 3, 3)
-            if on_floor:
-                # rest on the floor: lowest point of the (possibly rotating / deforming) solid
-                if kind == KIND_ELLIPSOID:
-                    ext = np.sqrt(np.einsum("tk,tk->t", Rt[:, 1, :] ** 2, size ** 2))
-                elif kind == KIND_BOX:
-                    ext = np.einsum("tk,tk->t", np.abs(Rt[:, 1, :]), size)
-                else:
-                    ext = size[:, 1] * np.abs(Rt[:, 1, 1]) + size[:, 0] * np.hypot(Rt[:, 1, 0], Rt[:, 1, 2])
-                p[:, 1] = floor - ext
-            # keep clear of the camera at every frame
-            dist = np.linalg.norm(p - cam_c, axis=1) - bound
-            zc = np.einsum("tk,tk->t", p - cam_c, cam_R[:, :, 2])
-            if np.all(dist > 0.5) and zc[0] > bound + NEAR_Z:
-                objs.append((kind, Rt, p, size, bound, kind_name != "deform"))
-                info.append({"kind": kind_name, "on_floor": bool(on_floor), "speed_m_per_frame": float(speed),
-                             "spin_rad_per_frame": float(w_speed)})
-                break
-    return objs, info
+# ----------------------------------------------------------------------------------- world
+def draw_family(rng: np.random.Generator, allowed: tuple = ()) -> str:
+    """A camera family drawn with FAMILY_WEIGHTS (among `allowed`, when given)."""
+    names = [f for f in CAMERA_FAMILIES if not allowed or f in allowed]
+    w = np.array([FAMILY_WEIGHTS[f] for f in names])
+    return names[int(rng.choice(len(names), p=w / w.sum()))]
 
 
 def build_world(seed: int, cfg: SceneConfig, rng: np.random.Generator) -> tuple[World, dict]:
-    """Sample camera, room and objects for a seed (geometry stream only)."""
-    T, H, W = int(cfg.num_frames), int(cfg.height), int(cfg.width)
-    family = cfg.family if cfg.family is not None else CAMERA_FAMILIES[int(rng.integers(len(CAMERA_FAMILIES)))]
-    fov = rng.uniform(30.0, 90.0) * np.pi / 180.0       # horizontal field of view
-    f = 0.5 * W / np.tan(0.5 * fov)
+    """Sample image shape, frame rate, camera, room (or street) and objects for a seed
+    (geometry stream only)."""
+    T = int(cfg.num_frames)
+    H, W = (int(cfg.height), int(cfg.width)) if not cfg.image_sizes else \
+        tuple(int(x) for x in cfg.image_sizes[int(rng.integers(len(cfg.image_sizes)))])
+    fps = float(cfg.frame_rates[int(rng.integers(len(cfg.frame_rates)))]) if cfg.frame_rates else 30.0
+    tt = np.arange(T, dtype=np.float64) * (30.0 / fps)              # time in 30 Hz frame units
+    family = cfg.family if cfg.family is not None else draw_family(rng, tuple(cfg.families))
+    fov = rng.uniform(30.0, 90.0) * np.pi / 180.0       # field of view across the longer side
+    f = 0.5 * max(H, W) / np.tan(0.5 * fov)
     K = np.array([[f, 0.0, (W - 1) / 2.0], [0.0, f, (H - 1) / 2.0], [0.0, 0.0, 1.0]])
-    cam_h = rng.uniform(1.0, 2.2)
-    far = rng.uniform(30.0, 80.0) if family == "dolly" else rng.uniform(10.0, 30.0)
-    half_w = rng.uniform(4.0, 15.0) if family != "dolly" else rng.uniform(5.0, 10.0)
-    room_lo = np.array([-half_w, -rng.uniform(2.5, 8.0), -rng.uniform(8.0, 15.0)])
-    room_hi = np.array([half_w, cam_h, far])
-    cam_R, cam_c, cam_info = _camera(rng, family, T, far, cam_h)
-    lo, hi = cfg.num_objects
-    n_obj = int(rng.integers(lo, hi + 1))
-    objs, obj_info = _objects(rng, (cam_R, cam_c), K, (H, W), room_lo, room_hi, n_obj, T)
+    if family == "driving":
+        st = world_parts.street(rng, tt, K, (H, W))
+        cam_R, cam_c, room_lo, room_hi = st["cam_R"], st["cam_c"], st["room_lo"], st["room_hi"]
+        objs, obj_info, cam_info = st["objects"], st["object_info"], st["camera"]
+    else:
+        cam_h = rng.uniform(1.0, 2.2)
+        far = rng.uniform(30.0, 80.0) if family == "dolly" else rng.uniform(10.0, 30.0)
+        half_w = rng.uniform(4.0, 15.0) if family != "dolly" else rng.uniform(5.0, 10.0)
+        room_lo = np.array([-half_w, -rng.uniform(2.5, 8.0), -rng.uniform(8.0, 15.0)])
+        room_hi = np.array([half_w, cam_h, far])
+        cam_R, cam_c, cam_info = world_parts.camera(rng, family, tt, far, cam_h)
+        lo, hi = cfg.num_objects
+        n_obj = int(rng.integers(lo, hi + 1))
+        n_people = n_animals = 0
+        if family == "studio":
+            n_obj = min(n_obj, int(rng.integers(1, 4)))             # a deforming blob and a few solids
+            n_people, n_animals = int(rng.integers(1, 4)), int(rng.random() < 0.4)
+        elif cfg.bodies and hi > 0 and rng.random() < 0.4:
+            n_people, n_animals = int(rng.integers(1, 3)), int(rng.random() < 0.25)
+        objs, obj_info = world_parts.solids(rng, (cam_R, cam_c), K, (H, W), room_lo, room_hi, n_obj, tt)
+        if n_people + n_animals:
+            b_objs, b_info = world_parts.room_bodies(rng, (cam_R, cam_c), K, (H, W), room_lo, room_hi,
+                                                     n_people, n_animals, tt)
+            objs, obj_info = objs + b_objs, obj_info + b_info
     O = len(objs)
     world = World(
         K=K, height=H, width=W, cam_R=cam_R, cam_c=cam_c, room_lo=room_lo, room_hi=room_hi,
@@ -312,7 +197,8 @@ def build_world(seed: int, cfg: SceneConfig, rng: np.random.Generator) -> tuple[
         obj_radius=np.array([o[4] for o in objs], dtype=np.float64),
         obj_rigid=np.array([o[5] for o in objs], dtype=bool),
     )
-    info = {"family": family, "fov_deg": float(fov * 180 / np.pi), "camera": cam_info, "objects": obj_info}
+    info = {"family": family, "fov_deg": float(fov * 180 / np.pi), "fps": fps, "camera": cam_info,
+            "objects": obj_info}
     return world, info
 
 
@@ -475,33 +361,6 @@ def _query_seeds(world: World, cfg: SceneConfig, rng: np.random.Generator
     return obj[sel], q[sel], t_idx[sel]
 
 
-# ----------------------------------------------------------------------------------- noise
-def apply_tracker_noise(uv: np.ndarray, vis: np.ndarray, alive: np.ndarray, first: np.ndarray,
-                        noise: TrackerNoise, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """True tracks -> what a point tracker would report.
-
-    uv (T, M, 2), vis/alive (T, M), first (M,) the query / spawn frame (kept exact and visible).
-    Jitter (x3 when occluded), random-walk drift from the first frame, visibility flips, and
-    lost tracks (alive false from the loss on). Returns noisy (uv, vis, alive).
-    """
-    if not noise.enabled:
-        return uv.copy(), vis.copy(), alive.copy()
-    T, M = vis.shape
-    t = np.arange(T)[:, None]
-    after = t > first[None]                                             # (T, M)
-    steps = rng.standard_normal(size=(T, M, 2), dtype=np.float32) * (noise.drift_px_per_frame * after[..., None])
-    drift = np.cumsum(steps, axis=0)
-    jit = rng.standard_normal(size=(T, M, 2), dtype=np.float32) * (noise.jitter_px * np.where(vis, 1.0, 3.0)[..., None])
-    uv_n = uv + (drift + jit) * after[..., None]
-    lost_ev = (rng.random((T, M), dtype=np.float32) < noise.lost_prob_per_frame) & after & alive
-    lost = np.cumsum(lost_ev, axis=0) > 0
-    alive_n = alive & ~lost
-    flip = (rng.random((T, M), dtype=np.float32) < noise.vis_flip_prob) & after
-    vis_n = (vis ^ flip) & alive_n
-    uv_n = np.where(alive_n[..., None], uv_n, np.nan).astype(np.float32)
-    return uv_n, vis_n, alive_n
-
-
 # ----------------------------------------------------------------------------------- scene
 def _to_tracks(uv: np.ndarray, vis: np.ndarray, alive: np.ndarray) -> Tracks:
     M = vis.shape[1]
@@ -526,8 +385,12 @@ def make_scene(seed: int, cfg: SceneConfig | None = None) -> Scene:
     s_uv, s_vis, s_alive, s_xyz = st.uv, st.vis, st.alive, st.xyz
 
     noise_rng = rngs["noise"]
-    qn = apply_tracker_noise(q_uv, q_vis, q_alive, q_first, cfg.tracker_noise, noise_rng)
-    sn = apply_tracker_noise(s_uv, s_vis, s_alive, s_start, cfg.tracker_noise, noise_rng)
+    noise = cfg.tracker_noise.draw(noise_rng)                       # this scene's tracker
+    hw = (world.height, world.width)
+    q_rep_uv, q_rep_vis, q_swap = stick_to_neighbours(q_uv, q_vis, q_alive, q_first, s_uv, s_vis,
+                                                      noise.swap_prob if noise.enabled else 0.0, noise_rng)
+    qn = apply_tracker_noise(q_rep_uv, q_rep_vis, q_alive, q_first, noise, noise_rng, hw)
+    sn = apply_tracker_noise(s_uv, s_vis, s_alive, s_start, noise, noise_rng, hw)
 
     T_wc = np.zeros((T, 4, 4))
     T_wc[:, :3, :3] = world.cam_R
@@ -543,6 +406,10 @@ def make_scene(seed: int, cfg: SceneConfig | None = None) -> Scene:
         "support_start": s_start.astype(np.int64),   # (M,) spawn frame of each supporting track
         "object_rigid": world.obj_rigid.copy(),
         "num_objects": world.num_objects,
+        "fps": info["fps"],
+        "tracker_noise": noise.strengths() if noise.enabled else {},
+        "query_swap_frame": q_swap,                  # (N,) frame a query's track sticks to another surface, -1 never
+        "query_tracked_own": (q_swap < 0)[None] | (np.arange(T)[:, None] < q_swap[None]),   # (T, N)
     }
     scene = Scene(
         seed=int(seed), family=info["family"], K=world.K.copy(), height=world.height, width=world.width,
@@ -551,6 +418,8 @@ def make_scene(seed: int, cfg: SceneConfig | None = None) -> Scene:
         support=_to_tracks(*sn), support_gt=_to_tracks(s_uv, s_vis, s_alive),
         support_depth=s_xyz[..., 2].astype(np.float32), meta=meta,
     )
+    if cfg.frame_rates:
+        scene.stamps_ns = scene.frame_stamps(rate_hz=info["fps"])
     if cfg.render:
         from model.synth_render import render_scene
         scene.images, scene.depth, scene.mono_depth = render_scene(

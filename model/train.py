@@ -53,6 +53,7 @@ class TrainConfig:
     workers: int = 0               # DataLoader worker processes per rank
     time_budget_s: float = 0.0     # > 0: the lr decays to 0 and the run ends within this training time
     ema: float = 0.999             # exponential moving average of the weights (0: off); validated and exported
+    chain_weight: float = 1.0      # weight of the chained-ratio loss (DataConfig.chain > 1)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -88,8 +89,31 @@ def position_l1(pred_p: torch.Tensor, gt_uv: torch.Tensor, occ: torch.Tensor, im
     return (e * m).sum(), m.sum()
 
 
-def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """Total loss of one batch and its parts (last iteration) for logging."""
+def chain_log_ratios(lr: torch.Tensor, ref: torch.Tensor, stride: int) -> torch.Tensor:
+    """Eq. 9 in torch: K per-window log ratios -> the chained log ratio over the span.
+
+    lr (B, K, N, W) log ratio of each window's frames to its frame 0, windows S apart; ref (B, N)
+    long the span frame each query's chain starts at. Returns (B, N, F), F = W + (K-1) S: the
+    log ratio of span frame f to frame ref, frame f decided by window min(f // S, K-1), windows
+    linked through their frame S (as `model.windows.chain_windows` does at inference).
+    """
+    b, k, n, w = lr.shape
+    span = w + (k - 1) * stride
+    link = lr[..., stride]                                            # (B, K, N)
+    base = torch.cumsum(link, 1) - link                               # (B, K, N): sum of earlier links
+    f = torch.arange(span, device=lr.device)
+    kf = torch.clamp(f // stride, max=k - 1)                          # (F,) deciding window
+    local = f - kf * stride
+    absolute = base.transpose(1, 2)[:, :, kf] + lr.transpose(1, 2)[:, :, kf, local]   # (B, N, F)
+    return absolute - torch.gather(absolute, 2, ref.unsqueeze(-1))
+
+
+def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainConfig,
+                chain: tuple[int, int] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """Total loss of one batch and its parts (last iteration) for logging.
+
+    chain (K, S): the batch holds B samples of K windows S apart, flattened to B*K windows, and
+    `batch` has the chained targets c_lr / c_ref / c_mask (`model.data.make_chain`)."""
     n_it = len(out["q_log_ratio_iters"])
     total = torch.zeros((), device=batch["s_uv"].device)
     parts: dict[str, float] = {}
@@ -102,9 +126,18 @@ def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainC
         lq = sq / cq.clamp(min=1)
         ls = ss / cs.clamp(min=1)
         lp = (pq + ps) / (npq + nps).clamp(min=1)
-        total = total + wgt * (lq + ls + cfg.aux_weight * lp)
+        lc = torch.zeros((), device=total.device)
+        if chain is not None:
+            k, stride = chain
+            q = out["q_log_ratio_iters"][i]
+            pred = chain_log_ratios(q.reshape(-1, k, *q.shape[1:]), batch["c_ref"], stride)
+            m = batch["c_mask"].to(pred.dtype)
+            lc = ((pred - batch["c_lr"]).abs() * m).sum() / m.sum().clamp(min=1)
+        total = total + wgt * (lq + ls + cfg.aux_weight * lp + cfg.chain_weight * lc)
         if i == n_it - 1:
             parts = {"loss_q": float(lq.detach()), "loss_s": float(ls.detach()), "loss_pos": float(lp.detach())}
+            if chain is not None:
+                parts["loss_chain"] = float(lc.detach())
     parts["loss"] = float(total.detach())
     return total, parts
 
@@ -246,8 +279,15 @@ def train_step(model: nn.Module, opt, sched, batch: dict[str, torch.Tensor], cfg
     """One optimiser step; `seconds` (default: this step's wall time) advances a time budget."""
     t0 = time.perf_counter()
     model.train()
+    chain = None
+    if "c_lr" in batch:                      # B samples of K chained windows -> B*K windows
+        k = batch["q_uv"].shape[1]
+        span = batch["c_lr"].shape[-1]
+        chain = (k, (span - batch["q_uv"].shape[3]) // max(k - 1, 1))
+        batch = {**{n: v.flatten(0, 1) for n, v in batch.items() if not n.startswith("c_")},
+                 **{n: v for n, v in batch.items() if n.startswith("c_")}}
     out = forward_batch(model, batch, cfg.bf16)
-    loss, parts = window_loss(out, batch, cfg)
+    loss, parts = window_loss(out, batch, cfg, chain=chain)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)

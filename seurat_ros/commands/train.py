@@ -46,6 +46,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", type=_positive("--grid"), default=16, help="supporting grid side per window")
     p.add_argument("--grid-max", type=int, default=0,
                    help="> --grid: each window draws its grid side from [grid, grid-max] (needs --batch 1)")
+    p.add_argument("--world", default="varied", choices=("varied", "room"),
+                   help="training world: varied (every image shape, frame rate, tracker-noise strength; default) "
+                        "or room (256x256, 30 Hz, one tracker-noise setting)")
+    p.add_argument("--exclude-family", action="append", default=[], metavar="NAME",
+                   help="train without this camera family (leave-one-family-out; repeatable)")
+    p.add_argument("--chain", type=_positive("--chain"), default=1,
+                   help="windows per sample; > 1 adds the loss on their chained ratio (drift control)")
+    p.add_argument("--stride", type=_positive("--stride"), default=4, help="S between chained windows")
+    p.add_argument("--chain-weight", type=float, default=1.0, help="weight of the chained-ratio loss")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=1e-5)
     p.add_argument("--warmup", type=int, default=1000)
@@ -121,7 +130,7 @@ def run(args) -> int:
     w = args.frames if window == 0 else window
     if args.grid_max > args.grid and args.batch != 1:
         raise SeuratError("--grid-max needs --batch 1 (windows of one batch share the grid size)")
-    tokens = args.batch * (args.queries + max(args.grid, args.grid_max) ** 2) * w
+    tokens = args.batch * args.chain * (args.queries + max(args.grid, args.grid_max) ** 2) * w
     if tokens > MAX_TOKENS:
         raise SeuratError(f"a step of {tokens} tokens (batch x tracks x frames) is over the limit {MAX_TOKENS}")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -143,13 +152,25 @@ def run(args) -> int:
         raise SeuratError(f"--resume: {out / 'last.pt'} does not exist")
     if not args.resume and (out / "last.pt").exists():
         raise SeuratError(f"{out} already holds a run; use --resume or another --out")
+    from model.synth import CAMERA_FAMILIES
+
+    bad = [f for f in args.exclude_family if f not in CAMERA_FAMILIES]
+    if bad:
+        raise SeuratError(f"--exclude-family {bad[0]!r}: unknown (families: {', '.join(CAMERA_FAMILIES)})")
+    families = tuple(f for f in CAMERA_FAMILIES if f not in args.exclude_family) if args.exclude_family else ()
+    if args.exclude_family and not families:
+        raise SeuratError("--exclude-family leaves no family to train on")
+    if args.chain > 1 and (window == 0 or not 1 <= args.stride < w or w + (args.chain - 1) * args.stride > args.frames):
+        raise SeuratError(f"--chain {args.chain} needs --stride in 1..W-1 and W + (chain-1) x stride <= --frames")
     dcfg = DataConfig(window=window, num_frames=args.frames, num_queries=args.queries, grid=args.grid,
-                      grid_max=max(0, args.grid_max), p_reverse=args.reverse_prob)
+                      grid_max=max(0, args.grid_max), p_reverse=args.reverse_prob, world=args.world,
+                      families=families, chain=args.chain, stride=args.stride)
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, weight_decay=args.weight_decay,
                        warmup=args.warmup, clip=args.clip, bf16=args.bf16, seed=args.seed,
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,
                        keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
-                       time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema)
+                       time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema,
+                       chain_weight=args.chain_weight)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress, init=Path(args.init) if args.init else None)

@@ -40,7 +40,7 @@ class DataConfig:
     num_frames: int = 32          # T of a generated scene
     num_queries: int = 128        # N per window
     grid: int = 16                # supporting grid side (M = grid*grid); inference uses 24
-    grid_max: int = 0             # > grid: each window draws its side from [grid, grid_max] (batch 1)
+    grid_max: int = 0             # > grid: each batch draws its side from [grid, grid_max]
     scene_queries: int = 256      # query tracks generated per scene
     p_tracker: float = 0.5        # probability of using the scene's simulated tracker output
     jitter_px: float = 0.6        # max std of the per-frame Gaussian jitter (pixels)
@@ -255,7 +255,7 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
 
     # -- supports ------------------------------------------------------------------------------
     if grid is None:
-        grid = cfg.grid if cfg.grid_max <= cfg.grid else int(rng.integers(cfg.grid, cfg.grid_max + 1))
+        grid = draw_grid(cfg, rng)
     si = choose_supports(s_in, s, scene.height, scene.width, grid, rng)         # (M,)
     svis_all = np.asarray(s_in.vis[:e, si], dtype=bool)
     s_uv = fill_occluded(s_in.uv[:e, si], svis_all)[s:]                         # (W, M, 2)
@@ -288,7 +288,13 @@ def collate(samples: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
 
 
-def make_chain(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+def draw_grid(cfg: DataConfig, rng: np.random.Generator) -> int:
+    """The supporting grid side of one batch: cfg.grid, or drawn from [grid, grid_max]."""
+    return cfg.grid if cfg.grid_max <= cfg.grid else int(rng.integers(cfg.grid, cfg.grid_max + 1))
+
+
+def make_chain(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
+               grid: int | None = None) -> dict[str, torch.Tensor]:
     """`cfg.chain` windows at s, s+S, ... with the same queries, each with its own supports (as
     inference re-initialises them), and the targets of their chained ratio (drift control).
 
@@ -300,7 +306,7 @@ def make_chain(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator) 
     if not 1 <= stride <= w - 1:
         raise ValueError(f"chained windows need 1 <= stride < window, got S={stride}, W={w}")
     use_tracker = bool(rng.random() < cfg.p_tracker)
-    grid = cfg.grid if cfg.grid_max <= cfg.grid else int(rng.integers(cfg.grid, cfg.grid_max + 1))
+    grid = draw_grid(cfg, rng) if grid is None else grid
     first = np.asarray(scene.query_first, dtype=np.int64)
     q_in = scene.query if use_tracker else scene.query_gt
     qvis_in = np.asarray(q_in.vis, dtype=bool) & (np.arange(scene.num_frames)[:, None] >= first[None, :])
@@ -354,16 +360,19 @@ class WindowStream(torch.utils.data.IterableDataset):
     """Endless random training windows: random train scenes, random starts.
 
     Keeps a pool of `cfg.pool` scenes and replaces one every `cfg.refresh` windows. Each
-    (rank, worker) draws from its own RNG stream and its own slice of the seed list.
+    (rank, worker) draws from its own RNG stream and its own slice of the seed list. A worker
+    yields whole batches (DataLoader over an IterableDataset), so the supporting grid side is
+    drawn once every `batch` samples and a batch stacks.
     """
 
     def __init__(self, cfg: DataConfig, seeds: np.ndarray, make: Callable[[int], Scene],
-                 rng_seed: int = 0, rank: int = 0, world: int = 1):
+                 rng_seed: int = 0, rank: int = 0, world: int = 1, batch: int = 1):
         super().__init__()
         if len(seeds) == 0:
             raise ValueError("no training seeds")
         self.cfg, self.seeds, self.make = cfg, np.asarray(seeds), make
         self.rng_seed, self.rank, self.world = int(rng_seed), int(rank), int(world)
+        self.batch = max(1, int(batch))
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         info = torch.utils.data.get_worker_info()
@@ -389,6 +398,7 @@ class WindowStream(torch.utils.data.IterableDataset):
 
         pool = [next_scene() for _ in range(max(1, self.cfg.pool))]
         drawn = 0
+        grid = draw_grid(self.cfg, rng)
         while True:
             j = int(rng.integers(len(pool)))
             sc = pool[j]
@@ -396,11 +406,14 @@ class WindowStream(torch.utils.data.IterableDataset):
                 sc = reverse_scene(sc)
             s = int(rng.integers(0, sc.num_frames - self.cfg.span() + 1))
             try:
-                yield make_chain(sc, s, self.cfg, rng) if self.cfg.chain > 1 else make_window(sc, s, self.cfg, rng)
+                yield (make_chain(sc, s, self.cfg, rng, grid=grid) if self.cfg.chain > 1
+                       else make_window(sc, s, self.cfg, rng, grid=grid))
             except ValueError:
                 pool[j] = next_scene()
                 continue
             drawn += 1
+            if drawn % self.batch == 0:
+                grid = draw_grid(self.cfg, rng)
             if drawn % max(1, self.cfg.refresh) == 0:
                 pool[int(rng.integers(len(pool)))] = next_scene()
 

@@ -520,7 +520,8 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
         model = nn.parallel.DistributedDataParallel(model, device_ids=[local] if dev.type == "cuda" else None)
 
     # the stream is seeded by the step we start from, so a resumed run sees fresh windows
-    ds = WindowStream(dcfg, train_seeds, make, rng_seed=tcfg.seed * 1_000_003 + step, rank=rank, world=world)
+    ds = WindowStream(dcfg, train_seeds, make, rng_seed=tcfg.seed * 1_000_003 + step, rank=rank, world=world,
+                      batch=tcfg.batch)
     loader = torch.utils.data.DataLoader(ds, batch_size=tcfg.batch, collate_fn=collate,
                                          num_workers=tcfg.workers, persistent_workers=tcfg.workers > 0)
     val_windows = fixed_windows(dcfg, val_seeds, make, per_scene=tcfg.val_per_scene) if main_proc and tcfg.val_every > 0 else []

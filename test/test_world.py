@@ -163,3 +163,18 @@ def test_make_chain_windows_share_queries_and_targets_chain():
     full = b["q_mask"].all(-1).all(0) & b["c_mask"].all(-1) & (b["c_ref"] == 0)   # scored everywhere
     assert full.sum() > 3
     np.testing.assert_allclose(chained[full].numpy(), b["c_lr"][full].numpy(), atol=1e-4)
+
+
+def test_stream_draws_one_grid_per_batch_so_batches_stack():
+    from model.data import WindowStream, collate, scene_factory, split_seeds
+
+    cfg = DataConfig(num_frames=16, num_queries=16, grid=4, grid_max=8, chain=2, stride=4, pool=2, scene_queries=48)
+    make = scene_factory(cfg)
+    it = iter(WindowStream(cfg, split_seeds("train", 8), make, rng_seed=3, batch=2))
+    sides = []
+    for _ in range(4):
+        pair = [next(it), next(it)]
+        b = collate(pair)                                              # same M within a batch
+        assert b["s_uv"].shape[:3] == (2, 2, pair[0]["s_uv"].shape[1]) and b["c_lr"].shape == (2, 16, 12)
+        sides.append(int(round(pair[0]["s_uv"].shape[1] ** 0.5)))
+    assert all(4 <= g <= 8 for g in sides)

@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--queries", type=_positive("--queries"), default=128, help="query tracks per window")
     p.add_argument("--grid", type=_positive("--grid"), default=16, help="supporting grid side per window")
     p.add_argument("--grid-max", type=int, default=0,
-                   help="> --grid: each window draws its grid side from [grid, grid-max] (needs --batch 1)")
+                   help="> --grid: each batch draws its grid side from [grid, grid-max]")
     p.add_argument("--world", default="varied", choices=("varied", "room"),
                    help="training world: varied (every image shape, frame rate, tracker-noise strength; default) "
                         "or room (256x256, 30 Hz, one tracker-noise setting)")
@@ -128,8 +128,6 @@ def run(args) -> int:
     if window > args.frames:
         raise SeuratError(f"--window {window} is longer than --frames {args.frames}")
     w = args.frames if window == 0 else window
-    if args.grid_max > args.grid and args.batch != 1:
-        raise SeuratError("--grid-max needs --batch 1 (windows of one batch share the grid size)")
     tokens = args.batch * args.chain * (args.queries + max(args.grid, args.grid_max) ** 2) * w
     if tokens > MAX_TOKENS:
         raise SeuratError(f"a step of {tokens} tokens (batch x tracks x frames) is over the limit {MAX_TOKENS}")

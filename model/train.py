@@ -599,6 +599,14 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
 # export of the shipped weights
 
 
+def _world_line(d: dict[str, Any]) -> str:
+    """What the training world varies, for the model card."""
+    if d.get("world", "room") == "varied":
+        return ("image sizes 1:1, 4:3, 16:9 and portrait, 10-60 Hz, 30-90 deg field of view, the tracker-noise "
+                "family: `SceneConfig.varied`")
+    return "256x256, 30 Hz, one tracker-noise setting"
+
+
 def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "") -> dict[str, Any]:
     """Copy a run's checkpoint (weights only) to `dest`/seurat.pt with config.json and MODEL_CARD.md."""
     run, dest = Path(run), Path(dest)
@@ -650,19 +658,22 @@ log-ratio estimate, and a sinusoidal encoding of the frame index inside the wind
 the image scale (positions scaled with it) and to where the window lies in the video (no absolute time input).
 
 ## Training data
-Synthetic world (`model/synth.py`, tracks-only path), TRAIN split seeds, scenes of {d.get('num_frames')} frames at
-256x256. Windows at random starts; {d.get('num_queries')} query tracks per window; supporting tracks re-chosen at each
-window start from the dense tracks, nearest to the centre of each cell of a G x G grid (G drawn per window from
-[{d.get('grid')}, {max(d.get('grid', 0), d.get('grid_max', 0))}]; inference uses 24). Inputs: with p={d.get('p_tracker')}
-the scene's simulated tracker output, else the ground-truth tracks plus jitter/drift/visibility-flip augmentation;
-occluded positions replaced by the last visible position (before the first visible frame: the first visible position).
-Time reversal: each scene is played backwards with probability {d.get('p_reverse', 0.0)}.
-Targets: true log depth ratio to the window's first frame (supports), and for queries to the query's first visible frame
-when it starts inside the window (what chaining does at inference).
+Synthetic world (`model/synth.py`, tracks-only path, world `{d.get('world', 'room')}`), TRAIN split seeds, scenes of
+{d.get('num_frames')} frames; camera families {', '.join(d.get('families') or ['all'])} ({_world_line(d)}).
+Samples of {d.get('chain', 1)} window(s) of W={m['window']} frames, S={d.get('stride', 4)} apart, at random starts, with the same
+{d.get('num_queries')} query tracks; supporting tracks re-chosen at each window start from the dense tracks, nearest to
+the centre of each cell of a G x G grid (G drawn per batch from [{d.get('grid')}, {max(d.get('grid', 0), d.get('grid_max', 0))}]).
+Inputs: with p={d.get('p_tracker')} the scene's simulated tracker output (its noise strengths drawn per scene), else the
+ground-truth tracks plus jitter/drift/visibility-flip augmentation; occluded positions replaced by the last visible
+position (before the first visible frame: the first visible position), as at inference. Frames where the simulated
+tracker has stuck a query to another surface are not scored. Time reversal: each scene is played backwards with
+probability {d.get('p_reverse', 0.0)}. Targets: true log depth ratio to the window's first frame (supports), and for
+queries to the query's first visible frame when it starts inside the window (what chaining does at inference).
 
 ## Optimisation
-Window-wise L1 on log ratios of queries and supports (Eq. 8), summed over iterations with weight
-{t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}).
+Window-wise L1 on log ratios of queries and supports (Eq. 8), plus {t.get('chain_weight', 0.0) if d.get('chain', 1) > 1 else 0}
+x L1 on the queries' log ratio chained over the sample's windows (Eq. 9; drift control), summed over iterations with
+weight {t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}).
 AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} warm-up steps then linear decay to 0
 (by steps or by the wall-time budget of {t.get('time_budget_s', 0) / 60:.0f} min, whichever ends first), grad clip
 {t.get('clip')}, batch {t.get('batch')}, bf16={t.get('bf16')}, {t.get('threads')} CPU thread(s).

@@ -181,8 +181,11 @@ def datatype_of(dtype: np.dtype) -> int:
 
 
 def make_cloud(factory: Any, header: Any, arrays: Mapping[str, np.ndarray] | np.ndarray, *,
-               is_dense: bool = True) -> Any:
+               is_dense: bool | None = None) -> Any:
     """A (height 1, width N) little-endian cloud.
+
+    `is_dense` (PointCloud2's "no invalid points"): by default true exactly when every
+    floating-point value of every point is finite.
 
     `arrays` is a dict name -> (N,) or (N, k) array (packed in order, point_step = sum of sizes), or
     a structured array whose field offsets and itemsize are kept as given (custom layouts, padding).
@@ -200,6 +203,9 @@ def make_cloud(factory: Any, header: Any, arrays: Mapping[str, np.ndarray] | np.
             raise MessageError(f"{WHAT}: field '{name}' has shape {dt.shape}; only (k,) sub-arrays are allowed")
         count = dt.shape[0] if dt.shape else 1
         fields.append(factory.point_field(name, offset, datatype_of(dt.base), count))
+    if is_dense is None:
+        is_dense = all(bool(np.isfinite(rec[name]).all()) for name in rec.dtype.names
+                       if rec.dtype.fields[name][0].base.kind == "f")
     le = _little_endian(rec)
     raw = np.ascontiguousarray(le).view(np.uint8).reshape(-1)
     n = int(rec.shape[0])

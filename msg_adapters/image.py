@@ -90,6 +90,8 @@ def image_to_gray(msg: Any, max_pixels: int | None = None) -> np.ndarray:
     enc, px = _raw(msg, max_pixels)
     if px.ndim == 2:
         return np.array(px)  # mono8: an owned copy (px may view the message's buffer)
+    if px.size == 0:
+        return np.zeros(px.shape[:2], np.uint8)  # an empty image (OpenCV refuses to convert it)
     import cv2  # 15x faster than the same weighted sum in numpy
 
     code = cv2.COLOR_BGR2GRAY if enc == "bgr8" else cv2.COLOR_RGB2GRAY

@@ -16,7 +16,9 @@ from __future__ import annotations
 import heapq
 import os
 import shutil
+import struct
 import tempfile
+import zlib
 from contextlib import suppress
 from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
@@ -99,7 +101,7 @@ class _McapSource(_Source):
 
         self.files = files
         self.handles = [open(f, "rb") for f in files]  # noqa: SIM115 - closed in close()
-        self.readers = [make_reader(h) for h in self.handles]
+        self.readers = [make_reader(h, validate_crcs=True) for h in self.handles]
         counts: dict[str, list] = {}
         for reader in self.readers:
             summary = reader.get_summary()
@@ -247,6 +249,41 @@ class BagReader:
         self.close()
 
 
+OP_CHUNK, OP_DATA_END, OP_FOOTER = 0x06, 0x0F, 0x02
+
+
+def fill_chunk_crcs(path: str | os.PathLike) -> int:
+    """Write the CRC-32 of every uncompressed chunk of an MCAP file in place (rosbags writes 0,
+    "not computed", so a reader could not notice corrupt payloads). Returns the chunks filled."""
+    filled = 0
+    with open(path, "r+b") as fh:
+        if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise SeuratError(f"{path}: not an MCAP file")
+        pos = len(MCAP_MAGIC)
+        while True:
+            fh.seek(pos)
+            head = fh.read(9)
+            if len(head) < 9:
+                break
+            op, length = head[0], struct.unpack("<Q", head[1:])[0]
+            body = pos + 9
+            if op == OP_CHUNK:
+                fixed = fh.read(28)                                   # start, end, uncompressed size, crc
+                usize = struct.unpack("<Q", fixed[16:24])[0]
+                clen = struct.unpack("<I", fh.read(4))[0]
+                compression = fh.read(clen)
+                rlen = struct.unpack("<Q", fh.read(8))[0]
+                if compression == b"" and rlen == usize:
+                    crc = zlib.crc32(fh.read(rlen))
+                    fh.seek(body + 24)
+                    fh.write(struct.pack("<I", crc))
+                    filled += 1
+            elif op in (OP_DATA_END, OP_FOOTER):
+                break
+            pos = body + length
+    return filled
+
+
 def _is_bag(path: Path, single_file: bool) -> bool:
     """Whether an existing OUT may be replaced: only a bag of the same kind (never an arbitrary folder)."""
     if single_file:
@@ -345,6 +382,8 @@ class BagWriter:
         try:
             self._writer.close()
             bagdir = self._tmpdir / self.out.stem
+            for f in bagdir.glob("*.mcap"):
+                fill_chunk_crcs(f)
             src = next(bagdir.glob("*.mcap")) if self.single_file else bagdir
             if self.out.exists() or self.out.is_symlink():
                 if self.out.is_dir():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from typing import Sequence
 
@@ -55,6 +56,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "_missing", False):
         print(f"seurat {args.command}: error: not available in this build", file=sys.stderr)
         return 2
+    old = _terminate_as_exception()
     try:
         return int(_load(args.command).run(args) or 0)
     except SeuratError as exc:
@@ -63,6 +65,26 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"seurat {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"seurat {args.command}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that every `with` block cleans up (no half-written OUT)."""
+
+
+def _terminate_as_exception():
+    def on_term(signum, frame):
+        raise Terminated()
+
+    try:
+        return signal.signal(signal.SIGTERM, on_term)
+    except ValueError:  # not the main thread: leave signals alone
+        return None
 
 
 if __name__ == "__main__":

@@ -55,6 +55,10 @@ class NodeParams:
     queue_size: int
     use_image_support: bool
     diagnostics_period: float
+    sync_slop: float
+    flush_after: float
+    diagnostics_window: float
+    stale_after: float
 
 
 # name -> (default, description, (lo, hi) | choices | None)
@@ -82,7 +86,18 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "queue_size": (16, "frames queued for the model; beyond, the oldest are dropped", (1, 4096)),
     "use_image_support": (True, "track a supporting grid on `image` when `support_tracks` is not published", None),
     "diagnostics_period": (1.0, "seconds between /diagnostics messages", (0.05, 60.0)),
+    "sync_slop": (0.0, "seconds within which `depth` and `image` are matched to a frame's stamp (0: exact)",
+                  (0.0, 1.0)),
+    "flush_after": (1.0, "seconds without input after which the frames still waiting are published (the "
+                         "stream ends there; the next frame starts a new chain); 0: never", (0.0, 3600.0)),
+    "diagnostics_window": (5.0, "seconds of the sliding window that /diagnostics levels and rates come from",
+                           (0.5, 600.0)),
+    "stale_after": (3.0, "/diagnostics is ERROR when input stops for this many seconds once it has started",
+                    (0.1, 3600.0)),
 }
+#: parameters every node has, or that rclpy's QoS overrides use
+ALWAYS_ALLOWED = ("use_sim_time", "start_type_description_service")
+ALLOWED_PREFIXES = ("qos_overrides.",)
 
 
 def _descriptor(name: str, default: Any, text: str, spec: Any) -> Any:
@@ -104,8 +119,22 @@ def declare_parameters(node: Any) -> NodeParams:
     """Declare every parameter (descriptions, ranges) and read them; StartupError on a bad value."""
     from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 
+    import difflib
+
+    from rclpy.parameter import Parameter
+
+    overrides = getattr(node, "_parameter_overrides", {})
+    for name in sorted(overrides):
+        if name in PARAMETERS or name in ALWAYS_ALLOWED or name.startswith(ALLOWED_PREFIXES):
+            continue
+        near = difflib.get_close_matches(name, list(PARAMETERS), n=1)
+        raise StartupError(f"unknown parameter '{name}'" + (f" (did you mean '{near[0]}'?)" if near else
+                                                            f" (known: {', '.join(PARAMETERS)})"))
     values: dict[str, Any] = {}
     for name, (default, text, spec) in PARAMETERS.items():
+        given = overrides.get(name)
+        if isinstance(default, float) and given is not None and type(given.value) is int:
+            overrides[name] = Parameter(name, value=float(given.value))  # `:=2` for a float parameter
         try:
             p = node.declare_parameter(name, default, _descriptor(name, default, text, spec))
         except InvalidParameterTypeException as exc:
@@ -179,12 +208,16 @@ class LifterNode:
         self.params = params
         self._factory = ma.rclpy_factory()
         self._ma = ma
-        self._last_depth = -1.0
+        from seurat_ros.diagnostics import DiagnosticsTask
+
         cfg = PipelineConfig(window=params.window, stride=params.stride, support_grid=params.support_grid,
                              max_tracks=params.max_tracks, max_pending=params.max_pending,
                              queue_size=params.queue_size, use_image_support=params.use_image_support,
-                             blocking=False)
-        self.pipeline = LifterPipeline(make_lifter(), cfg, self._on_output, self._log, lifter_factory=make_lifter)
+                             blocking=False, sync_slop=params.sync_slop)
+        self.pipeline = LifterPipeline(make_lifter(), cfg, self._on_output, self._log, lifter_factory=make_lifter,
+                                       expected_topics=self._published_topics)
+        self.health = DiagnosticsTask(params.diagnostics_window, params.stale_after)
+        self.hardware_id = ""
         out_qos = QoSProfile(depth=max(50, 4 * params.window), reliability=ReliabilityPolicy.RELIABLE)
         self.pub_ratios = node.create_publisher(PointCloud2, "depth_ratios", out_qos)
         self.pub_points = node.create_publisher(PointCloud2, "points", out_qos)
@@ -192,19 +225,47 @@ class LifterNode:
         qos = _qos(params)
         types = {"camera_info": CameraInfo, "tracks": PointCloud2, "support_tracks": PointCloud2, "image": Image,
                  "depth": Image}
-        self.subs = [node.create_subscription(t, name, self._callback(name), qos) for name, t in types.items()]
+        self.subs = {name: node.create_subscription(t, name, self._callback(name), qos) for name, t in types.items()}
         self.timer = node.create_timer(params.diagnostics_period, self.publish_diagnostics)
+        self.flush_timer = None
+        if params.flush_after > 0:
+            self.flush_timer = node.create_timer(min(0.1, params.flush_after / 4), self._flush_if_idle)
+
+    def _published_topics(self) -> list[str]:
+        """Input topics that have a publisher now (the first frame waits for each to deliver once)."""
+        out = []
+        for name, sub in self.subs.items():
+            try:
+                if self.node.count_publishers(sub.topic_name) > 0:
+                    out.append(name)
+            except Exception:  # noqa: BLE001 - a graph query must not stop a frame
+                pass
+        return out
+
+    def _flush_if_idle(self) -> None:
+        if self.pipeline.flush_idle(self.params.flush_after):
+            self._log("info", f"no input for {self.params.flush_after:g} s: the frames still waiting are published")
 
     def _callback(self, topic: str):
         def cb(msg: Any) -> None:
-            if topic == "depth":
-                self._last_depth = time.monotonic()
+            if topic == "camera_info":
+                fid = getattr(getattr(msg, "header", None), "frame_id", "")
+                if isinstance(fid, str) and fid:
+                    self.hardware_id = fid[:256]
             self.pipeline.on_message(topic, msg)
         return cb
 
     def _log(self, level: str, text: str) -> None:
+        # one call site per severity: rclpy remembers each call site's severity and raises if it changes
         lg = self.node.get_logger()
-        {"debug": lg.debug, "info": lg.info, "warn": lg.warning, "error": lg.error}.get(level, lg.info)(text)
+        if level == "error":
+            lg.error(text)
+        elif level == "warn":
+            lg.warning(text)
+        elif level == "debug":
+            lg.debug(text)
+        else:
+            lg.info(text)
 
     def _on_output(self, out: Any, frame_id: str) -> None:
         header = self._factory.header(int(out.stamp_ns), frame_id)
@@ -217,15 +278,21 @@ class LifterNode:
         from seurat_ros.diagnostics import diagnostic_array
 
         stamp = self.node.get_clock().now().to_msg()
-        self.pub_diag.publish(diagnostic_array(self.pipeline.stats(), stamp, name=f"{self.node.get_fully_qualified_name()}: lifter"))
+        stats = self.pipeline.stats()
+        name = f"{self.node.get_fully_qualified_name()}: lifter"
+        self.pub_diag.publish(diagnostic_array(stats, stamp, name=name, health=self.health.update(stats),
+                                               hardware_id=self.hardware_id or f"camera of {name}"))
 
     def shutdown(self) -> str:
         """Flush the pipeline, publish what it yields, and return a one-line summary."""
         from rclpy.duration import Duration
 
-        for s in self.subs:
+        for s in self.subs.values():
             self.node.destroy_subscription(s)
-        self.subs = []
+        self.subs = {}
+        if self.flush_timer is not None:
+            self.node.destroy_timer(self.flush_timer)
+            self.flush_timer = None
         t0 = time.monotonic()
         report = self.pipeline.close(flush=True, timeout=60.0)
         for pub in (self.pub_ratios, self.pub_points):
@@ -235,9 +302,19 @@ class LifterNode:
                 pass
         self.publish_diagnostics()
         st = self.pipeline.stats()
+        u = st.skipped_by_unit()
         return (f"frames in {st.frames_in}, out {st.frames_out} ({report.flushed} flushed in "
-                f"{time.monotonic() - t0:.2f} s), dropped {st.dropped_work}, skipped {st.skipped_total}, "
-                f"not output {report.pending_dropped}")
+                f"{time.monotonic() - t0:.2f} s), lost {u['frames_lost']} (dropped {st.dropped_work}), "
+                f"skipped {u['messages']} messages and {u['points']} points, not output {report.pending_dropped}")
+
+
+def _first_line(exc: BaseException) -> str:
+    """One line of an rcl error: its text without rcl's source locations (', at /path/file.c:123')."""
+    import re
+
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    text = re.sub(r", at [^,]*\.c:\d+", "", text)
+    return text.replace("Failed to parse ROS arguments: ", "")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -250,7 +327,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ImportError as exc:
         print(f"lifter: error: rclpy is not available ({exc})", file=sys.stderr)
         return 1
-    extra = remove_ros_args(argv)[1:]
+    try:
+        extra = remove_ros_args(argv)[1:]
+    except Exception as exc:  # noqa: BLE001 - malformed --ros-args (a -p without value, a bad params file)
+        print(f"lifter: error: bad --ros-args: {_first_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_PARAMETER
     if extra:
         print(f"lifter: error: unexpected argument '{extra[0]}' (parameters go after --ros-args -p NAME:=VALUE)",
               file=sys.stderr)
@@ -264,13 +345,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
-        print(f"lifter: error: cannot start ROS: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
-              file=sys.stderr)
+        print(f"lifter: error: cannot start ROS: {_first_line(exc)}", file=sys.stderr)
         return EXIT_BAD_PARAMETER
     node = None
     shell = None
     try:
-        node = rclpy.create_node(NODE_NAME)
+        try:
+            node = rclpy.create_node(NODE_NAME)
+        except Exception as exc:  # noqa: BLE001 - e.g. a parameter file rcl could not apply
+            raise StartupError(f"cannot create the node: {_first_line(exc)}") from None
         params = declare_parameters(node)
         make_lifter = build_lifter(params)
         shell = LifterNode(node, params, make_lifter)

@@ -5,31 +5,26 @@ messages --on_message(topic, msg)--> convert (msg_adapters) --> FrameSync (by he
   --> worker thread: supporting tracks (support_tracks | LK on image | query fallback)
       --> StreamingLifter.push --> on_output(FrameOutput, frame_id), each frame once, in order.
 
-Synchronisation. Each input message is keyed by its `header.stamp`. `tracks` and `camera_info` are
-required; an optional topic (`support_tracks`, `image`, `depth`) is *in use* once it has been
-received within the last `max_pending` frames. A frame is released once, for every topic in
-use, its message is there or that topic has already delivered a newer stamp (one publisher per
-topic delivers in order, so the message will not come). Until the first release, a frame also
-waits for a newer stamp on any topic, so that the first frame learns which topics are in use.
-At most `max_pending` incomplete frames are held: beyond that, the oldest is released with what
-it has (or dropped, counted, when it lacks tracks or camera_info). A message older than the last
-released frame is counted and skipped (`duplicate_stamp` / `out_of_order_stamp`).
+Synchronisation (`seurat_ros.sync.FrameSync`, see its docstring): a frame is the `tracks` message
+of one stamp; `support_tracks` is matched exactly, `depth` and `image` within `sync_slop` seconds,
+`camera_info` exactly or from the cache (the latest applies to later frames). An optional topic
+that starts late, pauses or lags by a few frames is waited for again as soon as it delivers; a
+stream that goes back in time restarts with every frame of its new pass kept.
 
 Worker. In `blocking` mode (replay) the producer waits for queue room: nothing is dropped and
 the result is deterministic. Otherwise, when the queue is full, the oldest queued frame is
 dropped, the chain restarts at the next window (`StreamingLifter.reset_chain()`), and both are
-counted. With `inline` (replay) there is no worker thread: each released frame is processed in
+counted. A message whose conversion fails in any way is a counted skip. With `inline` (replay) there is no worker thread: each released frame is processed in
 the caller's thread before `on_message` returns, so reading the input and the model's CPU threads
 take turns instead of competing for the cores. Nothing in here raises into the caller: every bad
 input is logged (throttled) and counted in `stats()`.
 """
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
 import numpy as np
@@ -39,14 +34,14 @@ from seurat_ros import diagnostics as dg
 from seurat_ros.lk_support import LKSupportTracker, inside_image
 from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
-REQUIRED_TOPICS: tuple[str, ...] = ("tracks", "camera_info")
-OPTIONAL_TOPICS: tuple[str, ...] = ("support_tracks", "image", "depth")
-INPUT_TOPICS: tuple[str, ...] = REQUIRED_TOPICS + OPTIONAL_TOPICS
+from seurat_ros.sync import (  # noqa: F401 - re-exported: the synchroniser's names used to live here
+    INPUT_TOPICS, OPTIONAL_TOPICS, REQUIRED_TOPICS, RESTART_AFTER, FrameSync, Slot,
+)
 
 MAX_SUPPORT_TRACKS = 1 << 16
 MAX_IMAGE_PIXELS = 1 << 26  # 8192 x 8192
+MAX_IMAGE_SIDE = 1 << 16    # the lifter's limit (model.windows.validate_frame)
 RESOLUTION_SETTLE = 30      # frames of a new camera_info resolution before it is adopted
-RESTART_AFTER = 5           # consecutive `tracks` frames older than the last one: the stream restarted
 
 
 class Lifter(Protocol):
@@ -69,6 +64,7 @@ class PipelineConfig:
     blocking: bool = False            # replay: the producer waits, nothing is dropped
     inline: bool = False              # replay: each frame is processed in the caller's thread (no worker)
     log_period_s: float = 5.0         # throttle of repeated warnings (per reason)
+    sync_slop: float = 0.0            # seconds: depth / image matched to a frame within this (0: exact)
 
     def validate(self) -> None:
         """ValueError with a one-line reason for an unusable configuration."""
@@ -79,6 +75,7 @@ class PipelineConfig:
             (1 <= self.max_tracks <= 1 << 20, f"max_tracks={self.max_tracks} must be in 1..1048576"),
             (1 <= self.max_pending <= 1024, f"max_pending={self.max_pending} must be in 1..1024"),
             (1 <= self.queue_size <= 4096, f"queue_size={self.queue_size} must be in 1..4096"),
+            (0.0 <= self.sync_slop <= 1.0, f"sync_slop={self.sync_slop} must be in 0..1 seconds"),
         ]
         for ok, why in checks:
             if not ok:
@@ -89,102 +86,6 @@ class PipelineConfig:
 class CloseReport:
     flushed: int = 0          # frames output by the final flush
     pending_dropped: int = 0  # frames that were pending and not output (close(flush=False) or incomplete)
-
-
-# ------------------------------------------------------------------------------------------ sync
-
-@dataclass
-class _Slot:
-    stamp: int
-    arrival: float                                    # monotonic time of its first message
-    parts: dict[str, Any] = field(default_factory=dict)
-    seen: set[str] = field(default_factory=set)       # topics that delivered (also malformed ones)
-
-
-class FrameSync:
-    """Stamp-keyed synchroniser (not thread-safe; the pipeline holds its lock).
-
-    `add(topic, stamp, payload)` returns (status, released slots in stamp order) where status is
-    "ok", "duplicate" or "out_of_order"; payload None records a malformed message (the topic
-    delivered that stamp, but there is nothing to use). Released slots that lack a required
-    topic are returned in `dropped`.
-    """
-
-    def __init__(self, max_pending: int = 8, required: tuple[str, ...] = REQUIRED_TOPICS) -> None:
-        self.max_pending = int(max_pending)
-        self.required = tuple(required)
-        self.pending: dict[int, _Slot] = {}
-        self.last_released: int | None = None
-        self._recent: deque[int] = deque(maxlen=256)   # recently released stamps
-        self._recent_set: set[int] = set()
-        self.max_stamp: dict[str, int] = {}             # per topic, newest stamp delivered
-        self._last_seen_index: dict[str, int] = {}      # per topic, stamp counter when last delivered
-        self._stamp_index = 0                           # distinct stamps created so far
-        self.released_any = False
-        self._back_streak = 0                           # consecutive advancing `tracks` stamps older than released
-        self._back_last: int | None = None
-
-    def restart(self) -> list[_Slot]:
-        """Forget the stream (stamps jumped back, e.g. a looping bag); returns the pending slots dropped."""
-        dropped = [self.pending[k] for k in sorted(self.pending)]
-        self.__init__(self.max_pending, self.required)
-        return dropped
-
-    def in_use(self) -> tuple[str, ...]:
-        opt = tuple(t for t, i in self._last_seen_index.items()
-                    if t not in self.required and self._stamp_index - i <= self.max_pending)
-        return self.required + opt
-
-    def add(self, topic: str, stamp: int, payload: Any, now: float) -> tuple[str, list[_Slot], list[_Slot]]:
-        if self.last_released is not None and stamp <= self.last_released:
-            status = "duplicate" if stamp in self._recent_set else "out_of_order"
-            if topic == "tracks":
-                # old stamps that keep advancing: a new pass of the stream (a looping bag, a restarted camera)
-                advancing = self._back_last is not None and stamp > self._back_last
-                self._back_streak = self._back_streak + 1 if advancing else 1
-                self._back_last = stamp
-                if self._back_streak >= RESTART_AFTER:
-                    status = "restart"
-            return status, [], []
-        if topic == "tracks":
-            self._back_streak, self._back_last = 0, None
-        slot = self.pending.get(stamp)
-        if slot is None:
-            slot = self.pending[stamp] = _Slot(stamp, now)
-            self._stamp_index += 1
-        elif topic in slot.seen:
-            return "duplicate", [], []
-        slot.seen.add(topic)
-        if payload is not None:
-            slot.parts[topic] = payload
-        self.max_stamp[topic] = max(stamp, self.max_stamp.get(topic, stamp))
-        self._last_seen_index[topic] = self._stamp_index
-        released, dropped = self.release()
-        return "ok", released, dropped
-
-    def _settled(self, slot: _Slot, topics: tuple[str, ...]) -> bool:
-        return all(t in slot.seen or self.max_stamp.get(t, -math.inf) > slot.stamp for t in topics)
-
-    def release(self, everything: bool = False) -> tuple[list[_Slot], list[_Slot]]:
-        released: list[_Slot] = []
-        dropped: list[_Slot] = []
-        while self.pending:
-            stamp = min(self.pending)
-            slot = self.pending[stamp]
-            newest = max(self.pending) > stamp or any(s > stamp for s in self.max_stamp.values())
-            ready = self._settled(slot, self.in_use()) and (self.released_any or newest)
-            if not (ready or everything or len(self.pending) > self.max_pending):
-                break
-            del self.pending[stamp]
-            self.last_released = stamp
-            self._recent.append(stamp)
-            self._recent_set = set(self._recent)
-            if all(t in slot.parts for t in self.required):
-                self.released_any = True
-                released.append(slot)
-            else:
-                dropped.append(slot)
-        return released, dropped
 
 
 # ------------------------------------------------------------------------------------ assembly
@@ -239,28 +140,43 @@ def _stderr_log(level: str, text: str) -> None:
     print(f"[{level}] {text}", file=sys.stderr)
 
 
+def _safe_log(log: Callable[[str, str], None]) -> Callable[[str, str], None]:
+    """`log` that never raises: a failing logger must not take the worker or a callback down with it."""
+    def call(level: str, text: str) -> None:
+        try:
+            log(level, text)
+        except Exception as exc:  # noqa: BLE001
+            try:
+                _stderr_log(level, f"{text} (logger failed: {type(exc).__name__}: {exc})")
+            except Exception:  # noqa: BLE001
+                pass
+    return call
+
+
 class LifterPipeline:
     """Frame synchronisation, validation, supporting tracks and the model worker.
 
     `lifter` is a `StreamingLifter` (anything with push / flush / reset_chain); `on_output(out,
     frame_id)` is called from the worker thread (inline: the caller's) with each final
     `FrameOutput`, once, in stamp order, and `frame_id` of that frame's camera_info.
-    `log(level, text)` with level in debug / info / warn / error.
+    `log(level, text)` with level in debug / info / warn / error. `expected_topics()`: the input
+    topics that have a publisher (node) or messages (replay); the first frame waits for them.
     """
 
     def __init__(self, lifter: Lifter, config: PipelineConfig,
                  on_output: Callable[[Any, str], None],
                  log: Callable[[str, str], None] = _stderr_log,
-                 lifter_factory: Callable[[], Lifter] | None = None) -> None:
+                 lifter_factory: Callable[[], Lifter] | None = None,
+                 expected_topics: Callable[[], Any] | None = None) -> None:
         config.validate()
         self.config = config
         self.lifter = lifter
         self.lifter_factory = lifter_factory
         self.on_output = on_output
-        self._log = log
-        self._warn = _Throttle(log, config.log_period_s)
+        self._log = _safe_log(log)
+        self._warn = _Throttle(self._log, config.log_period_s)
         self.counters = dg.PipelineCounters()
-        self._sync = FrameSync(config.max_pending)
+        self._sync = self._new_sync(expected_topics)
         self._sync_lock = threading.Lock()
         self._resolution: tuple[int, int] | None = None      # (height, width) fixed by the first frame
         self._res_candidate: tuple[int, int] | None = None
@@ -271,6 +187,7 @@ class LifterPipeline:
         self._closed = False
         self._chain_broken = False
         self._busy = False
+        self._stream_open = False                              # frames given to the lifter since its last flush
         self._lk = LKSupportTracker(config.support_grid, config.window, config.stride)
         self._meta: dict[int, tuple[float, str]] = {}          # stamp -> (arrival, frame_id), frames inside the lifter
         self._last_out: int | None = None
@@ -280,6 +197,20 @@ class LifterPipeline:
         if not config.inline:
             self._worker = threading.Thread(target=self._run, name="seurat-lifter-worker", daemon=True)
             self._worker.start()
+
+    def _new_sync(self, expected: Callable[[], Any] | None) -> FrameSync:
+        return FrameSync(self.config.max_pending, slop_ns=round(self.config.sync_slop * 1e9),
+                         skip=self._sync_skip, expected=expected)
+
+    def _sync_skip(self, reason: str, topic: str, stamp: int) -> None:
+        self.counters.skip(reason)
+        what = {dg.SKIP_DUPLICATE: "duplicate stamp, skipped",
+                dg.SKIP_OUT_OF_ORDER: "older than the last frame, skipped",
+                dg.SKIP_STAMP_JUMP: "far ahead of the stream and never confirmed, skipped"}.get(reason)
+        if what is None:
+            what = ("came after its frame was released (waited for from now on)" if reason.startswith("late_")
+                    else "matched no frame, skipped")
+        self._warn("warn", reason, f"{topic}: stamp {stamp} {what}")
 
     # ------------------------------------------------------------------------------ input side
     def on_message(self, topic: str, msg: Any) -> None:
@@ -293,32 +224,56 @@ class LifterPipeline:
         try:
             stamp = ma.stamp_to_ns(msg.header.stamp)
             frame_id = str(msg.header.frame_id)
-        except (ma.MessageError, AttributeError, TypeError, ValueError) as exc:
+        except Exception as exc:  # noqa: BLE001 - whatever the message is, it is a counted skip
             self._bad(topic, f"{topic}: no usable header ({exc})")
             return
         payload = self._convert(topic, msg, frame_id)
         with self._sync_lock:
-            status, released, dropped = self._sync.add(topic, stamp, payload, time.monotonic())
-            if status == "restart":
-                self._restart_stream(stamp)
-                status, released, dropped = self._sync.add(topic, stamp, payload, time.monotonic())
+            self._add(topic, stamp, payload, time.monotonic())
             self.counters.set("pending_frames", len(self._sync.pending))
-            self._dispatch(released, dropped)
-        if status == "duplicate":
-            self.counters.skip(dg.SKIP_DUPLICATE)
-            self._warn("warn", dg.SKIP_DUPLICATE, f"{topic}: duplicate stamp {stamp} skipped")
-        elif status == "out_of_order":
-            self.counters.skip(dg.SKIP_OUT_OF_ORDER)
-            self._warn("warn", dg.SKIP_OUT_OF_ORDER, f"{topic}: stamp {stamp} is older than the last frame, skipped")
 
-    def _restart_stream(self, stamp: int) -> None:
-        """Stamps jumped back for good: finish the old stream, start a new one (caller holds the sync lock)."""
-        stale = self._sync.restart()
-        self.counters.skip(dg.SKIP_INCOMPLETE, len(stale))
+    def _add(self, topic: str, stamp: int, payload: Any, now: float) -> None:
+        """One message into the synchroniser (caller holds the sync lock)."""
+        status, released, dropped = self._sync.add(topic, stamp, payload, now)
+        if status == "restart":
+            held = self._restart_stream(stamp)
+            for m in held:  # the new pass's first messages, counted as old so far: they count now
+                if m.counted:
+                    self.counters.skip(m.counted, -1)
+                status, released, dropped = self._sync.add(m.topic, m.stamp, m.payload, m.now)
+                self._dispatch(released, dropped)
+            return
+        self._dispatch(released, dropped)
+
+    def _restart_stream(self, stamp: int) -> list:
+        """Stamps went back for good: finish the old stream (its pending frames are output), start a
+        new one; returns the held messages of the new pass (caller holds the sync lock)."""
+        released, dropped = self._sync.release(everything=True)
+        self._dispatch(released, dropped)
+        held = self._sync.restart()
         self.counters.add("stream_restarts")
-        self._log("warn", f"stamps jumped back to {stamp} for {RESTART_AFTER} frames: the stream restarts "
-                  f"({len(stale)} pending frames dropped)")
+        self._log("warn", f"tracks stamps went back to {stamp}: the stream restarts (a new pass of a looping "
+                  f"bag or a restarted camera); its {sum(m.topic == 'tracks' for m in held)} frames so far are kept")
+        self._resolution, self._res_candidate, self._res_streak = None, None, 0
         self._enqueue(_RESTART)
+        return held
+
+    def flush_idle(self, idle_s: float) -> bool:
+        """End of stream after `idle_s` seconds without input: publish the frames still waiting (pending
+        in the synchroniser or inside the lifter). True when something was flushed. The next frame
+        starts a new chain."""
+        last = self.counters.last_input()
+        if self._closing or last is None or time.monotonic() - last < idle_s:
+            return False
+        with self._sync_lock:
+            if not self._sync.pending and not self._stream_open:
+                return False
+            released, dropped = self._sync.release(everything=True)
+            self._dispatch(released, dropped)
+            self.counters.set("pending_frames", 0)
+            self.counters.add("idle_flushes")
+            self._enqueue(_END)
+        return True
 
     def _bad(self, topic: str, text: str) -> None:
         reason = dg.SKIP_MALFORMED.format(topic=topic)
@@ -326,7 +281,7 @@ class LifterPipeline:
         self._warn("warn", reason, text)
 
     def _convert(self, topic: str, msg: Any, frame_id: str) -> Any:
-        """Payload of a message, or None (counted) when it is malformed."""
+        """Payload of a message, or None (counted) when it is malformed in any way."""
         try:
             if topic == "tracks":
                 n = int(getattr(msg, "width", 0) or 0) * int(getattr(msg, "height", 0) or 0)
@@ -339,18 +294,22 @@ class LifterPipeline:
             if topic == "support_tracks":
                 return ma.read_tracks(msg, max_points=MAX_SUPPORT_TRACKS)
             if topic == "camera_info":
-                return (ma.camera_info_to_intrinsics(msg), frame_id)
+                intr = ma.camera_info_to_intrinsics(msg)
+                if max(intr.width, intr.height) > MAX_IMAGE_SIDE or intr.width * intr.height > MAX_IMAGE_PIXELS:
+                    raise ma.MessageError(f"CameraInfo: {intr.width}x{intr.height} is out of range (sides up to "
+                                          f"{MAX_IMAGE_SIDE}, at most {MAX_IMAGE_PIXELS} pixels)")
+                return (intr, frame_id)
             if topic == "image":
                 if not self.config.use_image_support:
                     return _Unused()
                 return ma.image_to_gray(msg, max_pixels=MAX_IMAGE_PIXELS)
             if topic == "depth":
                 return ma.depth_image_to_metres(msg, max_pixels=MAX_IMAGE_PIXELS)
-        except (ma.MessageError, TypeError, ValueError, AttributeError, OverflowError) as exc:
-            self._bad(topic, f"{topic}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - every conversion error (cv2, numpy, ...) is a counted skip
+            self._bad(topic, f"{topic}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}")
         return None
 
-    def _dispatch(self, released: list[_Slot], dropped: list[_Slot]) -> None:
+    def _dispatch(self, released: list[Slot], dropped: list[Slot]) -> None:
         for slot in dropped:
             self.counters.skip(dg.SKIP_INCOMPLETE)
             missing = [t for t in REQUIRED_TOPICS if t not in slot.parts]
@@ -358,19 +317,38 @@ class LifterPipeline:
         in_use = self._sync.in_use()
         for slot in released:
             for t in in_use:
-                if t not in slot.seen:
+                if t not in slot.seen and t != "camera_info":
                     reason = dg.SKIP_LATE_OPTIONAL.format(topic=t)
                     self.counters.skip(reason)
                     self._warn("warn", reason, f"frame {slot.stamp} went on without {t}")
+            if slot.cached_camera_info:
+                self.counters.event(dg.EVENT_CAMERA_INFO_CACHED)
+            for t, matched in slot.match.items():
+                if matched != slot.stamp:
+                    self.counters.event(dg.EVENT_SLOP_MATCH.format(topic=t))
             work = self._assemble(slot)
             if work is not None:
                 self._enqueue(work)
 
-    def _assemble(self, slot: _Slot) -> _Work | None:
+    @staticmethod
+    def _confirmed_by_images(slot: Slot, hw: tuple[int, int]) -> bool:
+        """The frame's depth or image has size `hw` (and none has another size)."""
+        sizes = [a.shape[:2] for a in (slot.parts.get("depth"), slot.parts.get("image"))
+                 if isinstance(a, np.ndarray)]
+        return bool(sizes) and all(tuple(sz) == hw for sz in sizes)
+
+    def _assemble(self, slot: Slot) -> _Work | None:
         intr, frame_id = slot.parts["camera_info"]
         h, w = int(intr.height), int(intr.width)
         if self._resolution is None:
             self._resolution = (h, w)
+        elif self._resolution != (h, w) and self._confirmed_by_images(slot, (h, w)):
+            # the frame's own image / depth have the new size: a new camera mode, adopted at once
+            self._log("warn", f"camera_info: resolution changed from {self._resolution[1]}x{self._resolution[0]} "
+                      f"to {w}x{h}, as the frame's images: adopted, chaining restarts")
+            self._resolution, self._res_streak, self._res_candidate = (h, w), 0, None
+            with self._cond:
+                self._chain_broken = True
         elif self._resolution != (h, w):
             # a changed resolution is skipped; one that persists for RESOLUTION_SETTLE frames is a
             # new camera mode: it is adopted and the chain restarts
@@ -415,11 +393,15 @@ class LifterPipeline:
             self._warn("warn", dg.SKIP_DEPTH_SIZE, f"depth: {depth.shape[1]}x{depth.shape[0]} differs from "
                        f"camera_info {w}x{h}, ignored")
             depth = None
+        for topic, used in (("support_tracks", support), ("image", gray), ("depth", depth)):
+            if used is not None:
+                self.counters.used(topic)
         return _Work(slot.stamp, slot.arrival, frame_id, intr.K, h, w, ids, uv, vis, support, gray, depth)
 
-    def _enqueue(self, work: _Work) -> None:
+    def _enqueue(self, work: Any) -> None:
+        self._stream_open = not isinstance(work, _Marker)
         if self._worker is None:  # inline: the caller's thread does the work now (nothing queues up)
-            if work is not _RESTART:
+            if not isinstance(work, _Marker):
                 self.counters.add("frames_in")
             with self._cond:
                 reset, self._chain_broken = self._chain_broken, False
@@ -430,7 +412,7 @@ class LifterPipeline:
                 while len(self._queue) >= self.config.queue_size and not self._closed:
                     self._cond.wait(0.1)
             elif len(self._queue) >= self.config.queue_size:
-                victim = next((w for w in self._queue if w is not _RESTART), None)
+                victim = next((w for w in self._queue if not isinstance(w, _Marker)), None)
                 if victim is not None:
                     self._queue.remove(victim)
                     self._chain_broken = True
@@ -438,7 +420,7 @@ class LifterPipeline:
                     self._warn("warn", "dropped_work", "the model falls behind: oldest queued frame dropped, "
                                "chaining restarts at the next window")
             self._queue.append(work)
-            if work is not _RESTART:
+            if not isinstance(work, _Marker):
                 self.counters.add("frames_in")
             self.counters.set("queue_depth", len(self._queue))
             self._cond.notify_all()
@@ -466,7 +448,7 @@ class LifterPipeline:
     def _handle(self, work: Any, reset: bool) -> None:
         """One queue item (a frame or the restart marker); never raises."""
         try:
-            if work is _RESTART:
+            if isinstance(work, _Marker):
                 self._new_lifter()
                 return
             if reset:
@@ -474,7 +456,7 @@ class LifterPipeline:
             self._process(work)
         except Exception as exc:  # noqa: BLE001 - the worker must survive anything
             self.counters.skip(dg.SKIP_WORKER_ERROR)
-            at = f"frame {work.stamp}" if work is not _RESTART else "a stream restart"
+            at = work.why if isinstance(work, _Marker) else f"frame {work.stamp}"
             self._warn("error", dg.SKIP_WORKER_ERROR, f"model step failed at {at}: "
                        f"{type(exc).__name__}: {exc}; chaining restarts")
             self._safe_reset()
@@ -590,7 +572,7 @@ class LifterPipeline:
             self.counters.set("pending_frames", 0)
         with self._cond:
             if not flush:
-                report.pending_dropped += sum(1 for w in self._queue if w is not _RESTART)
+                report.pending_dropped += sum(1 for w in self._queue if not isinstance(w, _Marker))
                 self._queue.clear()
             self._closing = True
             self._cond.notify_all()
@@ -617,4 +599,12 @@ class _Unused:
     """Marker payload: the topic arrived but is not used (image with use_image_support off)."""
 
 
-_RESTART = object()  # work-queue marker: the stream restarted (stamps jumped back)
+class _Marker:
+    """Work-queue marker: the lifter's stream ends here (its frames are output) and a fresh one begins."""
+
+    def __init__(self, why: str) -> None:
+        self.why = why
+
+
+_RESTART = _Marker("a stream restart")     # stamps went back (a looping bag, a restarted camera)
+_END = _Marker("an end of stream")         # no input for flush_after seconds

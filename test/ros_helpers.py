@@ -167,6 +167,7 @@ class Received:
     frame_ids: dict[int, str] = field(default_factory=dict)
     counts: dict[int, int] = field(default_factory=dict)   # stamp -> times received
     times: dict[int, float] = field(default_factory=dict)  # stamp -> monotonic receive time
+    dense: dict[int, bool] = field(default_factory=dict)   # stamp -> is_dense of the last message
 
 
 class Graph:
@@ -214,6 +215,7 @@ class Graph:
                 rec.arrays[stamp] = ma.cloud_to_array(msg)
                 rec.frame_ids[stamp] = msg.header.frame_id
                 rec.times.setdefault(stamp, time.monotonic())
+                rec.dense[stamp] = bool(msg.is_dense)
         return cb
 
     def _on_diag(self, msg: Any) -> None:
@@ -221,8 +223,12 @@ class Graph:
 
         for st in msg.status:
             if "lifter" in st.name:
+                d = parse_key_values(st.values)
+                lvl = st.level
+                d["_level"] = str(lvl[0] if isinstance(lvl, (bytes, bytearray)) else int(lvl))
+                d["_message"], d["_hardware_id"] = st.message, st.hardware_id
                 with self._lock:
-                    self.diag.append(parse_key_values(st.values))
+                    self.diag.append(d)
 
     def last_diag(self) -> dict[str, str]:
         with self._lock:

@@ -60,14 +60,26 @@ def test_sync_repeated_old_stamp_is_not_a_restart_but_an_advancing_one_is():
     from seurat_ros.pipeline import RESTART_AFTER
 
     s = FrameSync(max_pending=4)
-    for t in range(10, 20):
+    for t in range(10, 30):
         _add(s, "camera_info", t)
         _add(s, "tracks", t)
     assert [_add(s, "tracks", 15)[0] for _ in range(10)] == ["duplicate"] * 10
-    got = [_add(s, "tracks", t)[0] for t in range(RESTART_AFTER)]
-    assert got == ["out_of_order"] * (RESTART_AFTER - 1) + ["restart"]
-    s.restart()
+    s = FrameSync(max_pending=4)
+    for t in range(10, 30):
+        _add(s, "camera_info", t)
+        _add(s, "tracks", t)
+    # back inside the stream (not before its first frame): RESTART_AFTER advancing frames
+    got = [_add(s, "tracks", t)[0] for t in range(20, 20 + RESTART_AFTER)]
+    assert got == ["duplicate"] * (RESTART_AFTER - 1) + ["restart"]
+    held = s.restart()
+    assert [m.stamp for m in held if m.topic == "tracks"][-RESTART_AFTER:] == list(range(20, 20 + RESTART_AFTER))
     assert _add(s, "tracks", 0)[0] == "ok" and s.last_released is None
+    # back to before the stream's first frame (a loop, however short): two advancing frames
+    s = FrameSync(max_pending=4)
+    for t in range(10, 13):
+        _add(s, "camera_info", t)
+        _add(s, "tracks", t)
+    assert [_add(s, "tracks", t)[0] for t in (10, 11)] == ["duplicate", "restart"]
 
 
 def test_sync_newer_stamp_on_a_topic_settles_a_missing_part():
@@ -81,27 +93,123 @@ def test_sync_newer_stamp_on_a_topic_settles_a_missing_part():
     _add(s, "depth", 4)
     st, rel, _ = _add(s, "tracks", 3)
     assert [r.stamp for r in rel] == [3] and "depth" not in rel[0].parts
-    # frames 4 and 5 without tracks, and tracks delivered frame 6: both dropped; 6 waits for camera_info
-    _add(s, "camera_info", 5)
-    _add(s, "depth", 5)
+    # depth 4 came before its tracks: frame 4 takes it
     _add(s, "camera_info", 4)
-    st, rel, drop = _add(s, "tracks", 6)
-    assert rel == [] and [d.stamp for d in drop] == [4, 5]
-    assert list(s.pending) == [6]
-    st, rel, drop = _add(s, "camera_info", 6)
-    assert rel == [] and list(s.pending) == [6]         # depth is in use and has not reached 6 yet
-    st, rel, drop = _add(s, "depth", 6)
-    assert [r.stamp for r in rel] == [6] and set(rel[0].parts) == {"camera_info", "tracks", "depth"}
+    st, rel, _ = _add(s, "tracks", 4)
+    assert [r.stamp for r in rel] == [4] and set(rel[0].parts) == {"camera_info", "tracks", "depth"}
+    # frame 5 without camera_info: it waits for it until a newer one or the next frame's tracks
+    assert _add(s, "tracks", 5)[1] == [] and _add(s, "depth", 5)[1] == []
+    _add(s, "depth", 6)
+    rel = _add(s, "tracks", 6)[1]
+    assert [r.stamp for r in rel] == [5] and rel[0].cached_camera_info
+    rel = _add(s, "camera_info", 6)[1]
+    assert [r.stamp for r in rel] == [6] and not rel[0].cached_camera_info
 
 
 def test_sync_bounds_pending_frames():
     s = FrameSync(max_pending=3)
     dropped = []
     for t in range(10):
-        _, _, d = _add(s, "camera_info", t)   # never any tracks
+        _, _, d = _add(s, "tracks", t)   # never any camera_info
         dropped += [x.stamp for x in d]
     assert len(s.pending) <= 3
     assert dropped == list(range(len(dropped))) and len(dropped) >= 6
+
+
+def test_sync_late_optional_topic_is_matched_to_its_pending_frame():
+    """depth one to three frames behind its tracks (and starting late): every frame gets it."""
+    for lag in (1, 2, 3):
+        skips = []
+        s = FrameSync(max_pending=8, skip=lambda r, t, st: skips.append(r), expected=lambda: ("depth",))
+        released = []
+        for t in range(20):
+            released += _add(s, "camera_info", t)[1]
+            released += _add(s, "tracks", t)[1]
+            if t >= lag:
+                released += _add(s, "depth", t - lag)[1]
+        released += s.release(everything=True)[0]
+        assert [r.stamp for r in released] == list(range(20))
+        assert all("depth" in r.parts for r in released[:20 - lag]), lag
+        assert skips == ["unmatched_depth"] * 0, skips
+    # no expected() hint, depth starting at frame 5, one frame late: from then on every frame has it
+    s = FrameSync(max_pending=8)
+    released = []
+    for t in range(20):
+        released += _add(s, "camera_info", t)[1]
+        released += _add(s, "tracks", t)[1]
+        if t >= 6:
+            st, rel, _ = _add(s, "depth", t - 1)
+            released += rel
+            assert st == ("late" if t in (6, 7) else "ok")
+    with_depth = [r.stamp for r in released if "depth" in r.parts]
+    assert with_depth == list(range(7, 19))      # the one late depth puts it back in use
+
+
+def test_sync_slop_matches_the_nearest_frame():
+    ms = 1_000_000
+    s = FrameSync(max_pending=8, slop_ns=5 * ms)
+    released = []
+    for k in range(10):
+        t = k * 33 * ms
+        _add(s, "camera_info", t)
+        _add(s, "depth", t + (k % 5 + 1) * ms)        # 1..5 ms after the frame
+        _add(s, "image", t - (k % 5 + 1) * ms)        # 1..5 ms before it
+        released += _add(s, "tracks", t)[1]
+    released += s.release(everything=True)[0]
+    assert [r.stamp for r in released] == [k * 33 * ms for k in range(10)]
+    for k, r in enumerate(released):
+        assert r.match["depth"] == r.stamp + (k % 5 + 1) * ms and r.match["image"] == r.stamp - (k % 5 + 1) * ms
+    # exact by default: 1 ms off never matches
+    skips = []
+    s = FrameSync(max_pending=8, skip=lambda r, t, st: skips.append(r))
+    for k in range(4):
+        _add(s, "camera_info", k * 33 * ms)
+        _add(s, "depth", k * 33 * ms + ms)
+        _add(s, "tracks", k * 33 * ms)
+    rel = s.release(everything=True)[0]
+    assert all("depth" not in r.parts for r in rel) and skips.count("unmatched_depth") == 4
+
+
+def test_sync_camera_info_published_once_serves_every_frame():
+    s = FrameSync(max_pending=8)
+    _add(s, "camera_info", 0)
+    released = []
+    for t in range(10):
+        released += _add(s, "tracks", t)[1]
+    assert [r.stamp for r in released] == list(range(10))
+    assert all(r.parts["camera_info"] is not None for r in released)
+    # a camera_info that comes once, after the first frames, serves the frames still waiting
+    s = FrameSync(max_pending=8)
+    released = []
+    for t in range(5):
+        released += _add(s, "tracks", t)[1]
+    assert released == []
+    released += _add(s, "camera_info", 3)[1]
+    released += _add(s, "tracks", 5)[1]
+    assert [r.stamp for r in released] == [0, 1, 2, 3, 4]    # 5 waits for its own until frame 6
+
+
+def test_sync_a_single_future_stamp_is_held_and_dropped():
+    skips = []
+    s = FrameSync(max_pending=4, skip=lambda r, t, st: skips.append(r))
+    released = []
+    period = 33_000_000
+    for k in range(30):
+        t = k * period
+        if k == 10:
+            released += _add(s, "camera_info", 3600 * 10**9)[1]
+            assert _add(s, "tracks", 3600 * 10**9)[0] == "held"
+        released += _add(s, "camera_info", t)[1]
+        released += _add(s, "tracks", t)[1]
+    assert [r.stamp for r in released] == [k * period for k in range(30)]   # nothing lost, no restart
+    assert skips.count("stamp_jump") == 1
+    # a real jump (confirmed by the next frame) goes through
+    s = FrameSync(max_pending=4)
+    released = []
+    for k in list(range(10)) + [100000, 100001, 100002]:
+        released += _add(s, "camera_info", k * period)[1]
+        released += _add(s, "tracks", k * period)[1]
+    assert [r.stamp // period for r in released] == list(range(10)) + [100000, 100001, 100002]
 
 
 def test_sync_optional_topic_that_stops_is_no_longer_waited_for():
@@ -188,7 +296,7 @@ def test_counters_snapshot_is_consistent():
     for t in ts:
         t.join()
     s = c.snapshot()
-    assert s.skipped["x"] == 4000 and s.frames_in == 4000 and s.skipped_total == 4000
+    assert s.skipped["x"] == 4000 and s.frames_in == 4000 and s.skipped_by_unit()["messages"] == 4000
     kv = dict(s.key_values())
     assert kv["skipped/x"] == "4000" and kv["frames_in"] == "4000"
 
@@ -256,7 +364,7 @@ def test_pipeline_equals_direct_lifter_whatever_the_message_order(model, inline)
         np.testing.assert_array_equal(a.xyz, b.xyz)
     assert set(col.frame_ids) == {"camera_optical"}
     st = pipe.stats()
-    assert st.frames_in == st.frames_out == scene.num_frames and st.skipped_total == 0
+    assert st.frames_in == st.frames_out == scene.num_frames and st.skipped == {}
     assert st.support_source == "support_tracks"
     assert st.window_latency_ms["count"] >= 3 and st.io_latency_ms["count"] == scene.num_frames
 
@@ -360,8 +468,7 @@ def test_pipeline_resolution_change_is_skipped_then_adopted(model, inline):
 
 @pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
 def test_pipeline_restarts_when_stamps_jump_back(model, inline):
-    """A looping bag: the second pass starts over with a fresh lifter after RESTART_AFTER old frames."""
-    from seurat_ros.pipeline import RESTART_AFTER
+    """A looping bag: the second pass starts over with a fresh lifter, every frame of it kept."""
 
     scene = model["scene"]
     col = _Collect()
@@ -381,12 +488,10 @@ def test_pipeline_restarts_when_stamps_jump_back(model, inline):
     st = pipe.stats()
     T = scene.num_frames
     assert st.stream_restarts == 1 and len(made) == 2
-    assert st.skipped.get("duplicate_stamp", 0) + st.skipped.get("out_of_order_stamp", 0) >= 3 * (RESTART_AFTER - 1)
+    assert st.skipped == {}            # the messages that looked old belonged to the new pass: none is lost
     stamps = [o.stamp_ns for o in col.outs]
     first, second = stamps[:T], stamps[T:]
     assert first == [int(s) for s in scene.frame_stamps()]
-    # frames up to the one whose tracks revealed the restart are lost (that frame's camera_info came
-    # before its tracks and was skipped as old); the rest of the second pass comes out, in order
-    assert second == [int(s) for s in scene.frame_stamps()[RESTART_AFTER:]]
+    assert second == first             # every frame of the second pass, in order
     # the new stream starts from scratch: a track's ratio is 1 at its first frame of the new stream
     np.testing.assert_allclose(col.outs[T].ratio, 1.0, atol=1e-6)

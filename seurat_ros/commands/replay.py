@@ -28,6 +28,10 @@ INPUTS: dict[str, tuple[str, str, bool]] = {
 }
 OUT_RATIOS, OUT_POINTS = "/depth_ratios", "/points"
 CLOUD = "sensor_msgs/msg/PointCloud2"
+#: pipeline input -> the message type its bag topic must have
+INPUT_TYPES: dict[str, str] = {"tracks": CLOUD, "camera_info": "sensor_msgs/msg/CameraInfo",
+                               "support_tracks": CLOUD, "image": "sensor_msgs/msg/Image",
+                               "depth": "sensor_msgs/msg/Image"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--metric", default="causal", choices=("causal", "none"),
                    help="metric depth from /depth: causal scale matching (default) or none")
     p.add_argument("--max-tracks", type=int, default=4096, help="query tracks per frame (default 4096)")
+    p.add_argument("--sync-slop", type=float, default=0.0, metavar="SECONDS",
+                   help="as the node's `sync_slop` parameter: depth and image are matched to a frame within "
+                        "this many seconds (default 0: exact stamps)")
     p.add_argument("--no-image-support", action="store_true",
                    help="do not track a supporting grid on the image when support tracks are absent")
     for name, (opt, default, required) in INPUTS.items():
@@ -66,7 +73,7 @@ def _pipeline_config(args: argparse.Namespace) -> Any:
 
     cfg = PipelineConfig(window=args.window, stride=args.stride, support_grid=args.support_grid,
                          max_tracks=args.max_tracks, use_image_support=not args.no_image_support, blocking=True,
-                         inline=True)
+                         inline=True, sync_slop=float(getattr(args, "sync_slop", 0.0)))
     try:
         cfg.validate()
     except ValueError as exc:
@@ -137,12 +144,13 @@ def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[st
         try:
             header = ma.ROSBAGS.header(int(out.stamp_ns), frame_id)
             msg = ma.make_ratio_cloud(ma.ROSBAGS, header, out.ids, out.uv, out.ratio, out.visible)
+            log_time = max(0, int(out.stamp_ns))   # a bag's log times cannot be negative; header stamps can
             with lock:
-                writer.write(OUT_RATIOS, msg, int(out.stamp_ns))
+                writer.write(OUT_RATIOS, msg, log_time)
                 written["ratios"] += 1
                 if getattr(out, "xyz", None) is not None:
                     writer.write(OUT_POINTS, ma.make_points_cloud(ma.ROSBAGS, header, out.ids, out.xyz, out.visible),
-                                 int(out.stamp_ns))
+                                 log_time)
                     written["points"] += 1
         except BaseException as exc:  # noqa: BLE001 - surfaced after the run
             errors.append(exc)
@@ -152,7 +160,9 @@ def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[st
     writer.add_topic(OUT_POINTS, CLOUD)
     by_bag = {bag: name for name, bag in topics.items()}
     total = sum(reader.topics[t].count for t in by_bag)
-    pipe = LifterPipeline(make_lifter(), cfg, on_output, log or _quiet_log, lifter_factory=make_lifter)
+    present = [name for name, bag in topics.items() if reader.topics[bag].count > 0]
+    pipe = LifterPipeline(make_lifter(), cfg, on_output, log or _quiet_log, lifter_factory=make_lifter,
+                          expected_topics=lambda: present)
     t0 = time.perf_counter()
     ok = False
     try:
@@ -170,7 +180,7 @@ def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[st
         raise SeuratError(str(exc) if isinstance(exc, SeuratError) else f"writing the output failed: "
                           f"{type(exc).__name__}: {exc}")
     st = pipe.stats()
-    return {"frames_in": st.frames_in, "frames_out": st.frames_out, "skipped": st.skipped_total,
+    return {"frames_in": st.frames_in, "frames_out": st.frames_out, "skipped": st.skipped_by_unit(),
             "skipped_by_reason": st.skipped, "points": written["points"], "not_output": report.pending_dropped,
             "seconds": time.perf_counter() - t0, "support_source": st.support_source, "stats": st}
 
@@ -180,23 +190,103 @@ def _quiet_log(level: str, text: str) -> None:
         print(f"seurat replay: {level}: {text}", file=sys.stderr)
 
 
+class _Warnings:
+    """Collects the pipeline's warnings: printed after a successful run; on failure only the one-line
+    reason is printed, with the first warning of its cause."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+
+    def __call__(self, level: str, text: str) -> None:
+        if level in ("warn", "error") and len(self.lines) < 1000:
+            self.lines.append((level, text))
+
+    def first(self, *needles: str) -> str | None:
+        for _, text in self.lines:
+            if any(n in text for n in needles):
+                return text
+        return None
+
+    def print(self) -> None:
+        for level, text in self.lines:
+            print(f"seurat replay: {level}: {text}", file=sys.stderr)
+
+
+def check_paths(src: Path, out: Path) -> None:
+    """SeuratError unless IN and OUT are apart: compared as resolved paths, neither inside the other."""
+    a = (src.parent if src.name == "metadata.yaml" else src).resolve()
+    b = out.resolve()
+    if a == b:
+        raise SeuratError(f"IN {src} and OUT {out} are the same path")
+    if a in b.parents:
+        raise SeuratError(f"OUT {out} is inside IN {src}: refusing to write into the input")
+    if b in a.parents:
+        raise SeuratError(f"IN {src} is inside OUT {out}: refusing to replace the input")
+
+
+def check_topics(reader: Any, src: Path, topics: dict[str, str]) -> None:
+    """SeuratError when an input topic has the wrong message type, or a required one has no message."""
+    for name, bag in topics.items():
+        info = reader.topics[bag]
+        if info.msgtype != INPUT_TYPES[name]:
+            raise SeuratError(f"bag {src}: topic {bag} has type {info.msgtype}, expected {INPUT_TYPES[name]}")
+    for name, (_opt, _d, required) in INPUTS.items():
+        if required and reader.topics[topics[name]].count == 0:
+            raise SeuratError(f"bag {src}: no messages on {topics[name]}")
+
+
+def check_usable(summary: dict[str, Any], reader: Any, src: Path, topics: dict[str, str], args: Any,
+                 warnings: _Warnings) -> None:
+    """SeuratError when the run produced nothing, or an input topic of the bag was never usable."""
+    st = summary["stats"]
+
+    def why(topic: str) -> str:
+        reasons = {k: v for k, v in st.skipped.items() if topic in k}
+        text = warnings.first(f"{topic}:")
+        listed = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])[:3])
+        return "; ".join(x for x in (listed, f"first: {text}" if text else "") if x) or "no reason recorded"
+
+    if summary["frames_out"] == 0:
+        worst = sorted(st.skipped.items(), key=lambda kv: -kv[1])[:3]
+        first = next((warnings.first(f"{t}:") for t in ("tracks", "camera_info") if warnings.first(f"{t}:")), None)
+        listed = ", ".join(f"{k} {v}" for k, v in worst) or "no frame was complete"
+        raise SeuratError(f"no usable frame in {src} ({listed}" + (f"; first: {first}" if first else "") + ")")
+    for name in OPTIONAL_TOPICS_USED:
+        bag = topics.get(name)
+        if bag is None or reader.topics[bag].count == 0:
+            continue
+        if name == "image" and getattr(args, "no_image_support", False):
+            continue
+        if st.frames_with.get(name, 0) == 0:
+            hint = " (stamps differ from the tracks'? see --sync-slop)" if f"unmatched_{name}" in st.skipped else ""
+            raise SeuratError(f"none of the {reader.topics[bag].count} {bag} messages could be used{hint}: {why(name)}")
+
+
+OPTIONAL_TOPICS_USED = ("support_tracks", "image", "depth")
+
+
 def run(args: argparse.Namespace) -> int:
     from seurat_ros.bagio import BagWriter, open_bag
 
     cfg = _pipeline_config(args)
     src, out = Path(args.input), Path(args.output)
-    if src.resolve() == out.resolve():
-        raise SeuratError("IN and OUT are the same path")
+    check_paths(src, out)
+    warnings = _Warnings()
     with open_bag(src) as reader:
         wanted = {name: getattr(args, opt.lstrip("-").replace("-", "_")) for name, (opt, _d, _r) in INPUTS.items()}
         reader.require([wanted[n] for n, (_o, _d, req) in INPUTS.items() if req])
         topics = {n: t for n, t in wanted.items() if t in reader.topics}
+        check_topics(reader, src, topics)
         make_lifter = build_lifter(args)
         with BagWriter(out) as writer:
-            summary = replay(reader, writer, make_lifter, cfg, topics, progress=not args.no_progress)
-    skipped = summary["skipped"]
+            summary = replay(reader, writer, make_lifter, cfg, topics, progress=not args.no_progress, log=warnings)
+            check_usable(summary, reader, src, topics, args, warnings)
+    warnings.print()
+    u = summary["skipped"]
     reasons = ", ".join(f"{k} {v}" for k, v in sorted(summary["skipped_by_reason"].items()))
+    skipped = (f"{u['frames_lost']} frames lost, {u['messages']} messages and {u['points']} points skipped"
+               + (f" ({reasons})" if reasons else ""))
     print(f"replay: {summary['frames_in']} frames in, {summary['frames_out']} frames out "
-          f"({summary['points']} with points), {skipped} skipped{f' ({reasons})' if reasons else ''}, "
+          f"({summary['points']} with points), {skipped}, "
           f"support from {summary['support_source']}, {summary['seconds']:.2f} s -> {out}")
     return 0

@@ -438,10 +438,40 @@ def test_image_fuzz_raises_only_message_error(enc, width, height, step, keep, bi
     msg = ma.make_image(f, f.header(0, "c"), np.zeros((5, 6, 3), np.uint8), "rgb8")
     msg.encoding, msg.width, msg.height, msg.step, msg.is_bigendian = enc, width, height, step, int(big)
     msg.data = msg.data[:keep]
-    for fn in (ma.image_to_array, ma.image_to_rgb, ma.depth_image_to_metres):
+    for fn in (ma.image_to_array, ma.image_to_rgb, ma.image_to_gray, ma.depth_image_to_metres):
         try:
             out = fn(msg, max_pixels=100_000)
         except MessageError as exc:
             assert str(exc).startswith("Image: ") and "\n" not in str(exc)
             continue
         assert out.shape[:2] == (height, width)
+
+
+@pytest.mark.parametrize("enc", ["rgb8", "bgr8", "mono8"])
+@pytest.mark.parametrize("shape", [(0, 0), (0, 4), (3, 0)])
+def test_empty_colour_image_to_gray(enc, shape):
+    """A zero-size image converts to an empty grey image (OpenCV refuses it: that crashed the node)."""
+    f = ma.ROSBAGS
+    h, w = shape
+    msg = ma.make_image(f, f.header(0, "c"), np.zeros((h, w) if enc == "mono8" else (h, w, 3), np.uint8), enc)
+    g = ma.image_to_gray(msg)
+    assert g.shape == (h, w) and g.dtype == np.uint8
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_is_dense_exactly_when_every_point_is_finite(flavour):
+    f = _factory(flavour)
+    h = f.header(0, "c")
+    ids = np.arange(3, dtype=np.uint32)
+    vis = np.ones(3, bool)
+    xyz = np.ones((3, 3), np.float32)
+    assert ma.make_points_cloud(f, h, ids, xyz, vis).is_dense
+    for bad in (np.nan, np.inf):
+        x = xyz.copy()
+        x[1, 2] = bad
+        assert not ma.make_points_cloud(f, h, ids, x, vis).is_dense
+    ratio = np.array([1.0, np.nan, 2.0], np.float32)
+    assert not ma.make_ratio_cloud(f, h, ids, np.zeros((3, 2)), ratio, vis).is_dense
+    assert ma.make_tracks_cloud(f, h, ids, np.zeros((3, 2)), vis).is_dense
+    assert ma.make_points_cloud(f, h, ids[:0], xyz[:0], vis[:0]).is_dense      # no point: none invalid
+    assert not ma.make_cloud(f, h, {"x": np.array([1.0, np.nan])}, is_dense=False).is_dense

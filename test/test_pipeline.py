@@ -301,6 +301,34 @@ def test_counters_snapshot_is_consistent():
     assert kv["skipped/x"] == "4000" and kv["frames_in"] == "4000"
 
 
+def test_diagnostics_levels_come_from_a_sliding_window():
+    """One bad message is WARN for one window, then OK; a stalled input is ERROR; totals per unit."""
+    c = dg.PipelineCounters()
+    task = dg.DiagnosticsTask(window_s=2.0, stale_s=3.0)
+    assert task.update(c.snapshot(), now=0.0).level == dg.OK          # nothing yet: waiting, not an error
+    c.message("tracks")
+    t0 = c.last_input()
+    c.skip(dg.SKIP_BAD_UV, 7)
+    c.skip(dg.SKIP_DUPLICATE)
+    h = task.update(c.snapshot(), now=t0 + 0.1)
+    assert h.level == dg.WARN and "1 messages skipped" in h.message and "7 points invalid" in h.message
+    units = c.snapshot().skipped_by_unit()
+    assert units == {"frames_lost": 0, "frames_partial": 0, "messages": 1, "points": 7}
+    levels = []
+    for k in range(1, 40):   # input keeps coming at 10 Hz, nothing else goes wrong
+        c.message("tracks")
+        c._s.last_input = t0 + 0.1 * k
+        levels.append(task.update(c.snapshot(), now=t0 + 0.1 * k).level)
+    assert levels[0] == dg.WARN and levels[-1] == dg.OK and dg.WARN not in levels[levels.index(dg.OK):]
+    vals = dict(task.update(c.snapshot(), now=t0 + 4.0).values)
+    assert abs(float(vals["rate_hz/in/tracks"]) - 10.0) < 1.5
+    h = task.update(c.snapshot(), now=t0 + 3.9 + 3.5)                   # silence for 3.5 s
+    assert h.level == dg.ERROR and h.message.startswith("no input for")
+    c.skip(dg.SKIP_WORKER_ERROR)
+    c.message("tracks")
+    assert task.update(c.snapshot(), now=c.last_input()).level == dg.ERROR
+
+
 # ------------------------------------------------------------------- the pipeline with the model
 import ros_helpers as rh  # noqa: E402
 from seurat_ros.pipeline import LifterPipeline  # noqa: E402
@@ -367,6 +395,28 @@ def test_pipeline_equals_direct_lifter_whatever_the_message_order(model, inline)
     assert st.frames_in == st.frames_out == scene.num_frames and st.skipped == {}
     assert st.support_source == "support_tracks"
     assert st.window_latency_ms["count"] >= 3 and st.io_latency_ms["count"] == scene.num_frames
+
+
+def test_pipeline_flush_idle_publishes_the_tail_and_goes_on(model):
+    scene = model["scene"]
+    col = _Collect()
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True, inline=True), col, _quiet,
+                          lifter_factory=lambda: _lifter(model["predictor"]))
+    for t in range(10):
+        for topic, msg in rh.scene_frame_messages(F, scene, t):
+            pipe.on_message(topic, msg)
+    assert len(col.outs) == 4                                   # frames 4..9 wait for the next window
+    assert not pipe.flush_idle(60.0)                            # not idle long enough
+    time.sleep(0.05)
+    assert pipe.flush_idle(0.01) and len(col.outs) == 10        # the tail is out
+    assert not pipe.flush_idle(0.01)                            # nothing left to flush
+    for t in range(10, 16):
+        for topic, msg in rh.scene_frame_messages(F, scene, t):
+            pipe.on_message(topic, msg)
+    pipe.close()
+    assert [o.stamp_ns for o in col.outs] == [int(s) for s in scene.frame_stamps()]
+    np.testing.assert_allclose(col.outs[10].ratio, 1.0, atol=1e-6)   # a new chain after the end of stream
+    assert pipe.stats().idle_flushes == 1
 
 
 def test_pipeline_drops_oldest_work_when_the_model_falls_behind(model):

@@ -156,3 +156,181 @@ def test_replay_subprocess_missing_checkpoint_is_one_line(data, tmp_path):
     assert res.returncode == 1
     assert res.stderr.strip().splitlines() == [f"seurat replay: error: checkpoint {tmp_path / 'nope.pt'}: no such file"]
     assert not out.exists()
+
+
+# ------------------------------------------------------------------- hostile input (issue 15)
+TYPES = {"camera_info": "sensor_msgs/msg/CameraInfo", "tracks": "sensor_msgs/msg/PointCloud2",
+         "support_tracks": "sensor_msgs/msg/PointCloud2", "image": "sensor_msgs/msg/Image",
+         "depth": "sensor_msgs/msg/Image"}
+
+
+def _write_bag(path: Path, frames, types=TYPES) -> Path:
+    """A bag of [(topic, msg, log_time)] in the given order."""
+    from seurat_ros.bagio import BagWriter
+
+    with BagWriter(path) as w:
+        for topic in types:
+            w.add_topic("/" + topic, types[topic])
+        for topic, msg, t in frames:
+            w.write("/" + topic, msg, t)
+    return path
+
+
+def _scene_msgs(scene, t, **kw):
+    import msg_adapters as ma
+
+    return rh.scene_frame_messages(ma.ROSBAGS, scene, t, **kw)
+
+
+def _one_line_error(rc, err, *needles):
+    assert rc == 1, err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("seurat replay: error:"), err
+    for n in needles:
+        assert n in err, err
+
+
+def test_replay_never_writes_into_or_over_its_input(data, capsys, tmp_path):
+    import shutil
+
+    rec = tmp_path / "rec"
+    shutil.copytree(data["bag"], rec)
+    inner = next(rec.glob("*.mcap"))
+    before = {p.name: p.read_bytes() for p in rec.iterdir()}
+    ck = ("--checkpoint", str(data["ckpt"]))
+    for src, out, why in ((inner, rec, "inside OUT"), (rec, rec / "out.mcap", "inside IN"),
+                          (rec, inner, "inside IN"), (rec, tmp_path / "x" / ".." / "rec", "same path")):
+        rc, _, err = _replay(capsys, str(src), str(out), *ck)
+        _one_line_error(rc, err, why)
+        assert {p.name: p.read_bytes() for p in rec.iterdir()} == before
+    link = tmp_path / "link"
+    link.symlink_to(rec)
+    rc, _, err = _replay(capsys, str(link), str(rec), *ck)       # the same directory through a link
+    _one_line_error(rc, err, "same path")
+    assert {p.name: p.read_bytes() for p in rec.iterdir()} == before
+
+
+def test_replay_fails_on_unusable_input(data, capsys, tmp_path):
+    import msg_adapters as ma
+
+    scene = data["scene"]
+    ck = ("--checkpoint", str(data["ckpt"]))
+    def flat():   # fresh messages each time (the cases change them)
+        return [(tp, m, int(scene.frame_stamps()[t])) for t in range(scene.num_frames) for tp, m in _scene_msgs(scene, t)]
+
+    cases = {}
+    cases["empty"] = (_write_bag(tmp_path / "empty.mcap", []), "no messages on /tracks")
+    cases["tracks_images"] = (_write_bag(tmp_path / "ti.mcap", [], types={**TYPES, "tracks": TYPES["image"]}),
+                              "topic /tracks has type sensor_msgs/msg/Image")
+    mono = []
+    for tp, m, t in flat():
+        if tp == "depth":
+            m = ma.make_image(ma.ROSBAGS, m.header, np.zeros((m.height, m.width), np.uint8), "mono8")
+            m.encoding = "mono16"
+        mono.append((tp, m, t))
+    cases["depth_mono16"] = (_write_bag(tmp_path / "mono.mcap", mono), "none of the 16 /depth messages")
+    big = []
+    for tp, m, t in flat():
+        if tp in ("tracks", "support_tracks"):
+            m.is_bigendian = True
+        big.append((tp, m, t))
+    cases["big_endian"] = (_write_bag(tmp_path / "big.mcap", big), "no usable frame")
+    off = flat()
+    for tp, m, t in off:
+        if tp == "depth":   # a header of its own (a frame's messages share one)
+            m.header = ma.ROSBAGS.header(t + 2_000_000, m.header.frame_id)
+    cases["depth_2ms_off"] = (_write_bag(tmp_path / "off.mcap", off), "--sync-slop")
+    for name, (bag, why) in cases.items():
+        out = tmp_path / f"out_{name}.mcap"
+        rc, _, err = _replay(capsys, str(bag), str(out), *ck)
+        _one_line_error(rc, err, why)
+        assert not out.exists() and not list(tmp_path.glob(f".out_{name}*")), name
+    # the 2 ms offset is fine within --sync-slop
+    out = tmp_path / "out_slop.mcap"
+    rc, stdout, err = _replay(capsys, str(cases["depth_2ms_off"][0]), str(out), *ck, "--sync-slop", "0.003")
+    assert rc == 0, err
+    assert len(rh.read_output_bag(out)["/points"]) == scene.num_frames
+
+
+def test_replay_hostile_bag_gets_every_frame(data, capsys, tmp_path):
+    """depth logged two frames after its tracks, a 0x0 image, negative stamps, played twice (a loop):
+    every frame of both passes comes out, with /points."""
+    import msg_adapters as ma
+    from mcap_ros2.reader import read_ros2_messages
+
+    scene = data["scene"]
+    F = ma.ROSBAGS
+    T = scene.num_frames
+    shift = -int(scene.frame_stamps()[0]) - 10**9        # stamps from -1 s
+    items, log = [], 0
+    for _ in range(2):
+        late = []
+        for t in range(T + 2):
+            if t < T:
+                stamp = int(scene.frame_stamps()[t]) + shift
+                for tp, m in _scene_msgs(scene, t, image=True):
+                    m.header.stamp = F.time(*divmod(stamp, 10**9))
+                    if tp == "image" and t == 5:
+                        m = ma.make_image(F, m.header, np.zeros((0, 0, 3), np.uint8), "rgb8")
+                    if tp == "depth":
+                        late.append(m)
+                        continue
+                    log += 1000
+                    items.append((tp, m, log))
+            if t >= 2:
+                log += 1000
+                items.append(("depth", late[t - 2], log))
+    bag = _write_bag(tmp_path / "hostile.mcap", items)
+    out = tmp_path / "out.mcap"
+    rc, stdout, err = _replay(capsys, str(bag), str(out), "--checkpoint", str(data["ckpt"]))
+    assert rc == 0, err
+    assert "Traceback" not in err
+    assert f"{2 * T} frames in, {2 * T} frames out ({2 * T} with points)" in stdout, stdout
+    counts: dict[str, dict[int, int]] = {}
+    for m in read_ros2_messages(str(out)):
+        s = m.ros_msg.header.stamp.sec * 10**9 + m.ros_msg.header.stamp.nanosec
+        counts.setdefault(m.channel.topic, {}).setdefault(s, 0)
+        counts[m.channel.topic][s] += 1
+    want = {int(s) + shift: 2 for s in scene.frame_stamps()}
+    assert counts["/depth_ratios"] == want and counts["/points"] == want
+    assert min(want) < 0
+
+
+def test_replay_detects_corrupt_payloads(data, capsys, tmp_path):
+    """MCAP chunk CRCs are written, and checked on reading: a flipped byte in a depth image is an error."""
+    src = next(Path(data["bag"]).glob("*.mcap"))
+    raw = bytearray(src.read_bytes())
+    at = len(raw) // 3
+    raw[at] ^= 0x01
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(raw))
+    out = tmp_path / "o.mcap"
+    rc, _, err = _replay(capsys, str(bad), str(out), "--checkpoint", str(data["ckpt"]))
+    _one_line_error(rc, err, "corrupt")
+    assert not out.exists()
+
+
+def test_replay_sigterm_leaves_nothing_behind(data, tmp_path):
+    import signal
+    import time
+
+    scene = data["scene"]
+    items = []
+    for k in range(6):   # a longer bag (6 passes with advancing stamps)
+        for t in range(scene.num_frames):
+            stamp = int(scene.frame_stamps()[t]) + k * 10**9
+            for tp, m in _scene_msgs(scene, t):
+                m.header.stamp = type(m.header.stamp)(sec=stamp // 10**9, nanosec=stamp % 10**9)
+                items.append((tp, m, stamp))
+    bag = _write_bag(tmp_path / "long.mcap", items)
+    outdir = tmp_path / "outs"
+    outdir.mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "seurat_ros.cli", "replay", str(bag), str(outdir / "o.mcap"),
+                             "--checkpoint", str(data["ckpt"]), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert rh.wait_for(lambda: any(outdir.iterdir()) or proc.poll() is not None, 60)
+    time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert err.strip().splitlines() == ["seurat replay: terminated"], err
+    assert list(outdir.iterdir()) == []

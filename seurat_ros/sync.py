@@ -17,7 +17,8 @@ own, or one came late): a frame then waits for its own until a newer one or the 
 `tracks` arrive, and takes the cached one after. So a topic that starts late, pauses, or lags its tracks by a few frames is
 waited for again as soon as it delivers, and a message for a frame still pending is used. Until
 the first release a frame also waits for a newer stamp on any topic and for every topic of
-`expected()` (topics with a publisher, or with messages in the bag) to deliver once. At most
+`expected()` (topics with a publisher, or with messages in the bag) to deliver once, while at
+most `START_WAIT_FRAMES` frames wait (a topic up to three frames behind its tracks). At most
 `max_pending` frames wait: beyond that the oldest is released with what it has.
 
 Skips (reported through `skip(reason, topic, stamp)`): `duplicate_stamp` (a second message of a
@@ -54,6 +55,7 @@ INPUT_TOPICS: tuple[str, ...] = REQUIRED_TOPICS + OPTIONAL_TOPICS
 SLOP_TOPICS: tuple[str, ...] = ("image", "depth")   # matched within `slop`; the others exactly
 
 RESTART_AFTER = 5                # advancing old `tracks` stamps that make a new pass of the stream
+START_WAIT_FRAMES = 4            # the first frame waits for an expected topic while at most this many frames wait
 FORWARD_JUMP_FRAMES = 20         # a stamp this many frame intervals ahead is held until confirmed ...
 FORWARD_JUMP_MIN_NS = 1_000_000_000  # ... and at least this far ahead
 CAMERA_INFO_HISTORY = 64         # camera_info messages kept for the cache
@@ -354,7 +356,7 @@ class FrameSync:
         """Before the first release: a newer stamp somewhere, and every expected topic delivered once."""
         if not (max(self.pending) > slot.stamp or any(s > slot.stamp for s in self.max_stamp.values())):
             return False
-        if self._expected is None:
+        if self._expected is None or len(self.pending) > START_WAIT_FRAMES:
             return True
         want = [t for t in self._expected() if t in OPTIONAL_TOPICS or t == "camera_info"]
         return all(t in self.max_stamp for t in want) and self._settled(

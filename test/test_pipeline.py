@@ -545,3 +545,22 @@ def test_pipeline_restarts_when_stamps_jump_back(model, inline):
     assert second == first             # every frame of the second pass, in order
     # the new stream starts from scratch: a track's ratio is 1 at its first frame of the new stream
     np.testing.assert_allclose(col.outs[T].ratio, 1.0, atol=1e-6)
+
+
+def test_pipeline_restart_forgets_the_pinned_resolution(model):
+    """A camera back at another resolution after a restart (stamps from the start again): every frame
+    of the new pass is used, none waits RESOLUTION_SETTLE frames."""
+    scene = model["scene"]
+    col = _Collect()
+    mk = lambda: _lifter(model["predictor"])  # noqa: E731
+    pipe = LifterPipeline(mk(), PipelineConfig(blocking=True, inline=True), col, _quiet, lifter_factory=mk)
+    for width in (scene.width * 2, scene.width):
+        for t in range(scene.num_frames):
+            for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):
+                if topic == "camera_info":
+                    msg.width = width
+                pipe.on_message(topic, msg)
+    pipe.close()
+    st = pipe.stats()
+    assert st.stream_restarts == 1 and "camera_info_resolution_changed" not in st.skipped
+    assert len(col.outs) == 2 * scene.num_frames

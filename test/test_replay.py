@@ -334,3 +334,58 @@ def test_replay_sigterm_leaves_nothing_behind(data, tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM, err
     assert err.strip().splitlines() == ["seurat replay: terminated"], err
     assert list(outdir.iterdir()) == []
+
+
+def test_replay_late_optional_topics_give_the_same_output_as_on_time(data, capsys, tmp_path):
+    """support_tracks one frame and depth two frames after their tracks in the bag: the same outputs
+    as the bag with every message on time (nothing falls back to other support, no frame lacks depth)."""
+    scene = data["scene"]
+    T = scene.num_frames
+    items, log, queue = [], 0, []
+    for t in range(T + 2):
+        if t < T:
+            for tp, m in _scene_msgs(scene, t):
+                if tp in ("support_tracks", "depth"):
+                    queue.append((t + (1 if tp == "support_tracks" else 2), tp, m))
+                    continue
+                log += 1000
+                items.append((tp, m, log))
+        for due, tp, m in [q for q in queue if q[0] == t]:
+            log += 1000
+            items.append((tp, m, log))
+    bag = _write_bag(tmp_path / "late.mcap", items)
+    ck = ("--checkpoint", str(data["ckpt"]))
+    outs = {}
+    for name, src in (("late", bag), ("on_time", data["bag"])):
+        outs[name] = tmp_path / f"{name}_out.mcap"
+        rc, stdout, err = _replay(capsys, str(src), str(outs[name]), *ck)
+        assert rc == 0, err
+        assert f"{T} frames out ({T} with points)" in stdout and "support from support_tracks" in stdout, stdout
+    a, b = rh.read_output_bag(outs["late"]), rh.read_output_bag(outs["on_time"])
+    for topic in ("/depth_ratios", "/points"):
+        assert sorted(a[topic]) == sorted(b[topic])
+        for s in a[topic]:
+            x, y = a[topic][s][1], b[topic][s][1]
+            for f in x.dtype.names:
+                np.testing.assert_array_equal(x[f], y[f])
+
+
+def test_replay_short_loop_keeps_every_pass(data, capsys, tmp_path):
+    """a 3-frame loop played four times (shorter than RESTART_AFTER frames): every pass comes out."""
+    from mcap_ros2.reader import read_ros2_messages
+
+    scene = data["scene"]
+    items, log = [], 0
+    for _ in range(4):
+        for t in range(3):
+            for tp, m in _scene_msgs(scene, t):
+                log += 1000
+                items.append((tp, m, log))
+    bag = _write_bag(tmp_path / "loop.mcap", items)
+    out = tmp_path / "o.mcap"
+    rc, stdout, err = _replay(capsys, str(bag), str(out), "--checkpoint", str(data["ckpt"]))
+    assert rc == 0, err
+    assert "12 frames in, 12 frames out" in stdout, stdout
+    stamps = [m.ros_msg.header.stamp.sec * 10**9 + m.ros_msg.header.stamp.nanosec
+              for m in read_ros2_messages(str(out)) if m.channel.topic == "/depth_ratios"]
+    assert sorted(stamps) == sorted([int(s) for s in scene.frame_stamps()[:3]] * 4)   # log time order

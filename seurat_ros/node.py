@@ -3,9 +3,12 @@
     ros2 run seurat_ros lifter --ros-args -r __ns:=/cam -p window:=8 -p device:=cuda
 
 In (relative names): camera_info, tracks, support_tracks, image, depth.
-Out: depth_ratios, points (only while depth is received), /diagnostics at ~1 Hz.
+Out: depth_ratios, points (only while depth is received), /diagnostics at ~1 Hz (levels from a
+sliding window, `seurat_ros.diagnostics.DiagnosticsTask`).
 The model runs on the pipeline's worker thread; subscription callbacks only convert and queue.
+`flush_after` seconds without input: the frames still waiting are published (end of stream).
 SIGINT / SIGTERM: pending frames are flushed (or reported), then the node exits 0.
+Unknown parameters and malformed --ros-args stop it at start with a one-line error (exit 2).
 """
 from __future__ import annotations
 

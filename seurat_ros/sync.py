@@ -317,8 +317,8 @@ class FrameSync:
             self._skip(SKIP_DUPLICATE, "camera_info", m.stamp)
             return "duplicate"
         self._ci_stamps_seen.add(m.stamp)
-        if len(self._ci_stamps_seen) > 4 * CAMERA_INFO_HISTORY:
-            self._ci_stamps_seen = {s for s, _ in self._ci} | {m.stamp}
+        if len(self._ci_stamps_seen) > 2 * RECENT_FRAMES:   # bounded: the newest RECENT_FRAMES stamps stay
+            self._ci_stamps_seen = set(sorted(self._ci_stamps_seen)[-RECENT_FRAMES:])
         self._delivered("camera_info", m.stamp)
         slot = self.pending.get(m.stamp)
         if slot is not None:

@@ -564,3 +564,19 @@ def test_pipeline_restart_forgets_the_pinned_resolution(model):
     st = pipe.stats()
     assert st.stream_restarts == 1 and "camera_info_resolution_changed" not in st.skipped
     assert len(col.outs) == 2 * scene.num_frames
+
+
+def test_sync_optional_topic_that_resumes_after_a_long_gap_is_used_again():
+    """depth for frames 0-9, none for 12 frames (longer than max_pending), then again, sent right after
+    each frame's tracks: every frame from the one after the first resumed message has depth."""
+    s = FrameSync(max_pending=8)
+    released = []
+    for t in range(40):
+        released += _add(s, "camera_info", t)[1]
+        released += _add(s, "tracks", t)[1]
+        if t < 10 or t >= 22:
+            released += _add(s, "depth", t)[1]
+    released += s.release(everything=True)[0]
+    assert [r.stamp for r in released] == list(range(40))
+    with_depth = {r.stamp for r in released if "depth" in r.parts}
+    assert set(range(1, 10)) <= with_depth and set(range(23, 40)) <= with_depth

@@ -60,14 +60,26 @@ def test_sync_repeated_old_stamp_is_not_a_restart_but_an_advancing_one_is():
     from seurat_ros.pipeline import RESTART_AFTER
 
     s = FrameSync(max_pending=4)
-    for t in range(10, 20):
+    for t in range(10, 30):
         _add(s, "camera_info", t)
         _add(s, "tracks", t)
     assert [_add(s, "tracks", 15)[0] for _ in range(10)] == ["duplicate"] * 10
-    got = [_add(s, "tracks", t)[0] for t in range(RESTART_AFTER)]
-    assert got == ["out_of_order"] * (RESTART_AFTER - 1) + ["restart"]
-    s.restart()
+    s = FrameSync(max_pending=4)
+    for t in range(10, 30):
+        _add(s, "camera_info", t)
+        _add(s, "tracks", t)
+    # back inside the stream (not before its first frame): RESTART_AFTER advancing frames
+    got = [_add(s, "tracks", t)[0] for t in range(20, 20 + RESTART_AFTER)]
+    assert got == ["duplicate"] * (RESTART_AFTER - 1) + ["restart"]
+    held = s.restart()
+    assert [m.stamp for m in held if m.topic == "tracks"][-RESTART_AFTER:] == list(range(20, 20 + RESTART_AFTER))
     assert _add(s, "tracks", 0)[0] == "ok" and s.last_released is None
+    # back to before the stream's first frame (a loop, however short): two advancing frames
+    s = FrameSync(max_pending=4)
+    for t in range(10, 13):
+        _add(s, "camera_info", t)
+        _add(s, "tracks", t)
+    assert [_add(s, "tracks", t)[0] for t in (10, 11)] == ["duplicate", "restart"]
 
 
 def test_sync_newer_stamp_on_a_topic_settles_a_missing_part():
@@ -81,27 +93,123 @@ def test_sync_newer_stamp_on_a_topic_settles_a_missing_part():
     _add(s, "depth", 4)
     st, rel, _ = _add(s, "tracks", 3)
     assert [r.stamp for r in rel] == [3] and "depth" not in rel[0].parts
-    # frames 4 and 5 without tracks, and tracks delivered frame 6: both dropped; 6 waits for camera_info
-    _add(s, "camera_info", 5)
-    _add(s, "depth", 5)
+    # depth 4 came before its tracks: frame 4 takes it
     _add(s, "camera_info", 4)
-    st, rel, drop = _add(s, "tracks", 6)
-    assert rel == [] and [d.stamp for d in drop] == [4, 5]
-    assert list(s.pending) == [6]
-    st, rel, drop = _add(s, "camera_info", 6)
-    assert rel == [] and list(s.pending) == [6]         # depth is in use and has not reached 6 yet
-    st, rel, drop = _add(s, "depth", 6)
-    assert [r.stamp for r in rel] == [6] and set(rel[0].parts) == {"camera_info", "tracks", "depth"}
+    st, rel, _ = _add(s, "tracks", 4)
+    assert [r.stamp for r in rel] == [4] and set(rel[0].parts) == {"camera_info", "tracks", "depth"}
+    # frame 5 without camera_info: it waits for it until a newer one or the next frame's tracks
+    assert _add(s, "tracks", 5)[1] == [] and _add(s, "depth", 5)[1] == []
+    _add(s, "depth", 6)
+    rel = _add(s, "tracks", 6)[1]
+    assert [r.stamp for r in rel] == [5] and rel[0].cached_camera_info
+    rel = _add(s, "camera_info", 6)[1]
+    assert [r.stamp for r in rel] == [6] and not rel[0].cached_camera_info
 
 
 def test_sync_bounds_pending_frames():
     s = FrameSync(max_pending=3)
     dropped = []
     for t in range(10):
-        _, _, d = _add(s, "camera_info", t)   # never any tracks
+        _, _, d = _add(s, "tracks", t)   # never any camera_info
         dropped += [x.stamp for x in d]
     assert len(s.pending) <= 3
     assert dropped == list(range(len(dropped))) and len(dropped) >= 6
+
+
+def test_sync_late_optional_topic_is_matched_to_its_pending_frame():
+    """depth one to three frames behind its tracks (and starting late): every frame gets it."""
+    for lag in (1, 2, 3):
+        skips = []
+        s = FrameSync(max_pending=8, skip=lambda r, t, st: skips.append(r), expected=lambda: ("depth",))
+        released = []
+        for t in range(20):
+            released += _add(s, "camera_info", t)[1]
+            released += _add(s, "tracks", t)[1]
+            if t >= lag:
+                released += _add(s, "depth", t - lag)[1]
+        released += s.release(everything=True)[0]
+        assert [r.stamp for r in released] == list(range(20))
+        assert all("depth" in r.parts for r in released[:20 - lag]), lag
+        assert skips == ["unmatched_depth"] * 0, skips
+    # no expected() hint, depth starting at frame 5, one frame late: from then on every frame has it
+    s = FrameSync(max_pending=8)
+    released = []
+    for t in range(20):
+        released += _add(s, "camera_info", t)[1]
+        released += _add(s, "tracks", t)[1]
+        if t >= 6:
+            st, rel, _ = _add(s, "depth", t - 1)
+            released += rel
+            assert st == ("late" if t in (6, 7) else "ok")
+    with_depth = [r.stamp for r in released if "depth" in r.parts]
+    assert with_depth == list(range(7, 19))      # the one late depth puts it back in use
+
+
+def test_sync_slop_matches_the_nearest_frame():
+    ms = 1_000_000
+    s = FrameSync(max_pending=8, slop_ns=5 * ms)
+    released = []
+    for k in range(10):
+        t = k * 33 * ms
+        _add(s, "camera_info", t)
+        _add(s, "depth", t + (k % 5 + 1) * ms)        # 1..5 ms after the frame
+        _add(s, "image", t - (k % 5 + 1) * ms)        # 1..5 ms before it
+        released += _add(s, "tracks", t)[1]
+    released += s.release(everything=True)[0]
+    assert [r.stamp for r in released] == [k * 33 * ms for k in range(10)]
+    for k, r in enumerate(released):
+        assert r.match["depth"] == r.stamp + (k % 5 + 1) * ms and r.match["image"] == r.stamp - (k % 5 + 1) * ms
+    # exact by default: 1 ms off never matches
+    skips = []
+    s = FrameSync(max_pending=8, skip=lambda r, t, st: skips.append(r))
+    for k in range(4):
+        _add(s, "camera_info", k * 33 * ms)
+        _add(s, "depth", k * 33 * ms + ms)
+        _add(s, "tracks", k * 33 * ms)
+    rel = s.release(everything=True)[0]
+    assert all("depth" not in r.parts for r in rel) and skips.count("unmatched_depth") == 4
+
+
+def test_sync_camera_info_published_once_serves_every_frame():
+    s = FrameSync(max_pending=8)
+    _add(s, "camera_info", 0)
+    released = []
+    for t in range(10):
+        released += _add(s, "tracks", t)[1]
+    assert [r.stamp for r in released] == list(range(10))
+    assert all(r.parts["camera_info"] is not None for r in released)
+    # a camera_info that comes once, after the first frames, serves the frames still waiting
+    s = FrameSync(max_pending=8)
+    released = []
+    for t in range(5):
+        released += _add(s, "tracks", t)[1]
+    assert released == []
+    released += _add(s, "camera_info", 3)[1]
+    released += _add(s, "tracks", 5)[1]
+    assert [r.stamp for r in released] == [0, 1, 2, 3, 4]    # 5 waits for its own until frame 6
+
+
+def test_sync_a_single_future_stamp_is_held_and_dropped():
+    skips = []
+    s = FrameSync(max_pending=4, skip=lambda r, t, st: skips.append(r))
+    released = []
+    period = 33_000_000
+    for k in range(30):
+        t = k * period
+        if k == 10:
+            released += _add(s, "camera_info", 3600 * 10**9)[1]
+            assert _add(s, "tracks", 3600 * 10**9)[0] == "held"
+        released += _add(s, "camera_info", t)[1]
+        released += _add(s, "tracks", t)[1]
+    assert [r.stamp for r in released] == [k * period for k in range(30)]   # nothing lost, no restart
+    assert skips.count("stamp_jump") == 1
+    # a real jump (confirmed by the next frame) goes through
+    s = FrameSync(max_pending=4)
+    released = []
+    for k in list(range(10)) + [100000, 100001, 100002]:
+        released += _add(s, "camera_info", k * period)[1]
+        released += _add(s, "tracks", k * period)[1]
+    assert [r.stamp // period for r in released] == list(range(10)) + [100000, 100001, 100002]
 
 
 def test_sync_optional_topic_that_stops_is_no_longer_waited_for():
@@ -188,9 +296,37 @@ def test_counters_snapshot_is_consistent():
     for t in ts:
         t.join()
     s = c.snapshot()
-    assert s.skipped["x"] == 4000 and s.frames_in == 4000 and s.skipped_total == 4000
+    assert s.skipped["x"] == 4000 and s.frames_in == 4000 and s.skipped_by_unit()["messages"] == 4000
     kv = dict(s.key_values())
     assert kv["skipped/x"] == "4000" and kv["frames_in"] == "4000"
+
+
+def test_diagnostics_levels_come_from_a_sliding_window():
+    """One bad message is WARN for one window, then OK; a stalled input is ERROR; totals per unit."""
+    c = dg.PipelineCounters()
+    task = dg.DiagnosticsTask(window_s=2.0, stale_s=3.0)
+    assert task.update(c.snapshot(), now=0.0).level == dg.OK          # nothing yet: waiting, not an error
+    c.message("tracks")
+    t0 = c.last_input()
+    c.skip(dg.SKIP_BAD_UV, 7)
+    c.skip(dg.SKIP_DUPLICATE)
+    h = task.update(c.snapshot(), now=t0 + 0.1)
+    assert h.level == dg.WARN and "1 messages skipped" in h.message and "7 points invalid" in h.message
+    units = c.snapshot().skipped_by_unit()
+    assert units == {"frames_lost": 0, "frames_partial": 0, "messages": 1, "points": 7}
+    levels = []
+    for k in range(1, 40):   # input keeps coming at 10 Hz, nothing else goes wrong
+        c.message("tracks")
+        c._s.last_input = t0 + 0.1 * k
+        levels.append(task.update(c.snapshot(), now=t0 + 0.1 * k).level)
+    assert levels[0] == dg.WARN and levels[-1] == dg.OK and dg.WARN not in levels[levels.index(dg.OK):]
+    vals = dict(task.update(c.snapshot(), now=t0 + 4.0).values)
+    assert abs(float(vals["rate_hz/in/tracks"]) - 10.0) < 1.5
+    h = task.update(c.snapshot(), now=t0 + 3.9 + 3.5)                   # silence for 3.5 s
+    assert h.level == dg.ERROR and h.message.startswith("no input for")
+    c.skip(dg.SKIP_WORKER_ERROR)
+    c.message("tracks")
+    assert task.update(c.snapshot(), now=c.last_input()).level == dg.ERROR
 
 
 # ------------------------------------------------------------------- the pipeline with the model
@@ -256,9 +392,31 @@ def test_pipeline_equals_direct_lifter_whatever_the_message_order(model, inline)
         np.testing.assert_array_equal(a.xyz, b.xyz)
     assert set(col.frame_ids) == {"camera_optical"}
     st = pipe.stats()
-    assert st.frames_in == st.frames_out == scene.num_frames and st.skipped_total == 0
+    assert st.frames_in == st.frames_out == scene.num_frames and st.skipped == {}
     assert st.support_source == "support_tracks"
     assert st.window_latency_ms["count"] >= 3 and st.io_latency_ms["count"] == scene.num_frames
+
+
+def test_pipeline_flush_idle_publishes_the_tail_and_goes_on(model):
+    scene = model["scene"]
+    col = _Collect()
+    pipe = LifterPipeline(_lifter(model["predictor"]), PipelineConfig(blocking=True, inline=True), col, _quiet,
+                          lifter_factory=lambda: _lifter(model["predictor"]))
+    for t in range(10):
+        for topic, msg in rh.scene_frame_messages(F, scene, t):
+            pipe.on_message(topic, msg)
+    assert len(col.outs) == 4                                   # frames 4..9 wait for the next window
+    assert not pipe.flush_idle(60.0)                            # not idle long enough
+    time.sleep(0.05)
+    assert pipe.flush_idle(0.01) and len(col.outs) == 10        # the tail is out
+    assert not pipe.flush_idle(0.01)                            # nothing left to flush
+    for t in range(10, 16):
+        for topic, msg in rh.scene_frame_messages(F, scene, t):
+            pipe.on_message(topic, msg)
+    pipe.close()
+    assert [o.stamp_ns for o in col.outs] == [int(s) for s in scene.frame_stamps()]
+    np.testing.assert_allclose(col.outs[10].ratio, 1.0, atol=1e-6)   # a new chain after the end of stream
+    assert pipe.stats().idle_flushes == 1
 
 
 def test_pipeline_drops_oldest_work_when_the_model_falls_behind(model):
@@ -360,8 +518,7 @@ def test_pipeline_resolution_change_is_skipped_then_adopted(model, inline):
 
 @pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
 def test_pipeline_restarts_when_stamps_jump_back(model, inline):
-    """A looping bag: the second pass starts over with a fresh lifter after RESTART_AFTER old frames."""
-    from seurat_ros.pipeline import RESTART_AFTER
+    """A looping bag: the second pass starts over with a fresh lifter, every frame of it kept."""
 
     scene = model["scene"]
     col = _Collect()
@@ -381,12 +538,45 @@ def test_pipeline_restarts_when_stamps_jump_back(model, inline):
     st = pipe.stats()
     T = scene.num_frames
     assert st.stream_restarts == 1 and len(made) == 2
-    assert st.skipped.get("duplicate_stamp", 0) + st.skipped.get("out_of_order_stamp", 0) >= 3 * (RESTART_AFTER - 1)
+    assert st.skipped == {}            # the messages that looked old belonged to the new pass: none is lost
     stamps = [o.stamp_ns for o in col.outs]
     first, second = stamps[:T], stamps[T:]
     assert first == [int(s) for s in scene.frame_stamps()]
-    # frames up to the one whose tracks revealed the restart are lost (that frame's camera_info came
-    # before its tracks and was skipped as old); the rest of the second pass comes out, in order
-    assert second == [int(s) for s in scene.frame_stamps()[RESTART_AFTER:]]
+    assert second == first             # every frame of the second pass, in order
     # the new stream starts from scratch: a track's ratio is 1 at its first frame of the new stream
     np.testing.assert_allclose(col.outs[T].ratio, 1.0, atol=1e-6)
+
+
+def test_pipeline_restart_forgets_the_pinned_resolution(model):
+    """A camera back at another resolution after a restart (stamps from the start again): every frame
+    of the new pass is used, none waits RESOLUTION_SETTLE frames."""
+    scene = model["scene"]
+    col = _Collect()
+    mk = lambda: _lifter(model["predictor"])  # noqa: E731
+    pipe = LifterPipeline(mk(), PipelineConfig(blocking=True, inline=True), col, _quiet, lifter_factory=mk)
+    for width in (scene.width * 2, scene.width):
+        for t in range(scene.num_frames):
+            for topic, msg in rh.scene_frame_messages(F, scene, t, depth=False):
+                if topic == "camera_info":
+                    msg.width = width
+                pipe.on_message(topic, msg)
+    pipe.close()
+    st = pipe.stats()
+    assert st.stream_restarts == 1 and "camera_info_resolution_changed" not in st.skipped
+    assert len(col.outs) == 2 * scene.num_frames
+
+
+def test_sync_optional_topic_that_resumes_after_a_long_gap_is_used_again():
+    """depth for frames 0-9, none for 12 frames (longer than max_pending), then again, sent right after
+    each frame's tracks: every frame from the one after the first resumed message has depth."""
+    s = FrameSync(max_pending=8)
+    released = []
+    for t in range(40):
+        released += _add(s, "camera_info", t)[1]
+        released += _add(s, "tracks", t)[1]
+        if t < 10 or t >= 22:
+            released += _add(s, "depth", t)[1]
+    released += s.release(everything=True)[0]
+    assert [r.stamp for r in released] == list(range(40))
+    with_depth = {r.stamp for r in released if "depth" in r.parts}
+    assert set(range(1, 10)) <= with_depth and set(range(23, 40)) <= with_depth

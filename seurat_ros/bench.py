@@ -50,17 +50,22 @@ def score_depth(scene: Scene, depth: np.ndarray, scalings: Sequence[str] = SCALI
     return M.evaluate_all(xyz, vis, scene.query_xyz, gt_vis, track_start(scene), scene.K, tuple(scalings))
 
 
+GROUP_PREFIX = "group: "
+
+
 def run_bench(
     scenes: Iterable[Scene],
     methods: Mapping[str, Callable[[Scene], np.ndarray]],
     total: int | None = None,
     progress: bool = True,
+    groups: Mapping[str, Sequence[str]] | None = None,
 ) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
-    """Score every method on every scene; means per camera family and over all scenes.
+    """Score every method on every scene; means per camera family, per group of families
+    (`groups`: {name: families}, keys "group: NAME") and over all scenes.
 
-    Returns results[method][family or "all"][scaling] = mean metrics, plus
-    results[method]["_scenes"] = number of scenes. Scenes are consumed one at a time (nothing
-    is kept but the scores).
+    Returns results[method][family, "group: NAME" or "all"][scaling] = mean metrics, plus
+    results[method][...]["_scenes"] = number of scenes. Scenes are consumed one at a time
+    (nothing is kept but the scores).
     """
     per: dict[str, dict[str, list[dict[str, dict[str, float]]]]] = {m: {} for m in methods}
     bar = tqdm(scenes, total=total, desc="bench", unit="scene", disable=not progress)
@@ -77,6 +82,10 @@ def run_bench(
             results[name][fam] = _mean_by_scaling(rows)
             results[name][fam]["_scenes"] = len(rows)
             all_rows += rows
+        for g, members in (groups or {}).items():
+            rows = [r for f in members for r in fams.get(f, [])]
+            if rows:
+                results[name][GROUP_PREFIX + g] = {**_mean_by_scaling(rows), "_scenes": len(rows)}
         results[name]["all"] = _mean_by_scaling(all_rows)
         results[name]["all"]["_scenes"] = len(all_rows)
     return results
@@ -89,11 +98,13 @@ def _mean_by_scaling(rows: list[dict[str, dict[str, float]]]) -> dict:
 
 
 def families_of(results: Mapping) -> list[str]:
-    """Camera families present in `results`, sorted, then "all"."""
+    """Camera families present in `results`, sorted, then the groups, then "all"."""
     fams: set[str] = set()
+    groups: list[str] = []
     for per_fam in results.values():
-        fams |= {f for f in per_fam if f != "all"}
-    return sorted(fams) + ["all"]
+        fams |= {f for f in per_fam if f != "all" and not f.startswith(GROUP_PREFIX)}
+        groups += [g for g in per_fam if g.startswith(GROUP_PREFIX) and g not in groups]
+    return sorted(fams) + groups + ["all"]
 
 
 def summary_rows(results: Mapping, family: str = "all") -> dict[str, dict[str, float]]:
@@ -127,6 +138,7 @@ def format_tables(results: Mapping) -> str:
     blocks = []
     for fam in families_of(results):
         n = max((int(r.get(fam, {}).get("_scenes", 0)) for r in results.values()), default=0)
-        label = "average over all scenes" if fam == "all" else f"family {fam}"
+        label = ("average over all scenes" if fam == "all" else
+                 f"{fam.replace(GROUP_PREFIX, 'group ')}" if fam.startswith(GROUP_PREFIX) else f"family {fam}")
         blocks.append(format_table(summary_rows(results, fam), f"== {label} ({n} scenes) =="))
     return "\n\n".join(blocks)

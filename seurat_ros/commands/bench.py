@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--family", action="append", metavar="NAME", help="only this camera family (repeatable)")
     p.add_argument("--method", action="append", metavar="NAME", help="only this method (repeatable)")
     p.add_argument("--oracle-tracker", action="store_true", help="true 2D tracks instead of the noisy tracker")
+    p.add_argument("--static-drift", type=int, default=0, metavar="N",
+                   help="also measure static drift: |log ratio| of static points after 100 frames on N static-camera "
+                        "test scenes, for the model in the node's configuration (and each --extra checkpoint)")
     p.add_argument("--checkpoint", metavar="PATH", help="model weights for the \"seurat\" method (default: the shipped ones)")
     p.add_argument("--extra", action="append", default=[], metavar="NAME=CKPT[,window=W,stride=S,metric=M]",
                    help="another model row, e.g. an ablation: seurat_1branch=runs/abl/best.pt, "
@@ -119,9 +122,14 @@ def _synth():
 
 
 def scene_config(frames: int, oracle_tracker: bool, family: str | None = None):
-    """A SceneConfig that renders mono depth, with the tracker noise on or off."""
+    """A SceneConfig of the varied world (every image shape, frame rate and tracker-noise
+    strength) that renders mono depth, with the tracker noise on or off."""
     synth = _synth()
-    kw = {"num_frames": int(frames), "tracker_noise": synth.TrackerNoise.oracle() if oracle_tracker else synth.TrackerNoise()}
+    noise = synth.TrackerNoise.oracle() if oracle_tracker else (
+        synth.TrackerNoise.family() if hasattr(synth.TrackerNoise, "family") else synth.TrackerNoise())
+    kw = {"num_frames": int(frames), "tracker_noise": noise}
+    if hasattr(synth, "IMAGE_SIZES"):
+        kw.update(image_sizes=synth.IMAGE_SIZES, frame_rates=synth.FRAME_RATES)
     names = set(getattr(synth.SceneConfig, "__dataclass_fields__", {}))
     if "render" in names:
         kw["render"] = True
@@ -227,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
 
     plan = bench_scene_list(args.scenes, fams)
     results = B.run_bench(iter_scenes(plan, args.frames, args.oracle_tracker), methods, total=len(plan),
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, groups=getattr(_synth(), "FAMILY_GROUPS", None))
     tracker = "oracle tracker" if args.oracle_tracker else "noisy tracker"
     print(f"seurat bench: {len(plan)} test scenes, {args.frames} frames, {tracker}; APD, 3D-AJ, δ1 in %, TC in m")
     print(B.format_tables(results))
@@ -243,5 +251,36 @@ def run(args: argparse.Namespace) -> int:
         plot_bar_chart(args.png, B.summary_rows(results, "all"), cols, title=f"seurat bench ({len(plan)} scenes, {tracker})",
                        higher_is_better={c[0]: c[3] for c in B.COLUMNS})
         print(f"wrote {args.png}")
+    if args.static_drift > 0:
+        drift = static_drift_rows(args, parse_extra(args.extra))
+        print("\n== static drift: static points of static-camera test scenes (node configuration) ==")
+        for name, d in drift.items():
+            print(f"{name}: {d.row()}")
+        if args.json:
+            import json
+
+            doc = json.loads(Path(args.json).read_text())
+            doc["static_drift"] = {n: vars(d) for n, d in drift.items()}
+            write_json(args.json, doc)
     return 0
+
+
+def static_drift_rows(args: argparse.Namespace, extra: dict[str, dict]) -> dict:
+    """{row: Drift} of the shipped (or --checkpoint) weights and each --extra checkpoint in the
+    node's configuration (`seurat_ros.drift.synthetic_static_drift`), plain and time-symmetric."""
+    from model.predict import SEURAT_WEIGHTS, predict_scene
+    from model.windows import WindowPredictor
+    from seurat_ros.drift import synthetic_static_drift
+    from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
+
+    ckpts = {"seurat": args.checkpoint or str(SEURAT_WEIGHTS)}
+    ckpts.update({n: e["checkpoint"] for n, e in extra.items() if "window" not in e})
+    rows = {}
+    for name, ck in ckpts.items():
+        for sym in (False, True):
+            p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULT_ITERATIONS, symmetric=sym)
+            fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULT_SUPPORT_GRID)["ratio"]  # noqa: E731
+            rows[name + (" symmetric" if sym else "")] = synthetic_static_drift(fn, args.static_drift,
+                                                                                progress=not args.no_progress)
+    return rows
 

@@ -3,7 +3,7 @@
 Readers work by attribute access on rclpy messages and on rosbags message objects alike; writers
 take a factory (`ROSBAGS` or `rclpy_factory()`). Malformed input raises `MessageError`.
 """
-from msg_adapters.camera import Intrinsics, camera_info_to_intrinsics, make_camera_info
+from msg_adapters.camera import INTRINSICS_SOURCES, Intrinsics, camera_info_to_intrinsics, make_camera_info
 from msg_adapters.cloud import (
     DATATYPE_DTYPE, FLOAT32, FLOAT64, INT8, INT16, INT32, POINTS_LAYOUT, RATIO_LAYOUT, TRACKS_LAYOUT,
     TRACKS_POINT_STEP, UINT8, UINT16, UINT32, TrackArrays, cloud_fields, cloud_to_array, make_cloud,
@@ -18,7 +18,7 @@ from msg_adapters.image import (
 from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
 __all__ = [
-    "MessageError", "Intrinsics", "camera_info_to_intrinsics", "make_camera_info",
+    "MessageError", "INTRINSICS_SOURCES", "Intrinsics", "camera_info_to_intrinsics", "make_camera_info",
     "TrackArrays", "cloud_fields", "cloud_to_array", "read_tracks", "make_cloud", "make_tracks_cloud",
     "make_ratio_cloud", "make_points_cloud", "DATATYPE_DTYPE", "INT8", "UINT8", "INT16", "UINT16", "INT32",
     "UINT32", "FLOAT32", "FLOAT64", "TRACKS_LAYOUT", "TRACKS_POINT_STEP", "RATIO_LAYOUT", "POINTS_LAYOUT",

@@ -25,17 +25,19 @@ input is logged (throttled) and counted in `stats()`.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 
 import msg_adapters as ma
 from seurat_ros import diagnostics as dg
+from seurat_ros.camera_model import SKIP_FRAME_ID, CameraChecks, same_frame
 from seurat_ros.lk_support import LKSupportTracker, inside_image
 from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
@@ -69,6 +71,8 @@ class PipelineConfig:
     blocking: bool = False            # replay: the producer waits, nothing is dropped
     inline: bool = False              # replay: each frame is processed in the caller's thread (no worker)
     log_period_s: float = 5.0         # throttle of repeated warnings (per reason)
+    intrinsics: str = "p"             # fx, fy, cx, cy from camera_info's P (K where P is zero) or "k"
+    strict_frame_id: bool = True      # a depth / image whose frame_id is not camera_info's is ignored (else used)
 
     def validate(self) -> None:
         """ValueError with a one-line reason for an unusable configuration."""
@@ -79,6 +83,8 @@ class PipelineConfig:
             (1 <= self.max_tracks <= 1 << 20, f"max_tracks={self.max_tracks} must be in 1..1048576"),
             (1 <= self.max_pending <= 1024, f"max_pending={self.max_pending} must be in 1..1024"),
             (1 <= self.queue_size <= 4096, f"queue_size={self.queue_size} must be in 1..4096"),
+            (self.intrinsics in ma.INTRINSICS_SOURCES,
+             f"intrinsics='{self.intrinsics}' must be one of: {', '.join(ma.INTRINSICS_SOURCES)}"),
         ]
         for ok, why in checks:
             if not ok:
@@ -276,6 +282,7 @@ class LifterPipeline:
         self._last_out: int | None = None
         self._support_source = "none"
         self._warned_fallback = False
+        self._camera = CameraChecks(lambda text: self._log("warn", text))
         self._worker: threading.Thread | None = None
         if not config.inline:
             self._worker = threading.Thread(target=self._run, name="seurat-lifter-worker", daemon=True)
@@ -339,13 +346,13 @@ class LifterPipeline:
             if topic == "support_tracks":
                 return ma.read_tracks(msg, max_points=MAX_SUPPORT_TRACKS)
             if topic == "camera_info":
-                return (ma.camera_info_to_intrinsics(msg), frame_id)
+                return (ma.camera_info_to_intrinsics(msg, self.config.intrinsics), frame_id)
             if topic == "image":
                 if not self.config.use_image_support:
                     return _Unused()
-                return ma.image_to_gray(msg, max_pixels=MAX_IMAGE_PIXELS)
+                return _Framed(ma.image_to_gray(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
             if topic == "depth":
-                return ma.depth_image_to_metres(msg, max_pixels=MAX_IMAGE_PIXELS)
+                return _Framed(ma.depth_image_to_metres(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
         except (ma.MessageError, TypeError, ValueError, AttributeError, OverflowError) as exc:
             self._bad(topic, f"{topic}: {exc}")
         return None
@@ -368,6 +375,7 @@ class LifterPipeline:
 
     def _assemble(self, slot: _Slot) -> _Work | None:
         intr, frame_id = slot.parts["camera_info"]
+        self._camera.intrinsics(intr)
         h, w = int(intr.height), int(intr.width)
         if self._resolution is None:
             self._resolution = (h, w)
@@ -401,21 +409,34 @@ class LifterPipeline:
             if not sok.all():
                 self.counters.skip(dg.SKIP_BAD_SUPPORT_UV, int((~sok).sum()))
                 support = ma.TrackArrays(support.ids[sok], support.uv[sok], support.vis[sok])
-        gray = slot.parts.get("image")
-        if isinstance(gray, _Unused):
-            gray = None
+        gray = self._registered(slot, "image", frame_id)
         if gray is not None and gray.shape != (h, w):
             self.counters.skip(dg.SKIP_IMAGE_SIZE)
             self._warn("warn", dg.SKIP_IMAGE_SIZE, f"image: {gray.shape[1]}x{gray.shape[0]} differs from "
                        f"camera_info {w}x{h}, ignored")
             gray = None
-        depth = slot.parts.get("depth")
+        depth = self._registered(slot, "depth", frame_id)
         if depth is not None and depth.shape != (h, w):
             self.counters.skip(dg.SKIP_DEPTH_SIZE)
             self._warn("warn", dg.SKIP_DEPTH_SIZE, f"depth: {depth.shape[1]}x{depth.shape[0]} differs from "
                        f"camera_info {w}x{h}, ignored")
             depth = None
         return _Work(slot.stamp, slot.arrival, frame_id, intr.K, h, w, ids, uv, vis, support, gray, depth)
+
+    def _registered(self, slot: _Slot, topic: str, camera_frame: str) -> np.ndarray | None:
+        """The image / depth array of a frame, None where absent or (strict_frame_id) in another frame (counted)."""
+        part = slot.parts.get(topic)
+        if not isinstance(part, _Framed):
+            return None
+        if not same_frame(camera_frame, part.frame_id):
+            reason = SKIP_FRAME_ID.format(topic=topic)
+            self.counters.skip(reason)
+            use = "used anyway (strict_frame_id false)" if not self.config.strict_frame_id else "ignored"
+            self._warn("warn", reason, f"{topic}: frame_id '{part.frame_id}' is not camera_info's '{camera_frame}' "
+                       f"at frame {slot.stamp} (it must be registered to the tracks' image), {use}")
+            if self.config.strict_frame_id:
+                return None
+        return part.data
 
     def _enqueue(self, work: _Work) -> None:
         if self._worker is None:  # inline: the caller's thread does the work now (nothing queues up)
@@ -560,6 +581,28 @@ class LifterPipeline:
                 self._meta.pop(s, None)
 
     # ------------------------------------------------------------------------------ lifecycle
+    def reconfigure(self, **changes: Any) -> None:
+        """Change the run-time fields of the configuration (max_tracks, queue_size, strict_frame_id);
+        ValueError with a one-line reason, and nothing changed, when the result is unusable. A queue
+        longer than a new queue_size loses its oldest frames (counted as dropped work)."""
+        allowed = {"max_tracks", "queue_size", "strict_frame_id"}
+        bad = set(changes) - allowed
+        if bad:
+            raise ValueError(f"cannot change {', '.join(sorted(bad))} while running")
+        cfg = dataclasses.replace(self.config, **changes)
+        cfg.validate()
+        with self._cond:
+            self.config = cfg
+            while len(self._queue) > cfg.queue_size:
+                victim = next((w for w in self._queue if w is not _RESTART), None)
+                if victim is None:
+                    break
+                self._queue.remove(victim)
+                self._chain_broken = True
+                self.counters.add("dropped_work")
+            self.counters.set("queue_depth", len(self._queue))
+            self._cond.notify_all()
+
     def stats(self) -> dg.PipelineStats:
         return self.counters.snapshot()
 
@@ -615,6 +658,13 @@ class LifterPipeline:
 
 class _Unused:
     """Marker payload: the topic arrived but is not used (image with use_image_support off)."""
+
+
+class _Framed(NamedTuple):
+    """Payload of `image` / `depth`: the array and the message's frame_id (checked against camera_info's)."""
+
+    data: np.ndarray
+    frame_id: str
 
 
 _RESTART = object()  # work-queue marker: the stream restarted (stamps jumped back)

@@ -358,8 +358,49 @@ def test_camera_info_round_trip_and_p_fallback(flavour):
         intr = ma.camera_info_to_intrinsics(m)
         assert (intr.width, intr.height) == (256, 192)
         np.testing.assert_array_equal(intr.K, K)
+    assert ma.camera_info_to_intrinsics(msg).source == "p"
     msg.k = np.zeros(9)
-    assert ma.camera_info_to_intrinsics(msg) == ma.Intrinsics(210.0, 205.0, 127.5, 95.25, 256, 192)
+    assert ma.camera_info_to_intrinsics(msg) == ma.Intrinsics(210.0, 205.0, 127.5, 95.25, 256, 192, source="p",
+                                                              distortion_model="plumb_bob")
+    assert ma.camera_info_to_intrinsics(msg, "k").source == "p"  # k all zero: p after all
+
+
+@pytest.mark.parametrize("flavour", FLAVOURS)
+def test_camera_info_p_by_default_k_on_request_or_where_p_is_zero(flavour):
+    """CONTRACT §1: rectified images (p) by default; k where p is all zero or intrinsics is k."""
+    f = _factory(flavour)
+    K = np.array([[210.0, 0, 127.5], [0, 205.0, 95.25], [0, 0, 1]])
+    msg = ma.make_camera_info(f, f.header(3, "cam"), K, 256, 192)
+    P = np.array([[190.0, 0, 120.0, 0], [0, 188.0, 90.0, 0], [0, 0, 1, 0]])  # a rectified camera differs from K
+    msg.p = P.reshape(12)
+    msg.d = np.array([-0.28, 0.07, 0.001, -0.0005, 0.0])
+    for m in (msg, _through_cdr(msg, flavour, "CameraInfo")):
+        intr = ma.camera_info_to_intrinsics(m)
+        assert (intr.fx, intr.fy, intr.cx, intr.cy, intr.source) == (190.0, 188.0, 120.0, 90.0, "p")
+        assert intr.distortion == pytest.approx((-0.28, 0.07, 0.001, -0.0005, 0.0))
+        assert intr.distortion_model == "plumb_bob" and intr.roi is None and intr.binning is None
+        intr = ma.camera_info_to_intrinsics(m, "k")
+        assert (intr.fx, intr.fy, intr.cx, intr.cy, intr.source) == (210.0, 205.0, 127.5, 95.25, "k")
+    msg.p = np.zeros(12)
+    assert ma.camera_info_to_intrinsics(msg).source == "k"
+    with pytest.raises(ValueError, match="must be one of: p, k"):
+        ma.camera_info_to_intrinsics(msg, "q")
+
+
+def test_camera_info_roi_and_binning_are_reported():
+    f = ma.ROSBAGS
+    K = np.array([[210.0, 0, 127.5], [0, 205.0, 95.25], [0, 0, 1]])
+    msg = ma.make_camera_info(f, f.header(3, "cam"), K, 256, 192)
+    intr = ma.camera_info_to_intrinsics(msg)
+    assert intr.roi is None and intr.binning is None and intr.distortion == ()
+    full = copy.copy(msg)
+    full.roi = type(msg.roi)(x_offset=0, y_offset=0, height=192, width=256, do_rectify=False)
+    assert ma.camera_info_to_intrinsics(full).roi is None        # the whole image is no ROI
+    part = copy.copy(msg)
+    part.roi = type(msg.roi)(x_offset=10, y_offset=20, height=100, width=120, do_rectify=True)
+    part.binning_x, part.binning_y = 2, 1
+    intr = ma.camera_info_to_intrinsics(part)
+    assert intr.roi == (10, 20, 120, 100) and intr.binning == (2, 1)
 
 
 def test_camera_info_invalid():
@@ -371,16 +412,23 @@ def test_camera_info_invalid():
     with pytest.raises(MessageError, match="all zero"):
         ma.camera_info_to_intrinsics(bad)
     bad = copy.copy(msg)
-    bad.k = np.where(np.arange(9) == 2, np.nan, K.reshape(9))
-    with pytest.raises(MessageError, match="non-finite"):
+    bad.p = np.where(np.arange(12) == 2, np.nan, bad.p)
+    with pytest.raises(MessageError, match="p has non-finite"):
         ma.camera_info_to_intrinsics(bad)
+    bad = copy.copy(msg)
+    bad.k = np.where(np.arange(9) == 2, np.nan, K.reshape(9))
+    with pytest.raises(MessageError, match="k has non-finite"):
+        ma.camera_info_to_intrinsics(bad, "k")
     bad = copy.copy(msg)
     bad.width = 0
     with pytest.raises(MessageError, match="empty"):
         ma.camera_info_to_intrinsics(bad)
     bad = copy.copy(msg)
     bad.k = -K.reshape(9)
-    with pytest.raises(MessageError, match="must be positive"):
+    with pytest.raises(MessageError, match="in k must be positive"):
+        ma.camera_info_to_intrinsics(bad, "k")
+    bad.p = -bad.p
+    with pytest.raises(MessageError, match="in p must be positive"):
         ma.camera_info_to_intrinsics(bad)
 
 

@@ -53,6 +53,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-tracks", type=int, default=4096, help="query tracks per frame (default 4096)")
     p.add_argument("--no-image-support", action="store_true",
                    help="do not track a supporting grid on the image when support tracks are absent")
+    p.add_argument("--intrinsics", default="p", choices=("p", "k"),
+                   help="fx, fy, cx, cy from camera_info's p (default; k where p is all zero) or k, "
+                        "as the node's `intrinsics` parameter")
+    p.add_argument("--no-strict-frame-id", action="store_true",
+                   help="use a depth / image whose frame_id differs from camera_info's (counted) instead of "
+                        "ignoring it, as the node's strict_frame_id:=false")
     for name, (opt, default, required) in INPUTS.items():
         p.add_argument(opt, default=default, metavar="NAME",
                        help=f"{'required' if required else 'optional'} input topic of `{name}` (default {default})")
@@ -66,7 +72,7 @@ def _pipeline_config(args: argparse.Namespace) -> Any:
 
     cfg = PipelineConfig(window=args.window, stride=args.stride, support_grid=args.support_grid,
                          max_tracks=args.max_tracks, use_image_support=not args.no_image_support, blocking=True,
-                         inline=True)
+                         inline=True, intrinsics=args.intrinsics, strict_frame_id=not args.no_strict_frame_id)
     try:
         cfg.validate()
     except ValueError as exc:

@@ -35,8 +35,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-#: the checkpoint shipped with the package
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "seurat.pt"
+from model.shipped import SOURCE_WEIGHTS, default_weights
+
+#: the checkpoint shipped with the package, in a source checkout (`default_weights()` also finds an install's)
+DEFAULT_WEIGHTS = SOURCE_WEIGHTS
 
 
 @dataclass
@@ -406,7 +408,7 @@ def load_model(path: str | Path | None = None, device: str = "cpu") -> tuple[Seu
     The file holds only tensors and plain python types: {"model": state_dict, "config": dict, ...};
     it is read with `torch.load(weights_only=True)`. The model is returned in eval mode.
     """
-    p = Path(path) if path is not None else DEFAULT_WEIGHTS
+    p = Path(path) if path is not None else default_weights()
     if not p.is_file():
         raise FileNotFoundError(f"checkpoint not found: {p}")
     try:

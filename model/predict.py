@@ -13,10 +13,11 @@ from typing import Iterator
 import numpy as np
 
 from model.scene import Scene, Tracks
+from model.shipped import SOURCE_WEIGHTS, default_weights
 from model.windows import FrameInput, Predictor, StreamingLifter, WindowPredictor, resolve_precision
 
-#: the shipped weights
-SEURAT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "seurat.pt"
+#: the shipped weights (of a source checkout; `model.shipped.default_weights()` also finds an install's)
+SEURAT_WEIGHTS = SOURCE_WEIGHTS
 
 
 def frame_tracks(tracks: Tracks, t: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,7 +117,7 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
     from model.baselines import register_method
 
     names = []
-    w = Path(weights) if weights is not None else SEURAT_WEIGHTS
+    w = Path(weights) if weights is not None else default_weights()
     if w.is_file():
         register_method("seurat", make_method(w, device=device))
         names.append("seurat")

@@ -3,12 +3,14 @@
     ros2 run seurat_ros lifter --ros-args -r __ns:=/cam -p window:=8 -p device:=cuda
 
 In (relative names): camera_info, tracks, support_tracks, image, depth.
-Out: depth_ratios, points (only while depth is received), /diagnostics at ~1 Hz.
-The model runs on the pipeline's worker thread; subscription callbacks only convert and queue.
+Out: depth_ratios, points (only while depth is received), debug_image (only while subscribed),
+/diagnostics at ~1 Hz. The model runs on the pipeline's worker thread; subscription callbacks only
+convert and queue. The parameters in DYNAMIC can be set while the node runs (validated).
 SIGINT / SIGTERM: pending frames are flushed (or reported), then the node exits 0.
 """
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 import threading
@@ -30,6 +32,8 @@ DEFAULT_ITERATIONS = 1
 DEFAULT_SUPPORT_GRID = 16
 #: values of the `precision` parameter ("auto" and model.windows.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
+#: values of `points_filter`: which tracks of a frame `points` carries
+POINTS_FILTERS = ("all", "finite", "visible")
 
 
 class StartupError(Exception):
@@ -55,6 +59,9 @@ class NodeParams:
     queue_size: int
     use_image_support: bool
     diagnostics_period: float
+    intrinsics: str
+    strict_frame_id: bool
+    points_filter: str
 
 
 # name -> (default, description, (lo, hi) | choices | None)
@@ -82,13 +89,22 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
     "queue_size": (16, "frames queued for the model; beyond, the oldest are dropped", (1, 4096)),
     "use_image_support": (True, "track a supporting grid on `image` when `support_tracks` is not published", None),
     "diagnostics_period": (1.0, "seconds between /diagnostics messages", (0.05, 60.0)),
+    "intrinsics": ("p", "fx, fy, cx, cy from camera_info's p (rectified images, the ROS convention; k where p is "
+                        "all zero) or k", ("p", "k")),
+    "strict_frame_id": (True, "ignore a depth or image whose frame_id differs from camera_info's (counted); false: "
+                              "count and warn but use it", None),
+    "points_filter": ("all", "tracks in `points`: all (every track known at the frame, NaN where not metric yet), "
+                             "finite (only those with metric depth) or visible (finite and visible)", POINTS_FILTERS),
 }
+#: parameters that can be changed while the node runs (validated like at start-up); the others
+#: fix the model, the windows, the QoS or the synchroniser and are read-only
+DYNAMIC = ("max_tracks", "queue_size", "symmetric", "diagnostics_period", "strict_frame_id", "points_filter")
 
 
 def _descriptor(name: str, default: Any, text: str, spec: Any) -> Any:
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-    d = ParameterDescriptor(name=name, description=text, read_only=True)
+    d = ParameterDescriptor(name=name, description=text, read_only=name not in DYNAMIC)
     if isinstance(default, bool):
         return d
     if isinstance(default, int) and spec is not None:
@@ -98,6 +114,14 @@ def _descriptor(name: str, default: Any, text: str, spec: Any) -> Any:
     elif isinstance(default, str) and spec is not None:
         d.additional_constraints = "one of: " + ", ".join(spec)
     return d
+
+
+def check_choice(name: str, value: Any) -> str | None:
+    """A one-line reason why `value` is not one of the choices of string parameter `name`, or None."""
+    default, _text, spec = PARAMETERS[name]
+    if isinstance(default, str) and isinstance(spec, tuple) and value not in spec:
+        return f"parameter '{name}'='{value}' must be one of: {', '.join(spec)}"
+    return None
 
 
 def declare_parameters(node: Any) -> NodeParams:
@@ -115,8 +139,9 @@ def declare_parameters(node: Any) -> NodeParams:
         v = p.value
         if isinstance(default, float) and isinstance(v, int):
             v = float(v)
-        if isinstance(default, str) and isinstance(spec, tuple) and v not in spec:
-            raise StartupError(f"parameter '{name}'='{v}' must be one of: {', '.join(spec)}")
+        why = check_choice(name, v)
+        if why:
+            raise StartupError(why)
         values[name] = v
     if values["stride"] > values["window"]:
         raise StartupError(f"parameter 'stride'={values['stride']} must not exceed 'window'={values['window']}")
@@ -133,11 +158,27 @@ def _qos(params: NodeParams) -> Any:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=params.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
-def build_lifter(params: NodeParams) -> Any:
+class LifterFactory:
+    """Makes StreamingLifters (a fresh one when the stream restarts) around one shared WindowPredictor."""
+
+    def __init__(self, predictor: Any, params: NodeParams, checkpoint: str) -> None:
+        self.predictor = predictor
+        self.params = params
+        self.checkpoint = checkpoint  # the file the weights came from
+
+    def __call__(self) -> Any:
+        from model.windows import StreamingLifter
+
+        p = self.params
+        return StreamingLifter(self.predictor, window=p.window, stride=p.stride, grid=p.support_grid, metric=p.metric)
+
+
+def build_lifter(params: NodeParams) -> LifterFactory:
     """A factory of StreamingLifters sharing the checkpoint's WindowPredictor (a fresh one when the
     stream restarts); StartupError with a one-line reason."""
     try:
-        from model.windows import StreamingLifter, WindowPredictor, resolve_precision
+        from model.shipped import default_weights
+        from model.windows import WindowPredictor, resolve_precision
     except ImportError as exc:
         raise StartupError(f"the model is not available in this build ({exc})") from None
     import torch
@@ -147,8 +188,9 @@ def build_lifter(params: NodeParams) -> Any:
     if params.device == "cuda":
         if not torch.cuda.is_available():
             raise StartupError("device 'cuda' requested but torch sees no CUDA device")
+    checkpoint = params.checkpoint or str(default_weights())
     try:
-        predictor = WindowPredictor.from_checkpoint(params.checkpoint or None, device=params.device,
+        predictor = WindowPredictor.from_checkpoint(checkpoint, device=params.device,
                                                     precision=resolve_precision(params.precision, params.device),
                                                     symmetric=params.symmetric, iters=params.iterations or None)
     except FileNotFoundError as exc:
@@ -156,16 +198,25 @@ def build_lifter(params: NodeParams) -> Any:
         raise StartupError(f"checkpoint not found: {where}") from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
-    def make() -> Any:
-        return StreamingLifter(predictor, window=params.window, stride=params.stride, grid=params.support_grid,
-                               metric=params.metric)
-
+    make = LifterFactory(predictor, params, checkpoint)
     make()  # parameters the lifter rejects fail here, at start-up
     return make
 
 
+def points_mask(points_filter: str, xyz: Any, visible: Any) -> Any:
+    """(N,) bool of the tracks `points` keeps under `points_filter` (None: all of them)."""
+    import numpy as np
+
+    if points_filter == "all":
+        return None
+    keep = np.isfinite(xyz).all(axis=1)
+    if points_filter == "visible":
+        keep &= np.asarray(visible, bool)
+    return keep
+
+
 class LifterNode:
-    """Subscriptions, publishers, diagnostics timer around a `LifterPipeline`."""
+    """Subscriptions, publishers, diagnostics timer and run-time parameters around a `LifterPipeline`."""
 
     def __init__(self, node: Any, params: NodeParams, make_lifter: Any) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -173,45 +224,127 @@ class LifterNode:
         from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
         import msg_adapters as ma
+        from seurat_ros.debug_image import ImageCache
         from seurat_ros.pipeline import LifterPipeline, PipelineConfig
 
         self.node = node
         self.params = params
+        self._make_lifter = make_lifter
         self._factory = ma.rclpy_factory()
         self._ma = ma
         self._last_depth = -1.0
+        self._image_size: tuple[int, int] | None = None   # (height, width) of the latest camera_info
+        self._images = ImageCache(params.window + params.queue_size + params.max_pending)
         cfg = PipelineConfig(window=params.window, stride=params.stride, support_grid=params.support_grid,
                              max_tracks=params.max_tracks, max_pending=params.max_pending,
                              queue_size=params.queue_size, use_image_support=params.use_image_support,
-                             blocking=False)
+                             blocking=False, intrinsics=params.intrinsics, strict_frame_id=params.strict_frame_id)
         self.pipeline = LifterPipeline(make_lifter(), cfg, self._on_output, self._log, lifter_factory=make_lifter)
         out_qos = QoSProfile(depth=max(50, 4 * params.window), reliability=ReliabilityPolicy.RELIABLE)
         self.pub_ratios = node.create_publisher(PointCloud2, "depth_ratios", out_qos)
         self.pub_points = node.create_publisher(PointCloud2, "points", out_qos)
+        # reliable (RViz's and Foxglove's default) with a short history: a slow viewer never holds the node up
+        self.pub_debug = node.create_publisher(Image, "debug_image", QoSProfile(depth=2, reliability=ReliabilityPolicy.RELIABLE))
         self.pub_diag = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
         qos = _qos(params)
         types = {"camera_info": CameraInfo, "tracks": PointCloud2, "support_tracks": PointCloud2, "image": Image,
                  "depth": Image}
         self.subs = [node.create_subscription(t, name, self._callback(name), qos) for name, t in types.items()]
         self.timer = node.create_timer(params.diagnostics_period, self.publish_diagnostics)
+        node.add_on_set_parameters_callback(self._on_set_parameters)
 
+    # ------------------------------------------------------------------------------ inputs
     def _callback(self, topic: str):
         def cb(msg: Any) -> None:
             if topic == "depth":
                 self._last_depth = time.monotonic()
+            elif topic == "camera_info":
+                self._image_size = (int(msg.height), int(msg.width))
+            elif topic == "image" and self._debug_wanted():
+                self._keep_image(msg)
             self.pipeline.on_message(topic, msg)
         return cb
+
+    def _debug_wanted(self) -> bool:
+        return self.pub_debug.get_subscription_count() > 0
+
+    def _keep_image(self, msg: Any) -> None:
+        try:
+            self._images.put(self._ma.stamp_to_ns(msg.header.stamp), self._ma.image_to_rgb(msg, max_pixels=1 << 26))
+        except Exception:  # noqa: BLE001 - a bad image is the pipeline's to count; the debug view just lacks it
+            pass
 
     def _log(self, level: str, text: str) -> None:
         lg = self.node.get_logger()
         {"debug": lg.debug, "info": lg.info, "warn": lg.warning, "error": lg.error}.get(level, lg.info)(text)
 
+    # ------------------------------------------------------------------------------ outputs
     def _on_output(self, out: Any, frame_id: str) -> None:
         header = self._factory.header(int(out.stamp_ns), frame_id)
         self.pub_ratios.publish(self._ma.make_ratio_cloud(self._factory, header, out.ids, out.uv, out.ratio,
                                                           out.visible))
-        if getattr(out, "xyz", None) is not None:
-            self.pub_points.publish(self._ma.make_points_cloud(self._factory, header, out.ids, out.xyz, out.visible))
+        xyz = getattr(out, "xyz", None)
+        if xyz is not None:
+            keep = points_mask(self.params.points_filter, xyz, out.visible)
+            ids, vis = out.ids, out.visible
+            if keep is not None:
+                ids, xyz, vis = ids[keep], xyz[keep], vis[keep]
+            self.pub_points.publish(self._ma.make_points_cloud(self._factory, header, ids, xyz, vis))
+        self._publish_debug(out, header)
+
+    def _publish_debug(self, out: Any, header: Any) -> None:
+        if not self._debug_wanted():
+            self._images.clear()
+            return
+        from seurat_ros.debug_image import render
+
+        rgb = self._images.pop(int(out.stamp_ns))
+        size = rgb.shape[:2] if rgb is not None else self._image_size
+        if size is None:
+            return
+        img = render(rgb, size, out.uv, out.ratio, out.visible)
+        self.pub_debug.publish(self._ma.make_image(self._factory, header, img, "rgb8"))
+
+    # ------------------------------------------------------------------------------ parameters
+    def _on_set_parameters(self, parameters: list) -> Any:
+        """Validate every change first (ranges and read-only are rclpy's, from the descriptors), then apply."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        changes: dict[str, Any] = {}
+        for p in parameters:
+            if p.name not in PARAMETERS:
+                continue
+            if p.name not in DYNAMIC:
+                return SetParametersResult(successful=False, reason=f"parameter '{p.name}' is read-only")
+            v = p.value
+            default = PARAMETERS[p.name][0]
+            if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            if type(v) is not type(default):
+                return SetParametersResult(successful=False,
+                                           reason=f"parameter '{p.name}' must be of type {type(default).__name__}")
+            why = check_choice(p.name, v)
+            if why:
+                return SetParametersResult(successful=False, reason=why)
+            changes[p.name] = v
+        if changes:
+            try:
+                self.apply(changes)
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def apply(self, changes: dict[str, Any]) -> None:
+        """Apply validated run-time parameter values (ValueError with a one-line reason when one is unusable)."""
+        pipe = {k: changes[k] for k in ("max_tracks", "queue_size", "strict_frame_id") if k in changes}
+        if pipe:
+            self.pipeline.reconfigure(**pipe)
+        if "symmetric" in changes:
+            self._make_lifter.predictor.symmetric = bool(changes["symmetric"])
+        if "diagnostics_period" in changes:
+            self.timer.timer_period_ns = int(round(changes["diagnostics_period"] * 1e9))
+        self.params = dataclasses.replace(self.params, **changes)
+        self._log("info", "parameters set: " + ", ".join(f"{k}={v}" for k, v in changes.items()))
 
     def publish_diagnostics(self) -> None:
         from seurat_ros.diagnostics import diagnostic_array
@@ -276,13 +409,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         shell = LifterNode(node, params, make_lifter)
         node.get_logger().info(
             f"lifter ready: window {params.window}, stride {params.stride}, device {params.device}, "
-            f"inputs {params.qos_reliability}; listening on {node.get_namespace().rstrip('/')}/tracks")
+            f"inputs {params.qos_reliability}, checkpoint {make_lifter.checkpoint}; "
+            f"listening on {node.get_namespace().rstrip('/')}/tracks")
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
         summary = shell.shutdown()
         node.get_logger().info(f"lifter stopped: {summary}")
+        executor.shutdown()  # before the context goes: a collected executor would touch a dead context
         return 0
     except StartupError as exc:
         print(f"lifter: error: {exc}", file=sys.stderr)

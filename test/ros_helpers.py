@@ -144,7 +144,10 @@ class LifterProcess:
 
 
 def start_lifter(tmp: Path, params: dict[str, Any], namespace: str | None = None,
-                 remaps: Iterable[str] = ()) -> LifterProcess:
+                 remaps: Iterable[str] = (), env: dict[str, str] | None = None,
+                 ros_args: Iterable[str] = ()) -> LifterProcess:
+    """`lifter --ros-args [-r __ns:=NS] [-r REMAP]... [-p K:=V]... [ROS_ARGS...]`, output to a log file;
+    `env` adds to the environment (ros_env())."""
     args = [str(VENV_BIN / "lifter"), "--ros-args"]
     if namespace:
         args += ["-r", f"__ns:={namespace}"]
@@ -153,9 +156,10 @@ def start_lifter(tmp: Path, params: dict[str, Any], namespace: str | None = None
     for k, v in params.items():
         v = str(v).lower() if isinstance(v, bool) else v
         args += ["-p", f"{k}:={v}"]
+    args += list(ros_args)
     log_path = tmp / f"lifter_{time.monotonic_ns()}.log"
     fh = open(log_path, "wb")
-    proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, env=ros_env())
+    proc = subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, env=ros_env(**(env or {})))
     fh.close()
     return LifterProcess(proc, log_path)
 

@@ -9,11 +9,14 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["seurat_ros", "seurat_ros.*", "msg_adapters", "msg_adapters.*", "model", "model.*"]),
-    package_data={"model": ["weights/*.pt", "weights/*.json", "weights/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/launch", glob("launch/*.py")),
+        ("share/" + PACKAGE + "/config", glob("config/*.yaml") + glob("config/*.xml")),
+        # the shipped weights: found by model.shipped.default_weights() in <prefix>/share/seurat_ros/weights
+        ("share/" + PACKAGE + "/weights", glob("model/weights/*.pt") + glob("model/weights/*.json")
+         + glob("model/weights/*.md")),
     ],
     install_requires=["setuptools", "numpy"],
     zip_safe=False,

@@ -1,53 +1,92 @@
-"""Launch the Seurat lifter in a camera namespace.
+"""Launch the Seurat lifter next to a camera driver and a point tracker.
 
-    ros2 launch seurat_ros lifter.launch.py namespace:=/cam window:=8 stride:=4 device:=cuda
+    ros2 launch seurat_ros lifter.launch.py namespace:=/camera \\
+        tracks:=/tracker/tracks depth:=aligned_depth_to_color/image_raw image:=color/image_rect \\
+        camera_info:=color/camera_info points:=seurat/points use_sim_time:=true
 
-Topics are relative (camera_info, tracks, support_tracks, image, depth -> depth_ratios, points),
-so `namespace` places the node next to the camera driver and the point tracker.
+Topics are relative (camera_info, tracks, support_tracks, image, depth -> depth_ratios, points,
+debug_image): `namespace` places the node beside the camera, and each topic argument remaps one
+of them (relative names resolve inside the namespace, absolute ones do not). Parameters come from
+`params_file` (default: the package's config/lifter.yaml, the node's defaults), then from the
+parameter arguments that are given (not empty), which win. `fastdds_profile` is the Fast DDS profile the node runs with (default:
+the package's config/fastdds_large_data.xml for image-sized messages; empty: the environment's);
+the camera driver needs it too (README, "Large images over DDS").
 """
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
-from launch_ros.parameter_descriptions import ParameterValue
+from launch_ros.substitutions import FindPackageShare
 
+#: node parameters settable from the command line: name -> description. Empty (the default): the
+#: value of `params_file` (whose defaults are the node's)
 ARGS = {
-    "namespace": ("", "namespace of the camera topics"),
-    "window": ("8", "frames per sliding window"),
-    "stride": ("4", "frames between window starts"),
-    "support_grid": ("16", "supporting grid size (grid x grid tracks; the paper uses 24)"),
-    "iterations": ("1", "refinement iterations at inference (0: the checkpoint's own)"),
-    "device": ("cpu", "cpu or cuda"),
-    "precision": ("auto", "auto, fp32, bf16 or bf16_weights"),
-    "symmetric": ("false", "average each window with its time-reversed run (2x model time)"),
-    "checkpoint": ("", "model checkpoint (empty: the shipped weights)"),
-    "metric": ("causal", "causal or none"),
-    "qos_reliability": ("best_effort", "best_effort or reliable"),
+    "window": "frames per sliding window (8)",
+    "stride": "frames between window starts (4)",
+    "support_grid": "supporting grid size (16: 16 x 16 tracks; the paper uses 24)",
+    "iterations": "refinement iterations at inference (1; 0: the checkpoint's own)",
+    "device": "cpu or cuda",
+    "precision": "auto, fp32, bf16 or bf16_weights",
+    "symmetric": "average each window with its time-reversed run (2x model time): true or false",
+    "checkpoint": "model checkpoint (the shipped weights where the params file has none)",
+    "metric": "causal or none",
+    "qos_reliability": "best_effort or reliable",
+    "points_filter": "tracks in `points`: all, finite or visible",
+    "intrinsics": "fx, fy, cx, cy from camera_info's p (rectified) or k",
 }
+#: the node's topics, each a launch argument that remaps it (default: the name itself)
+TOPICS = ("camera_info", "tracks", "support_tracks", "image", "depth", "depth_ratios", "points", "debug_image")
+#: other launch arguments: name -> (default, description)
+OTHER = {
+    "namespace": ("", "namespace of the camera topics (and of the node)"),
+    "use_sim_time": ("false", "take time from /clock (bag replay with ros2 bag play --clock)"),
+    "params_file": ("", "parameters YAML (empty: the package's config/lifter.yaml)"),
+    "fastdds_profile": ("default", "Fast DDS profile XML for the node (default: the package's "
+                                   "config/fastdds_large_data.xml; empty: leave the environment as it is)"),
+    "log_level": ("info", "debug, info, warn or error"),
+}
+TYPES = {"window": int, "stride": int, "support_grid": int, "iterations": int, "symmetric": bool, "use_sim_time": bool}
 
 
-def generate_launch_description() -> LaunchDescription:
-    declared = [DeclareLaunchArgument(name, default_value=value, description=text)
-                for name, (value, text) in ARGS.items()]
-    lc = {name: LaunchConfiguration(name) for name in ARGS}
-    node = Node(
+def _value(name: str, text: str):
+    """A launch argument's text as the parameter's type (bool from true/false, as ros2 param does)."""
+    kind = TYPES.get(name, str)
+    if kind is bool:
+        if text.lower() not in ("true", "false"):
+            raise ValueError(f"launch argument {name}:={text} must be true or false")
+        return text.lower() == "true"
+    return kind(text)
+
+
+def _lifter(context, *_args, **_kwargs):
+    get = lambda name: LaunchConfiguration(name).perform(context)  # noqa: E731
+    share = FindPackageShare("seurat_ros").perform(context)
+    params_file = get("params_file") or f"{share}/config/lifter.yaml"
+    overrides = {name: _value(name, get(name)) for name in ARGS if get(name) != ""}
+    overrides["use_sim_time"] = _value("use_sim_time", get("use_sim_time"))
+    profile = get("fastdds_profile")
+    if profile == "default":
+        profile = f"{share}/config/fastdds_large_data.xml"
+    env = {"FASTDDS_DEFAULT_PROFILES_FILE": profile} if profile else {}
+    remaps = [(topic, get(topic)) for topic in TOPICS if get(topic) != topic]
+    return [Node(
         package="seurat_ros",
         executable="lifter",
         name="lifter",
-        namespace=lc["namespace"],
+        namespace=get("namespace"),
         output="screen",
         emulate_tty=True,
-        parameters=[{
-            "window": ParameterValue(lc["window"], value_type=int),
-            "stride": ParameterValue(lc["stride"], value_type=int),
-            "support_grid": ParameterValue(lc["support_grid"], value_type=int),
-            "iterations": ParameterValue(lc["iterations"], value_type=int),
-            "device": ParameterValue(lc["device"], value_type=str),
-            "precision": ParameterValue(lc["precision"], value_type=str),
-            "symmetric": ParameterValue(lc["symmetric"], value_type=bool),
-            "checkpoint": ParameterValue(lc["checkpoint"], value_type=str),
-            "metric": ParameterValue(lc["metric"], value_type=str),
-            "qos_reliability": ParameterValue(lc["qos_reliability"], value_type=str),
-        }],
-    )
-    return LaunchDescription(declared + [node])
+        parameters=[params_file, overrides],
+        remappings=remaps,
+        additional_env=env,
+        ros_arguments=["--log-level", get("log_level")],
+    )]
+
+
+def generate_launch_description() -> LaunchDescription:
+    declared = [DeclareLaunchArgument(name, default_value="", description=text) for name, text in ARGS.items()]
+    declared += [DeclareLaunchArgument(name, default_value=value, description=text)
+                 for name, (value, text) in OTHER.items()]
+    declared += [DeclareLaunchArgument(topic, default_value=topic, description=f"remap of the node's `{topic}` topic")
+                 for topic in TOPICS]
+    return LaunchDescription(declared + [OpaqueFunction(function=_lifter)])

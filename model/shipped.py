@@ -36,7 +36,5 @@ def weights_candidates() -> list[Path]:
 
 def default_weights() -> Path:
     """The shipped checkpoint: the first candidate that exists (the checkout's path when none does)."""
-    for p in weights_candidates():
-        if p.is_file():
-            return p
-    return SOURCE_WEIGHTS
+    candidates = weights_candidates()
+    return next((p for p in candidates if p.is_file()), candidates[0])

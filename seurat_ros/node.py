@@ -275,8 +275,16 @@ class LifterNode:
             pass
 
     def _log(self, level: str, text: str) -> None:
+        # one call site per severity: rclpy's logger rejects a call site whose severity changes
         lg = self.node.get_logger()
-        {"debug": lg.debug, "info": lg.info, "warn": lg.warning, "error": lg.error}.get(level, lg.info)(text)
+        if level == "debug":
+            lg.debug(text)
+        elif level == "warn":
+            lg.warning(text)
+        elif level == "error":
+            lg.error(text)
+        else:
+            lg.info(text)
 
     # ------------------------------------------------------------------------------ outputs
     def _on_output(self, out: Any, frame_id: str) -> None:

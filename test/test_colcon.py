@@ -1,18 +1,22 @@
-"""Packaging: `colcon build` of this package yields the `lifter` executable and the ament index entry,
-and the installed executable starts (it rejects a bad parameter with one clean line)."""
+"""Packaging: `colcon build` of this package yields the `lifter` executable, the ament index entry,
+the launch and config files and the weights in share/seurat_ros; after `source install/setup.bash`
+the installed `lifter` rejects a bad parameter with one clean line and starts with the shipped
+weights from share/. The launch file and the params file agree with the node's parameters."""
 from __future__ import annotations
 
 import ast
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "seurat_ros", "msg_adapters", "model", "launch")
+SOURCES = ("package.xml", "setup.py", "setup.cfg", "resource", "seurat_ros", "msg_adapters", "model", "launch", "config")
 VENV_BIN = Path(sys.executable).parent
 
 
@@ -49,6 +53,15 @@ def test_colcon_build_layout(workspace: Path):
     assert (inst / "share" / "ament_index" / "resource_index" / "packages" / "seurat_ros").is_file()
     assert (inst / "share" / "seurat_ros" / "package.xml").is_file()
     assert (inst / "share" / "seurat_ros" / "launch" / "lifter.launch.py").is_file()
+    share = inst / "share" / "seurat_ros"
+    for name in ("config/lifter.yaml", "config/fastdds_large_data.xml", "weights/seurat.pt", "weights/config.json",
+                 "weights/MODEL_CARD.md"):
+        assert (share / name).is_file(), name
+    assert (share / "weights" / "seurat.pt").read_bytes() == (ROOT / "model" / "weights" / "seurat.pt").read_bytes()
+    # the weights live in share/, not inside a Python package
+    assert not list((inst / "lib").rglob("*.pt"))
+    assert (share / "package.bash").is_file()
+    assert (workspace / "install" / "setup.bash").is_file()
 
 
 def test_installed_lifter_starts_and_rejects_bad_window(workspace: Path):
@@ -68,6 +81,46 @@ def test_installed_lifter_starts_and_rejects_bad_window(workspace: Path):
     assert probe.stdout.strip().startswith(str(site)), probe.stdout + probe.stderr
 
 
+def _bash(ws: Path, command: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """`source install/setup.bash && COMMAND` in bash, as a user does (the test's ROS_DOMAIN_ID kept)."""
+    return subprocess.run(["bash", "-c", f"source '{ws / 'install' / 'setup.bash'}' && {command}"],
+                          env=dict(os.environ), capture_output=True, text=True, timeout=timeout, cwd=ws)
+
+
+#: what `ros2 run seurat_ros lifter` runs (the ros2 command line itself is not on PyPI)
+LIFTER = "install/seurat_ros/lib/seurat_ros/lifter"
+
+
+def test_source_setup_bash_then_lifter(workspace: Path):
+    res = _bash(workspace, f"{LIFTER} --ros-args -p window:=1")
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert [ln for ln in res.stderr.splitlines() if ln.strip()] == [
+        "lifter: error: parameter 'window' is out of range 2..64"], res.stderr
+
+
+def test_installed_lifter_runs_with_the_weights_from_share(workspace: Path, tmp_path: Path):
+    """No checkpoint given: the installed node finds the shipped weights in share/seurat_ros/weights."""
+    log = tmp_path / "lifter.log"
+    cmd = f"OMP_NUM_THREADS=1 exec {LIFTER} --ros-args -p threads:=1 > '{log}' 2>&1"
+    proc = subprocess.Popen(["bash", "-c", f"source '{workspace / 'install' / 'setup.bash'}' && {cmd}"],
+                            env=dict(os.environ), cwd=workspace)
+    try:
+        deadline = time.monotonic() + 90
+        while "lifter ready" not in log.read_text() if log.exists() else True:
+            assert proc.poll() is None and time.monotonic() < deadline, log.read_text() if log.exists() else ""
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(60) == 0, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    text = log.read_text()
+    weights = workspace / "install" / "seurat_ros" / "share" / "seurat_ros" / "weights" / "seurat.pt"
+    assert f"checkpoint {weights};" in text, text
+    assert "lifter stopped" in text and "Traceback" not in text, text
+
+
 def test_launch_file_declares_the_lifter():
     tree = ast.parse((ROOT / "launch" / "lifter.launch.py").read_text())
     funcs = {n.name for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)}
@@ -76,15 +129,34 @@ def test_launch_file_declares_the_lifter():
     assert {"seurat_ros", "lifter", "window", "stride", "device", "checkpoint"} <= consts
 
 
-def test_launch_defaults_are_the_nodes():
+def _launch_tables() -> dict[str, object]:
+    tree = ast.parse((ROOT / "launch" / "lifter.launch.py").read_text())
+    return {t.id: ast.literal_eval(n.value) for n in ast.walk(tree) if isinstance(n, ast.Assign)
+            for t in n.targets if isinstance(t, ast.Name) and t.id in ("ARGS", "TOPICS", "OTHER")}
+
+
+def test_launch_arguments_match_the_node():
+    """The launch file cannot run here (no launch / launch_ros wheels on PyPI); what it passes is checked
+    against the node (its parameters and topics) and, in test_node_params.py, given to the real node."""
     from seurat_ros.node import PARAMETERS
 
-    tree = ast.parse((ROOT / "launch" / "lifter.launch.py").read_text())
-    args = next(ast.literal_eval(n.value) for n in ast.walk(tree)
-                if isinstance(n, ast.Assign) and any(getattr(t, "id", None) == "ARGS" for t in n.targets))
-    shared = set(args) & set(PARAMETERS)
-    assert {"window", "stride", "support_grid", "iterations", "precision"} <= shared
-    for name in shared:
-        default = PARAMETERS[name][0]
-        want = str(default).lower() if isinstance(default, bool) else str(default)
-        assert args[name][0] == want, (name, args[name][0], default)
+    t = _launch_tables()
+    assert set(t["ARGS"]) <= set(PARAMETERS)                       # every parameter argument is a node parameter
+    assert {"window", "stride", "device", "checkpoint", "points_filter"} <= set(t["ARGS"])
+    assert set(t["TOPICS"]) == {"camera_info", "tracks", "support_tracks", "image", "depth", "depth_ratios",
+                                "points", "debug_image"}
+    assert {"namespace", "use_sim_time", "params_file", "fastdds_profile"} <= set(t["OTHER"])
+    assert t["OTHER"]["use_sim_time"][0] == "false"
+    compile((ROOT / "launch" / "lifter.launch.py").read_text(), "lifter.launch.py", "exec")
+
+
+def test_params_file_holds_every_parameter_at_its_default():
+    import yaml
+
+    from seurat_ros.node import PARAMETERS
+
+    doc = yaml.safe_load((ROOT / "config" / "lifter.yaml").read_text())
+    values = doc["/**"]["ros__parameters"]
+    assert set(values) == set(PARAMETERS)
+    for name, v in values.items():
+        assert v == PARAMETERS[name][0] and type(v) is type(PARAMETERS[name][0]), name

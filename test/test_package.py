@@ -12,7 +12,8 @@ def test_package_xml_is_format3_ament_python():
     assert root.get("format") == "3"
     assert root.findtext("name") == "seurat_ros"
     deps = {e.text for e in root.findall("exec_depend")}
-    assert {"rclpy", "sensor_msgs", "std_msgs"} <= deps
+    assert {"rclpy", "sensor_msgs", "std_msgs", "diagnostic_msgs", "rcl_interfaces", "builtin_interfaces", "launch",
+            "launch_ros"} <= deps
     assert root.find("export/build_type").text == "ament_python"
     assert (ROOT / "resource" / "seurat_ros").exists()
 
@@ -32,3 +33,16 @@ def test_cli_help_lists_contract_commands():
 def test_cli_unknown_command_fails():
     res = subprocess.run([sys.executable, "-m", "seurat_ros.cli", "frobnicate"], capture_output=True, text=True)
     assert res.returncode != 0
+
+
+def test_shipped_weights_found_in_the_checkout_and_in_an_install_prefix(tmp_path, monkeypatch):
+    from model import shipped
+
+    assert shipped.default_weights() == ROOT / "model" / "weights" / "seurat.pt" and shipped.default_weights().is_file()
+    # an install without the checkout's copy: <prefix>/share/seurat_ros/weights from AMENT_PREFIX_PATH
+    prefix = tmp_path / "install" / "seurat_ros"
+    (prefix / "share" / "seurat_ros" / "weights").mkdir(parents=True)
+    (prefix / "share" / "seurat_ros" / "weights" / "seurat.pt").write_bytes(b"x")
+    monkeypatch.setattr(shipped, "SOURCE_WEIGHTS", tmp_path / "none" / "seurat.pt")
+    monkeypatch.setenv("AMENT_PREFIX_PATH", f"{tmp_path / 'other'}:{prefix}")
+    assert shipped.default_weights() == prefix / "share" / "seurat_ros" / "weights" / "seurat.pt"

@@ -1,0 +1,46 @@
+# Parameters of the lifter (ros2 run seurat_ros lifter --ros-args --params-file lifter.yaml,
+# or the launch file's params_file argument). '/**' matches the node in any namespace.
+# These are the node's defaults; marked (dynamic) can also be set while it runs
+# (ros2 param set /cam/lifter max_tracks 2000); the others are read at start-up.
+/**:
+  ros__parameters:
+    # frames per sliding window (W) [2..64]
+    window: 8
+    # frames between window starts (S), 1..window [1..64]
+    stride: 4
+    # supporting grid size (grid x grid tracks; the paper uses 24, 16 is as accurate with the shipped model and faster) [1..128]
+    support_grid: 16
+    # refinement iterations of the model at inference; 0: the checkpoint's own (the shipped model was trained with 4; 1 is the most accurate on the bench and ~3x faster) [0..16]
+    iterations: 1
+    # torch device for the model [cpu | cuda]
+    device: "cpu"
+    # model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else float32), fp32, bf16 (autocast) or bf16_weights [auto | fp32 | bf16 | bf16_weights]
+    precision: "auto"
+    # also run every window time-reversed and average (more accurate on near-static cameras, twice the model time) (dynamic)
+    symmetric: false
+    # torch CPU threads; 0: torch's default [0..256]
+    threads: 0
+    # model checkpoint path; empty: the weights shipped in the package
+    checkpoint: ""
+    # metric depth from `depth`: causal piecewise median scale matching, or none [causal | none]
+    metric: "causal"
+    # reliability of the input subscriptions (sensor-data QoS by default) [best_effort | reliable]
+    qos_reliability: "best_effort"
+    # history depth of the input subscriptions [1..1000]
+    qos_depth: 10
+    # query tracks per frame; larger clouds are skipped [1..1048576] (dynamic)
+    max_tracks: 4096
+    # incomplete frames held while waiting for their messages [1..1024]
+    max_pending: 8
+    # frames queued for the model; beyond, the oldest are dropped [1..4096] (dynamic)
+    queue_size: 16
+    # track a supporting grid on `image` when `support_tracks` is not published
+    use_image_support: true
+    # seconds between /diagnostics messages [0.05..60.0] (dynamic)
+    diagnostics_period: 1.0
+    # fx, fy, cx, cy from camera_info's p (rectified images, the ROS convention; k where p is all zero) or k [p | k]
+    intrinsics: "p"
+    # ignore a depth or image whose frame_id differs from camera_info's (counted); false: count and warn but use it (dynamic)
+    strict_frame_id: true
+    # tracks in `points`: all (every track known at the frame, NaN where not metric yet), finite (only those with metric depth) or visible (finite and visible) [all | finite | visible] (dynamic)
+    points_filter: "all"

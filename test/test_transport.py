@@ -29,11 +29,14 @@ CASES = {
     "profile": ({"FASTDDS_DEFAULT_PROFILES_FILE": str(PROFILE)}, {}, []),
     "default": ({}, {}, []),
 }
-#: the lifter with its default QoS (sensor data, history 10); no Lucas-Kanade grid on the 640x480
-#: images (the image still travels and is counted): on a shared 2-core CPU the node's own tracking
-#: at 30 Hz starves its DDS receive threads, and whole frames go missing for want of CPU, not of
-#: transport (measured: 74 of 90 with it, 90 of 90 without; see the README's transport section)
-LIFTER = {"diagnostics_period": 0.2, "queue_size": 256, "max_pending": 16, "use_image_support": False}
+#: the lifter as the README advises for image-sized inputs on a busy CPU: sensor-data QoS with a
+#: deeper history (qos_depth 60: while the executor waits for the CPU, which this shared 2-core
+#: machine gives a test at nice 10 only now and then, up to 2 s of frames wait in DDS instead of
+#: being overwritten; with the default 10, 60 to 90 of 90 frames arrived with the profile, whole
+#: frames missing); no Lucas-Kanade grid on the 640x480 images (the image still travels and is
+#: counted; the node's own tracking at 30 Hz takes the CPU its DDS threads need here)
+LIFTER = {"diagnostics_period": 0.2, "queue_size": 256, "max_pending": 16, "qos_depth": 60,
+          "use_image_support": False}
 
 
 @pytest.fixture(scope="module")

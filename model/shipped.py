@@ -18,11 +18,12 @@ SOURCE_WEIGHTS = Path(__file__).resolve().parent / "weights" / WEIGHTS_FILE
 
 
 def _install_prefixes() -> list[Path]:
-    """<prefix> of <prefix>/lib/pythonX.Y/{site,dist}-packages/model/shipped.py, then sys.prefix, then AMENT_PREFIX_PATH."""
+    """<prefix> of <prefix>/lib/pythonX.Y/{site,dist}-packages/.../shipped.py, then sys.prefix, then AMENT_PREFIX_PATH."""
     out: list[Path] = []
     for here in (Path(__file__).absolute(), Path(__file__).resolve()):
-        site = here.parent.parent
-        if site.name in ("site-packages", "dist-packages") and site.parent.parent.name == "lib":
+        # however deep the package sits under site-packages (model/ or seurat_ros/model/)
+        site = next((p for p in here.parents if p.name in ("site-packages", "dist-packages")), None)
+        if site is not None and site.parent.parent.name == "lib":
             out.append(site.parent.parent.parent)
     out.append(Path(sys.prefix))
     out += [Path(p) for p in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]

@@ -21,7 +21,6 @@ Shapes: T frames of the scene, W window, N queries, M supports (= grid*grid).
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from typing import Any, Callable, Iterator
 

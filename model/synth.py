@@ -29,16 +29,14 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from model import synth_world as world_parts
 from model.scene import Scene, Tracks
-from model.synth_geometry import (KIND_BOX, KIND_CYLINDER, KIND_ELLIPSOID, KIND_NAMES, ROOM, World,
-                                  first_hit, look_at, object_normals, object_points, occluded,
-                                  occluded_frame_major,
-                                  pixel_rays, project, rotvec_to_matrix)
+from model.synth_geometry import (ROOM, World, first_hit, object_normals, object_points, occluded,
+                                  occluded_frame_major, pixel_rays, project)
 from model.synth_noise import TrackerNoise, apply_tracker_noise, stick_to_neighbours, validate_noise
 
 CAMERA_FAMILIES = ("static", "dolly", "orbit", "shake", "rotation", "handheld", "studio", "driving")

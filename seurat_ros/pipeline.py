@@ -21,16 +21,18 @@ input is logged (throttled) and counted in `stats()`.
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 
 import msg_adapters as ma
 from seurat_ros import diagnostics as dg
+from seurat_ros.camera_model import SKIP_FRAME_ID, CameraChecks, same_frame
 from seurat_ros.lk_support import LKSupportTracker, inside_image
 from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
@@ -65,6 +67,8 @@ class PipelineConfig:
     inline: bool = False              # replay: each frame is processed in the caller's thread (no worker)
     log_period_s: float = 5.0         # throttle of repeated warnings (per reason)
     sync_slop: float = 0.0            # seconds: depth / image matched to a frame within this (0: exact)
+    intrinsics: str = "p"             # fx, fy, cx, cy from camera_info's P (K where P is zero) or "k"
+    strict_frame_id: bool = True      # a depth / image whose frame_id is not camera_info's is ignored (else used)
 
     def validate(self) -> None:
         """ValueError with a one-line reason for an unusable configuration."""
@@ -76,6 +80,8 @@ class PipelineConfig:
             (1 <= self.max_pending <= 1024, f"max_pending={self.max_pending} must be in 1..1024"),
             (1 <= self.queue_size <= 4096, f"queue_size={self.queue_size} must be in 1..4096"),
             (0.0 <= self.sync_slop <= 1.0, f"sync_slop={self.sync_slop} must be in 0..1 seconds"),
+            (self.intrinsics in ma.INTRINSICS_SOURCES,
+             f"intrinsics='{self.intrinsics}' must be one of: {', '.join(ma.INTRINSICS_SOURCES)}"),
         ]
         for ok, why in checks:
             if not ok:
@@ -193,6 +199,7 @@ class LifterPipeline:
         self._last_out: int | None = None
         self._support_source = "none"
         self._warned_fallback = False
+        self._camera = CameraChecks(lambda text: self._log("warn", text))
         self._worker: threading.Thread | None = None
         if not config.inline:
             self._worker = threading.Thread(target=self._run, name="seurat-lifter-worker", daemon=True)
@@ -294,7 +301,7 @@ class LifterPipeline:
             if topic == "support_tracks":
                 return ma.read_tracks(msg, max_points=MAX_SUPPORT_TRACKS)
             if topic == "camera_info":
-                intr = ma.camera_info_to_intrinsics(msg)
+                intr = ma.camera_info_to_intrinsics(msg, self.config.intrinsics)
                 if max(intr.width, intr.height) > MAX_IMAGE_SIDE or intr.width * intr.height > MAX_IMAGE_PIXELS:
                     raise ma.MessageError(f"CameraInfo: {intr.width}x{intr.height} is out of range (sides up to "
                                           f"{MAX_IMAGE_SIDE}, at most {MAX_IMAGE_PIXELS} pixels)")
@@ -302,9 +309,9 @@ class LifterPipeline:
             if topic == "image":
                 if not self.config.use_image_support:
                     return _Unused()
-                return ma.image_to_gray(msg, max_pixels=MAX_IMAGE_PIXELS)
+                return _Framed(ma.image_to_gray(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
             if topic == "depth":
-                return ma.depth_image_to_metres(msg, max_pixels=MAX_IMAGE_PIXELS)
+                return _Framed(ma.depth_image_to_metres(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
         except Exception as exc:  # noqa: BLE001 - every conversion error (cv2, numpy, ...) is a counted skip
             self._bad(topic, f"{topic}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}")
         return None
@@ -333,12 +340,13 @@ class LifterPipeline:
     @staticmethod
     def _confirmed_by_images(slot: Slot, hw: tuple[int, int]) -> bool:
         """The frame's depth or image has size `hw` (and none has another size)."""
-        sizes = [a.shape[:2] for a in (slot.parts.get("depth"), slot.parts.get("image"))
-                 if isinstance(a, np.ndarray)]
+        sizes = [a.data.shape[:2] for a in (slot.parts.get("depth"), slot.parts.get("image"))
+                 if isinstance(a, _Framed)]
         return bool(sizes) and all(tuple(sz) == hw for sz in sizes)
 
     def _assemble(self, slot: Slot) -> _Work | None:
         intr, frame_id = slot.parts["camera_info"]
+        self._camera.intrinsics(intr)
         h, w = int(intr.height), int(intr.width)
         if self._resolution is None:
             self._resolution = (h, w)
@@ -379,15 +387,13 @@ class LifterPipeline:
             if not sok.all():
                 self.counters.skip(dg.SKIP_BAD_SUPPORT_UV, int((~sok).sum()))
                 support = ma.TrackArrays(support.ids[sok], support.uv[sok], support.vis[sok])
-        gray = slot.parts.get("image")
-        if isinstance(gray, _Unused):
-            gray = None
+        gray = self._registered(slot, "image", frame_id)
         if gray is not None and gray.shape != (h, w):
             self.counters.skip(dg.SKIP_IMAGE_SIZE)
             self._warn("warn", dg.SKIP_IMAGE_SIZE, f"image: {gray.shape[1]}x{gray.shape[0]} differs from "
                        f"camera_info {w}x{h}, ignored")
             gray = None
-        depth = slot.parts.get("depth")
+        depth = self._registered(slot, "depth", frame_id)
         if depth is not None and depth.shape != (h, w):
             self.counters.skip(dg.SKIP_DEPTH_SIZE)
             self._warn("warn", dg.SKIP_DEPTH_SIZE, f"depth: {depth.shape[1]}x{depth.shape[0]} differs from "
@@ -397,6 +403,21 @@ class LifterPipeline:
             if used is not None:
                 self.counters.used(topic)
         return _Work(slot.stamp, slot.arrival, frame_id, intr.K, h, w, ids, uv, vis, support, gray, depth)
+
+    def _registered(self, slot: Slot, topic: str, camera_frame: str) -> np.ndarray | None:
+        """The image / depth array of a frame, None where absent or (strict_frame_id) in another frame (counted)."""
+        part = slot.parts.get(topic)
+        if not isinstance(part, _Framed):
+            return None
+        if not same_frame(camera_frame, part.frame_id):
+            reason = SKIP_FRAME_ID.format(topic=topic)
+            self.counters.skip(reason)
+            use = "used anyway (strict_frame_id false)" if not self.config.strict_frame_id else "ignored"
+            self._warn("warn", reason, f"{topic}: frame_id '{part.frame_id}' is not camera_info's '{camera_frame}' "
+                       f"at frame {slot.stamp} (it must be registered to the tracks' image), {use}")
+            if self.config.strict_frame_id:
+                return None
+        return part.data
 
     def _enqueue(self, work: Any) -> None:
         self._stream_open = not isinstance(work, _Marker)
@@ -542,6 +563,28 @@ class LifterPipeline:
                 self._meta.pop(s, None)
 
     # ------------------------------------------------------------------------------ lifecycle
+    def reconfigure(self, **changes: Any) -> None:
+        """Change the run-time fields of the configuration (max_tracks, queue_size, strict_frame_id);
+        ValueError with a one-line reason, and nothing changed, when the result is unusable. A queue
+        longer than a new queue_size loses its oldest frames (counted as dropped work)."""
+        allowed = {"max_tracks", "queue_size", "strict_frame_id"}
+        bad = set(changes) - allowed
+        if bad:
+            raise ValueError(f"cannot change {', '.join(sorted(bad))} while running")
+        cfg = dataclasses.replace(self.config, **changes)
+        cfg.validate()
+        with self._cond:
+            self.config = cfg
+            while len(self._queue) > cfg.queue_size:
+                victim = next((w for w in self._queue if w is not _RESTART), None)
+                if victim is None:
+                    break
+                self._queue.remove(victim)
+                self._chain_broken = True
+                self.counters.add("dropped_work")
+            self.counters.set("queue_depth", len(self._queue))
+            self._cond.notify_all()
+
     def stats(self) -> dg.PipelineStats:
         return self.counters.snapshot()
 
@@ -608,3 +651,10 @@ class _Marker:
 
 _RESTART = _Marker("a stream restart")     # stamps went back (a looping bag, a restarted camera)
 _END = _Marker("an end of stream")         # no input for flush_after seconds
+
+
+class _Framed(NamedTuple):
+    """Payload of `image` / `depth`: the array and the message's frame_id (checked against camera_info's)."""
+
+    data: np.ndarray
+    frame_id: str

@@ -62,7 +62,7 @@ def test_intrinsics_from_p_by_default_k_on_request(model):
 
     ref, st_ref, _ = _run(model)
     got, st, _ = _run(model, wrong_k)
-    assert len(got) == len(ref) == scene.num_frames and st.skipped_total == st_ref.skipped_total == 0
+    assert len(got) == len(ref) == scene.num_frames and sum(st.skipped.values()) == sum(st_ref.skipped.values()) == 0
     np.testing.assert_array_equal(_xyz(got), _xyz(ref))           # p is what counts
     np.testing.assert_array_equal(np.concatenate([o.ratio for o in got]), np.concatenate([o.ratio for o in ref]))
     k_out, _, _ = _run(model, wrong_k, intrinsics="k")
@@ -85,7 +85,7 @@ def test_distortion_roi_binning_warned_once_each(model):
         return msg
 
     outs, st, logs = _run(model, distorted)
-    assert len(outs) == model["scene"].num_frames and st.skipped_total == 0   # warned, not skipped
+    assert len(outs) == model["scene"].num_frames and sum(st.skipped.values()) == 0   # warned, not skipped
     warns = [txt for lvl, txt in logs if lvl == "warn"]
     assert sum("non-zero distortion" in w for w in warns) == 1
     assert sum("rectified image" in w for w in warns) == 1

@@ -22,6 +22,7 @@ ARGS = {
     "symmetric": ("false", "average each window with its time-reversed run (2x model time)"),
     "checkpoint": ("", "model checkpoint (empty: the shipped weights)"),
     "metric": ("causal", "causal or none"),
+    "depth_source": ("mono", "kind of the depth topic: mono (monocular network) or camera (depth camera)"),
     "qos_reliability": ("best_effort", "best_effort or reliable"),
 }
 
@@ -47,6 +48,7 @@ def generate_launch_description() -> LaunchDescription:
             "symmetric": ParameterValue(lc["symmetric"], value_type=bool),
             "checkpoint": ParameterValue(lc["checkpoint"], value_type=str),
             "metric": ParameterValue(lc["metric"], value_type=str),
+            "depth_source": ParameterValue(lc["depth_source"], value_type=str),
             "qos_reliability": ParameterValue(lc["qos_reliability"], value_type=str),
         }],
     )

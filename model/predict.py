@@ -12,6 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
+from model.lifting.fusion import FusionParams
 from model.scene import Scene, Tracks
 from model.windows import FrameInput, Predictor, StreamingLifter, WindowPredictor, resolve_precision
 
@@ -46,13 +47,15 @@ def scene_frames(scene: Scene, with_depth: bool = True, with_support: bool = Tru
 
 def predict_scene(scene: Scene, predictor: Predictor, window: int = 8, stride: int = 4,
                   metric: str = "offline", grid: int = 24, max_missing: int | None = None,
-                  with_support: bool = True) -> dict[str, np.ndarray]:
+                  with_support: bool = True, fusion: FusionParams | None = None) -> dict[str, np.ndarray]:
     """Run the streaming lifter over `scene`.
 
     window / stride: the sliding windows (window <= 0: the whole sequence in one window).
     metric: "offline" (Eq. 10 on whole visible runs), "causal" (what the live node does) or
     "none". max_missing: frames a track may be missing before it is ended (default: never
-    within the scene). Returns {"ratio": (T, N) float32, "depth": (T, N) float32} in the
+    within the scene). fusion: the causal fusion's noise levels (default: the fitted preset of
+    the scene's kind of depth source, `scene.meta["depth_kind"]`, "mono" if unset - as a user
+    sets the node's `depth_source`). Returns {"ratio": (T, N) float32, "depth": (T, N) float32} in the
     scene's query columns; NaN where a track is not output (before its first frame) or has no
     metric scale (and everywhere for metric="none").
     """
@@ -60,8 +63,10 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = 8, stride: i
     if window <= 0:
         window = stride = max(t_all, 2)
     max_missing = max(t_all, window) if max_missing is None else int(max_missing)
+    if fusion is None:
+        fusion = FusionParams.preset(str(scene.meta.get("depth_kind", "mono")))
     lifter = StreamingLifter(predictor, window=window, stride=stride, grid=grid, metric=metric,
-                             max_missing=max_missing)
+                             max_missing=max_missing, fusion=fusion)
     outs = []
     for f in scene_frames(scene, with_depth=metric != "none", with_support=with_support):
         outs += lifter.push(f)
@@ -83,6 +88,42 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = 8, stride: i
 PREDICTOR_OPTIONS = ("precision", "iters", "symmetric")
 
 
+class CachedPredictor:
+    """A `Predictor` that remembers its latest outputs by the bytes of their inputs, so that bench
+    rows differing only in the metric (or the depth source) run the network once per window.
+    Bounded: the `size` latest windows."""
+
+    def __init__(self, predictor: Predictor, size: int = 256):
+        self.predictor = predictor
+        self.size = int(size)
+        self._cache: dict[bytes, np.ndarray] = {}
+        self.hits = self.misses = 0
+
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width) -> np.ndarray:
+        import hashlib
+
+        h = hashlib.blake2b(digest_size=20)
+        for a in (q_uv, q_vis, s_uv, s_vis):
+            a = np.ascontiguousarray(a)
+            h.update(str((a.dtype.str, a.shape)).encode())
+            h.update(a.tobytes())
+        h.update(f"{int(height)}x{int(width)}".encode())
+        key = h.digest()
+        if key in self._cache:
+            self.hits += 1
+            return self._cache[key].copy()
+        self.misses += 1
+        out = np.asarray(self.predictor.predict(q_uv, q_vis, s_uv, s_vis, height, width), dtype=np.float32)
+        if len(self._cache) >= self.size:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = out.copy()
+        return out
+
+
+#: shared predictors of the registered rows: {(checkpoint, device, precision, iters, symmetric): predictor}
+_PREDICTORS: dict[tuple, Predictor] = {}
+
+
 def make_method(checkpoint: str | Path | None = None, window: int = 8, stride: int = 4, device: str = "cpu",
                 metric: str = "offline", grid: int = 24, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False):
@@ -98,17 +139,29 @@ def make_method(checkpoint: str | Path | None = None, window: int = 8, stride: i
 
     def method(scene: Scene) -> np.ndarray:
         if "p" not in cache:
-            cache["p"] = WindowPredictor.from_checkpoint(checkpoint, device=device, precision=precision,
-                                                         iters=iters, symmetric=bool(symmetric))
+            key = (str(checkpoint), device, precision, iters, bool(symmetric))
+            if key not in _PREDICTORS:
+                _PREDICTORS[key] = CachedPredictor(WindowPredictor.from_checkpoint(
+                    checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric)))
+            cache["p"] = _PREDICTORS[key]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid)["depth"]
 
     return method
 
 
+#: the node's defaults (seurat_ros.node DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID)
+NODE_ITERATIONS, NODE_GRID = 1, 16
+#: bench rows of the node's configuration: {name: metric}. "seurat_node" is what the node
+#: publishes on /points (the causal fusion); "_offline" the paper's piecewise median over whole
+#: visible runs (Eq. 10); "_median" the median scale of the run so far (the earlier node's)
+NODE_ROWS = {"seurat_node": "causal", "seurat_node_offline": "offline", "seurat_node_median": "causal_median"}
+
+
 def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str | Path | None = None,
                             device: str = "cpu") -> list[str]:
     """Register "seurat" (the shipped weights, when present) and named extra checkpoints in
-    `model.baselines.METHODS`. extra: {name: {"checkpoint": path, "window": 8, "stride": 4,
+    `model.baselines.METHODS`, and the node's configuration with its metric estimators
+    (`NODE_ROWS`). extra: {name: {"checkpoint": path, "window": 8, "stride": 4,
     "metric": "offline", "precision": "fp32", "iters": 4, "symmetric": 0}} (window <= 0: whole
     sequence). Depth is the ratio scale-matched to the scene's mono depth, so per-trajectory /
     median scaling in the metrics stays meaningful.
@@ -120,6 +173,11 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
     if w.is_file():
         register_method("seurat", make_method(w, device=device))
         names.append("seurat")
+        # the node's configuration (1 iteration, 16x16 grid), its three metric estimators
+        for name, metric in NODE_ROWS.items():
+            register_method(name, make_method(w, device=device, metric=metric, grid=NODE_GRID, iters=NODE_ITERATIONS,
+                                              precision="auto"))
+            names.append(name)
     for name, spec in (extra or {}).items():
         spec = dict(spec)
         ckpt = spec.pop("checkpoint", None)

@@ -12,6 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
+from model.lifting.fusion import CausalFusion, FusionParams, lookahead_init
 
 # ----------------------------------------------------------------------------------------
 # Supporting grid
@@ -704,6 +705,8 @@ class WindowPredictor:
 # ----------------------------------------------------------------------------------------
 # Streaming
 # ----------------------------------------------------------------------------------------
+#: metric depth modes of `StreamingLifter`
+METRICS = ("causal", "causal_median", "offline", "none")
 MAX_TRACKS = 1 << 20
 MAX_PIXELS = 1 << 26
 
@@ -732,7 +735,15 @@ class FrameOutput:
     uv: np.ndarray                     # (N, 2) float32 the tracker's position (last known if missing)
     ratio: np.ndarray                  # (N,) float32 d(t) / d(first frame of the track)
     visible: np.ndarray                # (N,) bool
-    xyz: np.ndarray | None = None      # (N, 3) float32 metres (NaN: no scale yet); None without depth
+    xyz: np.ndarray | None = None      # (N, 3) float32 metres (NaN: no estimate yet); None without depth
+
+    def finite_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ids (n,), xyz (n, 3), visible (n,)) of the tracks with a finite point: what `points`
+        publishes (a track without a depth estimate yet is left out)."""
+        if self.xyz is None:
+            raise ValueError("this frame has no metric points (no depth)")
+        ok = np.isfinite(self.xyz).all(axis=1)
+        return self.ids[ok], self.xyz[ok], self.visible[ok]
 
 
 def _sorted_unique(a: np.ndarray) -> np.ndarray:
@@ -861,10 +872,13 @@ class StreamingLifter:
     frame from that frame's `support_*` tracks and followed through the window by id; without
     support tracks (None) the query tracks serve as support.
 
-    Metric (`FrameOutput.xyz`, only for frames that carry `depth`): "causal" - Eq. 10 on the
-    visible run so far (latest `max_run` frames), for the live node; "offline" - Eq. 10 on whole
-    runs: every frame is held until `flush()` (memory grows with the stream; for bench);
-    "none" - no xyz.
+    Metric (`FrameOutput.xyz`, only for frames that carry `depth`): "causal" - the chained
+    ratios fused frame by frame with the depth samples (`model.lifting.fusion.CausalFusion`
+    with `fusion`, default the fitted "mono" preset), for the live node; "causal_median" -
+    Eq. 10 on the visible run so far (latest `max_run` frames; the earlier node's estimator,
+    for comparison); "offline" - Eq. 10 on whole runs: every frame is held until `flush()`
+    (memory grows with the stream; for bench); "none" - no xyz. xyz is NaN for a track that
+    has no estimate yet (`FrameOutput.finite_points` leaves it out).
 
     `reset_chain()` (after dropped frames): the pending frames are finished as by `flush()`
     and returned by the next `push`/`flush`; then everything restarts as a new stream: window
@@ -873,14 +887,15 @@ class StreamingLifter:
     """
 
     def __init__(self, predictor: Predictor, window: int = 8, stride: int = 4, grid: int = 24,
-                 metric: str = "causal", max_missing: int = 150, max_run: int = 256):
+                 metric: str = "causal", max_missing: int = 150, max_run: int = 256,
+                 fusion: "FusionParams | None" = None):
         self.window, self.stride = check_window_stride(window, stride)
         if self.window < 2:
             raise ValueError("window must be >= 2")
         if not 1 <= int(grid) <= 256:
             raise ValueError(f"grid={grid} must be in 1..256")
-        if metric not in ("causal", "offline", "none"):
-            raise ValueError(f"metric must be 'causal', 'offline' or 'none', got {metric!r}")
+        if metric not in METRICS:
+            raise ValueError(f"metric must be one of {', '.join(METRICS)}, got {metric!r}")
         if int(max_missing) < self.window:
             raise ValueError(f"max_missing={max_missing} must be >= window ({self.window})")
         self.predictor = predictor
@@ -888,6 +903,7 @@ class StreamingLifter:
         self.metric = metric
         self.max_missing = int(max_missing)
         self.max_run = int(max_run)
+        self.fusion = fusion if fusion is not None else FusionParams.preset("mono")
         self.link = link_index(self.window, self.stride)
         self.windows_run = 0
         self._queued: list[FrameOutput] = []
@@ -958,7 +974,10 @@ class StreamingLifter:
         self._base = np.zeros(cap, np.float64)
         self._free: list[int] = []
         self._next_uid = 0
-        self._scaler = CausalScaler(self.max_run, np.float32)   # ratios and samples are float32 here
+        if self.metric == "causal_median":
+            self._scaler = CausalScaler(self.max_run, np.float32)   # ratios and samples are float32 here
+        else:
+            self._scaler = CausalFusion(self.fusion)
 
     def _take_queued(self) -> list[FrameOutput]:
         out, self._queued = self._queued, []
@@ -1105,7 +1124,7 @@ class StreamingLifter:
         self.windows_run += 1
         n_dec = real if final else self.stride
         base = self._start(q, lr, lo, lo + (real if final else self.stride))
-        out = self._decide(frames[:n_dec], q, lr, base, lo)
+        out = self._decide(frames[:n_dec], q, lr, base, lo, ahead=frames[:real])
         self._last_win = (lo, q, lr, base.copy())
         if not final:
             self._base[q] = advance_chain(base, lr[:, self.link])
@@ -1126,13 +1145,45 @@ class StreamingLifter:
         self._base[q] = base
         return base
 
-    def _decide(self, frames: list[_Frame], q: np.ndarray, lr: np.ndarray, base: np.ndarray, lo: int) -> list[FrameOutput]:
+    def _decide(self, frames: list[_Frame], q: np.ndarray, lr: np.ndarray, base: np.ndarray, lo: int,
+                ahead: list[_Frame] | None = None) -> list[FrameOutput]:
         out: list[FrameOutput] = []
         for fr in frames:
             p = np.searchsorted(q, fr.known)
             fr.ratio = ratio_at(base[p], lr[p, fr.t - lo])
-            out += self._emit(fr)
+            init = self._lookahead(fr, ahead or [], q, lr, base, lo)
+            out += self._emit(fr, *init)
         return out
+
+    def _lookahead(self, fr: _Frame, ahead: list[_Frame], q: np.ndarray, lr: np.ndarray, base: np.ndarray,
+                   lo: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """The causal fusion's start of the tracks of `fr` without a depth estimate yet: their
+        samples at `fr` and at the window's later frames (already received), carried back by
+        the window's ratios (`model.lifting.fusion.lookahead_init`); (None, None) if none."""
+        if self.metric != "causal":
+            return None, None
+        new = np.flatnonzero(~self._scaler.has(fr.known))
+        if new.size == 0:
+            return None, None
+        later = [fr] + [g for g in ahead if g.t > fr.t and g.samples is not None]  # row 0: this frame
+        slots = fr.known[new]
+        p = np.searchsorted(q, slots)                                    # the window's tracks
+        ratio = np.full((len(later), new.size), np.nan)
+        vis = np.zeros((len(later), new.size), bool)
+        samples = np.full((len(later), new.size), np.nan)
+        for i, g in enumerate(later):
+            order = np.argsort(g.known, kind="stable")
+            j = np.minimum(np.searchsorted(g.known, slots, sorter=order), g.known.size - 1)
+            hit = g.known[order[j]] == slots
+            j = order[j[hit]]
+            if g.samples is not None:
+                samples[i, hit], vis[i, hit] = g.samples[j], g.out_vis[j]
+            ratio[i, hit] = ratio_at(base[p[hit]], lr[p[hit], g.t - lo])
+        init, var = lookahead_init(ratio, vis, samples, 0, len(later), self.fusion)
+        full_init = np.full(fr.known.size, np.nan)
+        full_var = np.full(fr.known.size, np.inf)
+        full_init[new], full_var[new] = init, var
+        return full_init, full_var
 
     def _advance_carry(self, uv: np.ndarray, vis: np.ndarray, present: np.ndarray, q: np.ndarray) -> None:
         """Last visible / known positions of the window's tracks after its first S frames."""
@@ -1162,7 +1213,7 @@ class StreamingLifter:
                 first = self._first[q]
                 start = np.isnan(base_prev) & (first <= last)
                 base = start_chain(base_prev, lr, start, first - lo)
-                out += self._decide(self._buffer, q, lr, base, lo)
+                out += self._decide(self._buffer, q, lr, base, lo, ahead=self._buffer)
                 self._buffer = []
             else:
                 out += self._run_window(final=True)
@@ -1171,16 +1222,18 @@ class StreamingLifter:
         return out
 
     # -- outputs -------------------------------------------------------------------------------
-    def _emit(self, fr: _Frame) -> list[FrameOutput]:
+    def _emit(self, fr: _Frame, init: np.ndarray | None = None, init_var: np.ndarray | None = None) -> list[FrameOutput]:
         if self.metric == "offline":
             self._held.append((fr, self._uid[fr.known].copy()))
             return []
         xyz = None
-        if self.metric == "causal":
+        if self.metric in ("causal", "causal_median"):
             samples = fr.samples if fr.samples is not None else np.full(fr.known.size, np.nan)
-            scale = self._scaler.step(fr.known, fr.ratio, fr.out_vis, samples)
+            est = (self._scaler.step(fr.known, fr.ratio, fr.out_vis, samples, init, init_var)
+                   if self.metric == "causal" else self._scaler.step(fr.known, fr.ratio, fr.out_vis, samples))
             if fr.samples is not None:
-                xyz = lift_points(fr.out_uv, scale * fr.ratio, fr.K)
+                z = est if self.metric == "causal" else est * fr.ratio
+                xyz = lift_points(fr.out_uv, z, fr.K)
         return [FrameOutput(fr.stamp, fr.out_ids, fr.out_uv, fr.ratio, fr.out_vis, xyz)]
 
     def _finish_offline(self) -> list[FrameOutput]:

@@ -48,6 +48,9 @@ class NodeParams:
     threads: int
     checkpoint: str
     metric: str
+    depth_source: str
+    depth_noise: float
+    ratio_noise: float
     qos_reliability: str
     qos_depth: int
     max_tracks: int
@@ -73,7 +76,13 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
                          "cameras, twice the model time)", None),
     "threads": (0, "torch CPU threads; 0: torch's default", (0, 256)),
     "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
-    "metric": ("causal", "metric depth from `depth`: causal piecewise median scale matching, or none", ("causal", "none")),
+    "metric": ("causal", "metric depth from `depth`: causal (the ratios fused frame by frame with the depth source), "
+                         "or none", ("causal", "none")),
+    "depth_source": ("mono", "kind of `depth`, picks the fusion's fitted noise levels: mono (a monocular depth "
+                             "network: scale flicker, smooth errors) or camera (a depth camera)", ("mono", "camera")),
+    "depth_noise": (0.0, "variance of a depth sample's log error after the frame's global scale; 0: the "
+                         "depth_source preset's", (0.0, 10.0)),
+    "ratio_noise": (0.0, "variance of one frame's log depth-ratio increment error; 0: the preset's", (0.0, 10.0)),
     "qos_reliability": ("best_effort", "reliability of the input subscriptions (sensor-data QoS by default)",
                         ("best_effort", "reliable")),
     "qos_depth": (10, "history depth of the input subscriptions", (1, 1000)),
@@ -133,6 +142,14 @@ def _qos(params: NodeParams) -> Any:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=params.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def fusion_params(depth_source: str, depth_noise: float = 0.0, ratio_noise: float = 0.0) -> Any:
+    """The causal fusion's noise levels: the fitted preset of `depth_source` with the overrides
+    that are > 0 (shared by the node and `seurat replay`)."""
+    from model.lifting.fusion import FusionParams
+
+    return FusionParams.preset(depth_source, depth_noise=depth_noise, ratio_noise=ratio_noise)
+
+
 def build_lifter(params: NodeParams) -> Any:
     """A factory of StreamingLifters sharing the checkpoint's WindowPredictor (a fresh one when the
     stream restarts); StartupError with a one-line reason."""
@@ -156,9 +173,14 @@ def build_lifter(params: NodeParams) -> Any:
         raise StartupError(f"checkpoint not found: {where}") from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
+    try:
+        fusion = fusion_params(params.depth_source, params.depth_noise, params.ratio_noise)
+    except (ValueError, OSError) as exc:
+        raise StartupError(f"fusion parameters: {exc}") from None
+
     def make() -> Any:
         return StreamingLifter(predictor, window=params.window, stride=params.stride, grid=params.support_grid,
-                               metric=params.metric)
+                               metric=params.metric, fusion=fusion)
 
     make()  # parameters the lifter rejects fail here, at start-up
     return make
@@ -211,7 +233,8 @@ class LifterNode:
         self.pub_ratios.publish(self._ma.make_ratio_cloud(self._factory, header, out.ids, out.uv, out.ratio,
                                                           out.visible))
         if getattr(out, "xyz", None) is not None:
-            self.pub_points.publish(self._ma.make_points_cloud(self._factory, header, out.ids, out.xyz, out.visible))
+            ids, xyz, vis = out.finite_points()  # a track without a depth estimate yet is left out
+            self.pub_points.publish(self._ma.make_points_cloud(self._factory, header, ids, xyz, vis))
 
     def publish_diagnostics(self) -> None:
         from seurat_ros.diagnostics import diagnostic_array

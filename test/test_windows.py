@@ -79,6 +79,7 @@ def test_grid_empty_and_bad_shapes():
 # ----------------------------------------------------------------------------------------
 # helpers: a synthetic track set and an oracle predictor
 # ----------------------------------------------------------------------------------------
+from model.lifting.fusion import fuse_tracks  # noqa: E402
 from model.windows import (  # noqa: E402
     CausalScaler,
     FrameInput,
@@ -443,7 +444,9 @@ def test_causal_scaler_float32_storage_is_exact_for_float32_inputs():
 @pytest.mark.parametrize("metric", ["causal", "offline"])
 def test_streaming_metric_depth_matches_truth_and_the_pure_functions(metric):
     t_all, window, stride = 30, 8, 4
-    ids, uv, vis, present, first = make_tracks(7, t_all, 25, occlude=0.2)
+    # causal: no occlusion, so that the look-ahead's provisional ratios (of the window that
+    # decides a frame) equal the final ones the array reference sees
+    ids, uv, vis, present, first = make_tracks(7, t_all, 25, occlude=0.0 if metric == "causal" else 0.2)
     yy, xx = np.mgrid[0:H, 0:W_IMG].astype(np.float64)
     dmap = true_depth(np.stack([xx, yy], -1)).astype(np.float32)
     maps = [dmap * 1.5 if t % 5 else None for t in range(t_all)]  # some frames without depth
@@ -464,8 +467,10 @@ def test_streaming_metric_depth_matches_truth_and_the_pure_functions(metric):
     for t in range(t_all):
         if maps[t] is not None:
             samples[t] = np.where(vis[t], bilinear_sample(maps[t], uv[t]), np.nan)
-    fn = scale_causal if metric == "causal" else scale_offline
-    want = fn(ratio, vis & known, samples, known) * ratio
+    if metric == "causal":  # the causal fusion with the lifter's look-ahead, on whole arrays
+        want = fuse_tracks(ratio, vis & known, samples, lifter.fusion, known, window=window, stride=stride)
+    else:
+        want = scale_offline(ratio, vis & known, samples, known) * ratio
     has_depth = np.array([m is not None for m in maps])
     np.testing.assert_allclose(z[has_depth], want[has_depth], rtol=1e-5, equal_nan=True)
     # where a scale exists it recovers 1.5 x the true depth (oracle ratios, exact source)

@@ -48,8 +48,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(more accurate on near-static cameras, twice the model time)")
     p.add_argument("--support-grid", type=int, default=DEFAULT_SUPPORT_GRID,
                    help=f"supporting grid size, as the node's `support_grid` parameter (default {DEFAULT_SUPPORT_GRID})")
-    p.add_argument("--metric", default="causal", choices=("causal", "none"),
-                   help="metric depth from /depth: causal scale matching (default) or none")
+    p.add_argument("--metric", default="causal", choices=("causal", "causal_median", "offline", "none"),
+                   help="metric depth from /depth: causal (the node's: ratios fused frame by frame with the depth "
+                        "source; default), causal_median (median scale of the run so far), offline (the paper's "
+                        "piecewise median over whole visible runs; holds every frame to the end) or none")
+    p.add_argument("--depth-source", default="mono", choices=("mono", "camera"),
+                   help="kind of /depth, as the node's `depth_source` parameter (default mono)")
+    p.add_argument("--depth-noise", type=float, default=0.0,
+                   help="as the node's `depth_noise` parameter (0: the --depth-source preset's)")
+    p.add_argument("--ratio-noise", type=float, default=0.0,
+                   help="as the node's `ratio_noise` parameter (0: the preset's)")
     p.add_argument("--max-tracks", type=int, default=4096, help="query tracks per frame (default 4096)")
     p.add_argument("--no-image-support", action="store_true",
                    help="do not track a supporting grid on the image when support tracks are absent")
@@ -110,9 +118,17 @@ def build_lifter(args: argparse.Namespace) -> Any:
         raise
     except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error
         raise SeuratError(f"cannot load checkpoint {args.checkpoint or '(shipped)'}: {type(exc).__name__}: {exc}") from None
+    from seurat_ros.node import fusion_params
+
+    try:
+        fusion = fusion_params(getattr(args, "depth_source", "mono"), getattr(args, "depth_noise", 0.0),
+                               getattr(args, "ratio_noise", 0.0))
+    except (ValueError, OSError) as exc:
+        raise SeuratError(f"fusion parameters: {exc}") from None
+
     def make() -> Any:
         return StreamingLifter(predictor, window=args.window, stride=args.stride, grid=args.support_grid,
-                               metric=args.metric)
+                               metric=args.metric, fusion=fusion)
 
     try:
         make()
@@ -141,7 +157,8 @@ def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[st
                 writer.write(OUT_RATIOS, msg, int(out.stamp_ns))
                 written["ratios"] += 1
                 if getattr(out, "xyz", None) is not None:
-                    writer.write(OUT_POINTS, ma.make_points_cloud(ma.ROSBAGS, header, out.ids, out.xyz, out.visible),
+                    ids, xyz, vis = out.finite_points()  # a track without a depth estimate yet is left out
+                    writer.write(OUT_POINTS, ma.make_points_cloud(ma.ROSBAGS, header, ids, xyz, vis),
                                  int(out.stamp_ns))
                     written["points"] += 1
         except BaseException as exc:  # noqa: BLE001 - surfaced after the run

@@ -1,0 +1,1 @@
+"""Lifting: from per-window log ratios to metric tracks (causal fusion in `fusion`)."""

@@ -1,0 +1,485 @@
+"""Causal fusion of chained depth ratios with a metric depth source (the node's `/points`).
+
+The chained ratios (Eq. 9) give each track's depth *change*: precise from frame to frame, but
+drifting slowly. The depth source (a depth camera, a monocular depth network) gives its *level*:
+unbiased over time, noisy per frame, with holes. `CausalFusion` combines the two, frame by
+frame, in log depth:
+
+1. **Prediction.** Each track's log depth x is a filtered state (a Kalman filter per track):
+   x(t) = x(t-1) + [log r(t) - log r(t-1)], its variance grows by q, the variance of one frame's
+   ratio increment error (`ratio_noise`; `ratio_noise_occluded` while the track is occluded:
+   the network's guess there is worse). The depth source's error at a track is not white: a
+   monocular network's smooth spatial error stays with the track for many frames. The filter's
+   second state b is that slowly varying error, an AR(1) process of variance `depth_bias` and
+   correlation `depth_bias_corr` per frame; a sample is log s = x + b + w, with w white of
+   variance `depth_noise`. (With `depth_bias` 0 this is the scalar filter on x alone.) A new
+   sample therefore corrects the level only as far as it brings new information: at the rate
+   the source's error decorrelates, not at the rate samples arrive.
+2. **Global scale of the frame.** A monocular network's error has a part common to the whole
+   frame (scale flicker). Across all tracks of the frame that have a state and a valid sample,
+   g(t) = median_i(log s_i(t) - x_i(t)) is the frame's common innovation: flicker plus the slow
+   common offset c between the states and the source. c is a random walk (variance
+   `common_drift` per frame) seen through g with noise `flicker` (+ the median's own
+   variance); a scalar Kalman filter tracks it, and the frame's flicker f(t) = g(t) - c(t) is
+   removed from every sample before it corrects any track: log s'_i = log s_i - f(t). A depth
+   camera has no flicker (`flicker` 0): then f = 0.
+3. **Correction.** Each visible track with a valid sample: innovation v = log s' - x - b,
+   S = H P H' + R with H = [1, 1], gains K = P H' / S (the standard Kalman update of [x, b]).
+   Samples further than `huber` standard deviations from the prediction count with a Huber
+   weight (R inflated by |v| / (huber sqrt(S))): edges and holes give outliers.
+4. **Start.** A track's state starts at its first frame with a valid sample (global-scale
+   corrected): x = log s', b = 0, with the covariance of that one sample (Var x =
+   `depth_bias` + `depth_noise`, Cov(x, b) = -`depth_bias`). Until then it has no estimate:
+   NaN (no point is published).
+
+The noise levels are measured on the training world (`fit_fusion_params`, the command
+`python -m model.lifting.fusion_fit`) for each kind of depth source and shipped in `model/weights/fusion.json`;
+`FusionParams.preset("mono" | "camera")` reads them.
+
+Shapes: K tracks at a frame, C slots of state (`ensure` grows, `clear` frees).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Iterable, Mapping
+
+import numpy as np
+
+#: fitted presets (written by `python -m model.lifting.fusion_fit`)
+FUSION_FILE = Path(__file__).resolve().parent.parent / "weights" / "fusion.json"
+#: kinds of depth source with a fitted preset
+DEPTH_KINDS = ("mono", "camera")
+
+
+@dataclass(frozen=True)
+class FusionParams:
+    """Noise levels of the fusion (variances in log depth, per frame)."""
+
+    ratio_noise: float = 4e-4            # q: one frame's log-ratio increment error, visible track
+    ratio_noise_occluded: float = 1e-3   # q while the track is occluded
+    depth_noise: float = 1e-3            # R: white part of a sample's log error (after the global scale)
+    depth_bias: float = 7e-3             # variance of the slowly varying part of the source's error
+    depth_bias_corr: float = 0.9         # its correlation from one frame to the next
+    flicker: float = 3.6e-3              # variance of the frame's global log scale (0: none)
+    common_drift: float = 1e-5           # per-frame variance of the slow common offset
+    lookahead: bool = True               # every track starts from the look-ahead (False: only those
+                                         # without a valid sample at their first frame)
+    smoothing: float = 1.0               # a in (0, 1]: the published level follows the filter's at rate a
+    huber: float = 2.5                   # outlier gate, in standard deviations of the innovation
+    min_tracks: int = 8                  # tracks needed to estimate a frame's global scale
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool):
+                continue
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"fusion parameter {f.name}={v} must be finite and >= 0")
+        if self.depth_noise <= 0:
+            raise ValueError(f"depth_noise={self.depth_noise} must be > 0")
+        if self.depth_bias_corr > 1:
+            raise ValueError(f"depth_bias_corr={self.depth_bias_corr} must be in [0, 1]")
+        if not 0 < self.smoothing <= 1:
+            raise ValueError(f"smoothing={self.smoothing} must be in (0, 1]")
+        if self.huber <= 0:
+            raise ValueError(f"huber={self.huber} must be > 0")
+        if int(self.min_tracks) < 1:
+            raise ValueError(f"min_tracks={self.min_tracks} must be >= 1")
+
+    @classmethod
+    def preset(cls, kind: str = "mono", path: str | Path | None = None, **overrides) -> "FusionParams":
+        """The fitted noise levels of a kind of depth source ("mono" or "camera") from
+        `path` (default: the shipped `model/weights/fusion.json`), with `overrides` (a value of
+        None or <= 0 keeps the preset's)."""
+        if kind not in DEPTH_KINDS:
+            raise ValueError(f"depth source kind {kind!r} is not one of {', '.join(DEPTH_KINDS)}")
+        presets = load_presets(path)
+        base = cls(**presets[kind]) if kind in presets else cls()
+        kw = {k: v for k, v in overrides.items() if v is not None and v > 0}
+        return replace(base, **kw) if kw else base
+
+
+def load_presets(path: str | Path | None = None) -> dict[str, dict]:
+    """{kind: {parameter: value}} from a fusion JSON (missing file: {})."""
+    p = Path(path) if path is not None else FUSION_FILE
+    if not p.is_file():
+        if path is not None:
+            raise FileNotFoundError(f"no fusion parameters at {p}")
+        return {}
+    data = json.loads(p.read_text())
+    names = {f.name for f in fields(FusionParams)}
+    out = {}
+    for kind, vals in data.get("presets", {}).items():
+        out[kind] = {k: (int(v) if k == "min_tracks" else bool(v) if k == "lookahead" else float(v))
+                     for k, v in vals.items() if k in names}
+    return out
+
+
+class CausalFusion:
+    """Per-track Kalman filters on log depth, fed frame by frame (see the module docstring).
+
+    State is indexed by slot (`ensure` grows it, `clear` resets slots); `step` is called once
+    per frame with the tracks known at that frame, in frame order."""
+
+    def __init__(self, params: FusionParams | None = None):
+        self.params = params if params is not None else FusionParams()
+        self._x = np.zeros(0)                 # (C,) log depth
+        self._b = np.zeros(0)                 # (C,) the source's slowly varying log error at the track
+        self._p = np.zeros((0, 3))            # (C, 3) covariance of (x, b): Pxx, Pxb, Pbb
+        self._lr = np.zeros(0)                # (C,) log ratio at the last step
+        self._has = np.zeros(0, bool)         # (C,) the track has a depth estimate
+        self._y = np.zeros(0)                 # (C,) published log depth
+        self._c = 0.0                         # common offset source - states (log)
+        self._pc = float(self.params.flicker)  # its variance
+        self.last_flicker = 0.0               # f(t) of the last frame (diagnostics, tests)
+        self.outliers = 0                     # samples down-weighted by the Huber gate
+
+    @property
+    def capacity(self) -> int:
+        return int(self._x.size)
+
+    def ensure(self, capacity: int) -> None:
+        extra = int(capacity) - self.capacity
+        if extra <= 0:
+            return
+        self._x = np.concatenate([self._x, np.zeros(extra)])
+        self._b = np.concatenate([self._b, np.zeros(extra)])
+        self._p = np.concatenate([self._p, np.zeros((extra, 3))])
+        self._lr = np.concatenate([self._lr, np.zeros(extra)])
+        self._has = np.concatenate([self._has, np.zeros(extra, bool)])
+        self._y = np.concatenate([self._y, np.zeros(extra)])
+
+    def clear(self, slots: np.ndarray) -> None:
+        self._has[np.asarray(slots, dtype=np.int64)] = False
+
+    def has(self, slots: np.ndarray) -> np.ndarray:
+        """(K,) bool: the tracks in `slots` have a depth estimate."""
+        return self._has[np.asarray(slots, dtype=np.int64)].copy()
+
+    def step(self, slots: np.ndarray, ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray,
+             init: np.ndarray | None = None, init_var: np.ndarray | None = None) -> np.ndarray:
+        """One frame: slots (K,) unique, ratio (K,) chained ratio to the track's first frame,
+        vis (K,) bool, samples (K,) depth source at the track in metres (NaN / <= 0 invalid)
+        -> depth (K,) float64 metres, NaN where the track has no estimate yet.
+
+        init (K,) metres, init_var (K,) its log variance: where finite, a track without a
+        state starts from `init` (`lookahead_init`: the samples of this frame and of the frames
+        already received after it, carried back to this frame by the window's ratios - the
+        streaming lifter's look-ahead, no extra latency) instead of this frame's one sample."""
+        prm = self.params
+        slots = np.asarray(slots, dtype=np.int64)
+        ratio = np.asarray(ratio, dtype=np.float64)
+        samples = np.asarray(samples, dtype=np.float64)
+        vis = np.asarray(vis, dtype=bool)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lr_ok = np.isfinite(ratio) & (ratio > 0)
+            lr = np.where(lr_ok, np.log(np.where(lr_ok, ratio, 1.0)), 0.0)
+            z_ok = vis & np.isfinite(samples) & (samples > 0)
+            z = np.where(z_ok, np.log(np.where(z_ok, samples, 1.0)), 0.0)
+        has = self._has[slots]
+        rho, vb, r = prm.depth_bias_corr, prm.depth_bias, prm.depth_noise
+        # 1. prediction by the ratio increments; the source's error decorrelates
+        dl = np.where(has & lr_ok, lr - self._lr[slots], 0.0)
+        x = self._x[slots] + dl
+        y = self._y[slots] + dl
+        b_prev = self._b[slots]
+        b = rho * b_prev
+        pxx = self._p[slots, 0] + np.where(vis, prm.ratio_noise, prm.ratio_noise_occluded)
+        pxb = rho * self._p[slots, 1]
+        pbb = rho * rho * self._p[slots, 2] + (1.0 - rho * rho) * vb
+        self._lr[slots] = np.where(lr_ok, lr, self._lr[slots])
+        # 2. the frame's global scale (flicker), from every track with a state and a sample
+        meas = has & z_ok
+        f = 0.0
+        if prm.flicker > 0:
+            self._pc += prm.common_drift
+            if has.any():
+                # the predicted samples x + b of the tracks moved by (rho - 1) b: the common
+                # offset to the source moved the other way
+                self._c += float(np.median((1.0 - rho) * b_prev[has]))
+            n = int(meas.sum())
+            if n >= prm.min_tracks:
+                g = float(np.median(z[meas] - x[meas] - b[meas]))
+                # variance of the median of n innovations of variance ~ S
+                s_mean = float(np.mean(pxx[meas] + 2 * pxb[meas] + pbb[meas])) + r
+                var_g = prm.flicker + 1.5708 * s_mean / n
+                k = self._pc / (self._pc + var_g)
+                self._c += k * (g - self._c)
+                self._pc *= 1.0 - k
+                f = g - self._c
+        self.last_flicker = f
+        zc = z - f
+        # 3. correction of the tracks with a state: z = x + b + w
+        v = zc - x - b
+        s = pxx + 2.0 * pxb + pbb + r
+        sd = np.sqrt(s)
+        big = meas & (np.abs(v) > prm.huber * sd)
+        w = np.ones_like(v)
+        w[big] = prm.huber * sd[big] / np.abs(v[big])
+        self.outliers += int(big.sum())
+        s_eff = s + r * (1.0 / w - 1.0)
+        kx = np.where(meas, (pxx + pxb) / s_eff, 0.0)
+        kb = np.where(meas, (pxb + pbb) / s_eff, 0.0)
+        x = x + kx * v
+        b = b + kb * v
+        pxx, pxb, pbb = pxx - kx * kx * s_eff, pxb - kx * kb * s_eff, pbb - kb * kb * s_eff
+        if prm.flicker > 0 and meas.any():
+            # the states absorbed part of the common offset
+            self._c -= float(np.median(((kx + kb) * v)[meas]))
+        # 4. start tracks with their first valid sample (or the look-ahead's median)
+        x0, r0 = zc, np.full(zc.shape, r)
+        new = ~has & z_ok
+        if init is not None:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                hint = np.isfinite(init) & (np.asarray(init) > 0) & ~has
+                if not prm.lookahead:
+                    hint &= ~z_ok
+                iv = np.asarray(init_var if init_var is not None else np.full(hint.shape, r), np.float64)
+                x0 = np.where(hint, np.log(np.where(hint, init, 1.0)) - f, x0)
+                r0 = np.where(hint, np.minimum(iv, r), r0)
+            new = new | hint
+        x = np.where(new, x0, x)
+        b = np.where(new, 0.0, b)
+        pxx = np.where(new, vb + r0, pxx)
+        pxb = np.where(new, -vb, pxb)
+        pbb = np.where(new, vb, pbb)
+        has = has | new
+        # the published level follows the filter's through a first-order low-pass (ratio
+        # changes pass at once): corrections become ramps instead of steps
+        y = np.where(new, x, y + prm.smoothing * (x - y))
+        self._x[slots], self._b[slots], self._has[slots], self._y[slots] = x, b, has, y
+        self._p[slots] = np.stack([pxx, pxb, pbb], axis=1)
+        with np.errstate(over="ignore"):
+            out = np.where(has, np.exp(np.clip(y, -30.0, 30.0)), np.nan)
+        return out
+
+
+def lookahead_init(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, t: int, hi: int,
+                   params: FusionParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(init (N,) metres, var (N,)): each track's depth at frame t from the valid samples of
+    frames t..hi-1 carried back to frame t by the ratios, y(b) = log s(b) - log r(b) + log r(t),
+    each of variance depth_noise + ratio_noise (b - t): their inverse-variance weighted mean
+    after those further than `huber` standard deviations from the median are dropped, and its
+    variance (NaN, inf: no valid sample). ratio, vis, samples (L, N), frames 0..L-1 of a window."""
+    prm = params if params is not None else FusionParams()
+    r = np.asarray(ratio[t:hi], np.float64)
+    s = np.asarray(samples[t:hi], np.float64)
+    n = r.shape[1]
+    init, var = np.full(n, np.nan), np.full(n, np.inf)
+    if r.shape[0] == 0 or n == 0:
+        return init, var
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r0 = r[0]
+        ok = (np.asarray(vis[t:hi], bool) & np.isfinite(s) & (s > 0) & np.isfinite(r) & (r > 0)
+              & (np.isfinite(r0) & (r0 > 0))[None, :])
+        y = np.where(ok, np.log(np.where(ok, s, 1.0)) - np.log(np.where(ok, r, 1.0))
+                     + np.log(np.where(np.isfinite(r0) & (r0 > 0), r0, 1.0))[None, :], np.nan)
+    cols = np.flatnonzero(ok.any(axis=0))
+    if cols.size == 0:
+        return init, var
+    y, ok = y[:, cols], ok[:, cols]
+    v = prm.depth_noise + prm.ratio_noise * np.arange(y.shape[0], dtype=np.float64)[:, None]  # (L, 1)
+    med = np.nanmedian(y, axis=0)
+    ok &= np.abs(np.nan_to_num(y - med[None, :])) <= prm.huber * np.sqrt(v)
+    ok[np.nanargmin(np.where(np.isfinite(y), np.abs(y - med[None, :]), np.inf), axis=0), np.arange(cols.size)] = True
+    w = np.where(ok, 1.0 / v, 0.0)
+    sw = w.sum(axis=0)
+    init[cols] = np.exp((w * np.nan_to_num(y)).sum(axis=0) / sw)
+    var[cols] = 1.0 / sw
+    return init, var
+
+
+def fuse_tracks(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, params: FusionParams | None = None,
+                known: np.ndarray | None = None, window: int = 0, stride: int = 0) -> np.ndarray:
+    """`CausalFusion` over whole arrays: ratio, vis, samples (T, N) -> depth (T, N) (NaN: no
+    estimate; frames not `known`, default ratio finite, are NaN and skipped). window, stride
+    > 0: the look-ahead of the streaming lifter (frame t is decided when frame
+    (t // stride) * stride + window - 1 has arrived), with the final ratios."""
+    ratio = np.asarray(ratio, dtype=np.float64)
+    known = np.isfinite(ratio) if known is None else np.asarray(known, bool)
+    t, n = ratio.shape
+    fu = CausalFusion(params)
+    fu.ensure(n)
+    out = np.full((t, n), np.nan)
+    for i in range(t):
+        cols = np.flatnonzero(known[i])
+        init = n0 = None
+        if window > 0 and stride > 0:
+            init, n0 = lookahead_init(ratio[:, cols], np.asarray(vis)[:, cols], np.asarray(samples)[:, cols],
+                                      i, min(t, (i // stride) * stride + window), fu.params)
+        out[i, cols] = fu.step(cols, ratio[i, cols], np.asarray(vis)[i, cols], np.asarray(samples)[i, cols],
+                               init, n0)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# fitting the noise levels on the training world
+
+
+def _robust_var(x: np.ndarray) -> float:
+    """Variance of the Gaussian core of x (MAD-based; the Huber gate handles the tails)."""
+    x = np.asarray(x, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if x.size < 2:
+        return float("nan")
+    mad = np.median(np.abs(x - np.median(x)))
+    return float((1.4826 * mad) ** 2)
+
+
+@dataclass
+class FitSample:
+    """One scene's inputs to the fit: chained ratios, visibility, source samples and true depth (T, N)."""
+
+    ratio: np.ndarray
+    vis: np.ndarray
+    samples: np.ndarray
+    depth: np.ndarray
+
+
+def semivariogram_fit(lags: np.ndarray, gamma: np.ndarray) -> tuple[float, float, float]:
+    """(white, bias, corr) with gamma(k) ~= white + bias (1 - corr^k): least squares over a grid
+    of corr, non-negative variances."""
+    lags = np.asarray(lags, np.float64)
+    gamma = np.asarray(gamma, np.float64)
+    best = (float("inf"), float(np.mean(gamma)), 0.0, 0.0)
+    for rho in np.linspace(0.0, 0.995, 200):
+        a = np.stack([np.ones_like(lags), 1.0 - rho ** lags], axis=1)
+        coef, *_ = np.linalg.lstsq(a, gamma, rcond=None)
+        coef = np.maximum(coef, 0.0)
+        err = float(np.sum((a @ coef - gamma) ** 2))
+        if err < best[0]:
+            best = (err, float(coef[0]), float(coef[1]), float(rho))
+    return best[1], best[2], best[3]
+
+
+def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = None, lag: int = 8,
+                      max_lag: int = 16) -> tuple[FusionParams, dict]:
+    """Noise levels measured on scenes with known true depth (robust, MAD-based variances: the
+    Huber gate handles the tails).
+
+    - ratio_noise: the chained ratios' error is correlated within a window, so it is measured
+      over spans of `lag` frames: Var(Δ_lag log r - Δ_lag log d_true) / lag at visible frames;
+      ratio_noise_occluded: the same, scaled by the one-frame variance at occluded frames over
+      the one at visible ones;
+    - common_drift: variance of the per-frame median of the one-frame increment error;
+    - flicker: variance over frames of the source's per-frame median log error (minus the
+      scene's mean: a constant scale is not flicker);
+    - depth_noise: robust variance of a sample's log error after the frame's median is
+      removed. The error's semivariogram along the track, gamma(k) = white + bias (1 - corr^k),
+      k = 1..`max_lag`, is fitted too and returned in stats["source_error"]; the presets keep
+      `depth_bias` 0 (the scalar filter): with the fitted bias state the gain stays near 0.3 (a
+      monocular source's error changes by ~5 % from frame to frame), which shows as jitter
+      (2.5x the offline piecewise median's on the training world).
+    Returns (params, stats) with the number of values behind each figure in stats."""
+    base = base if base is not None else FusionParams()
+    inc1_v, inc1_o, incl, common, flick, resid = [], [], [], [], [], []
+    semi: dict[int, list[np.ndarray]] = {k: [] for k in range(1, max_lag + 1)}
+    for d in data:
+        ratio = np.asarray(d.ratio, np.float64)
+        vis = np.asarray(d.vis, bool)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lr = np.log(ratio)
+            ld = np.log(np.asarray(d.depth, np.float64))
+            ls = np.log(np.asarray(d.samples, np.float64))
+        e = np.diff(lr, axis=0) - np.diff(ld, axis=0)   # (T-1, N) one-frame increment errors
+        ok = np.isfinite(e)
+        inc1_v.append(e[ok & vis[1:]])
+        inc1_o.append(e[ok & ~vis[1:]])
+        for row, m in zip(e, ok & vis[1:]):
+            if m.sum() >= base.min_tracks:
+                common.append(np.median(row[m]))
+        if lr.shape[0] > lag:
+            el = (lr[lag:] - lr[:-lag]) - (ld[lag:] - ld[:-lag])
+            incl.append(el[np.isfinite(el) & vis[lag:] & vis[:-lag]])
+        err = ls - ld                                    # (T, N) source log error
+        good = vis & np.isfinite(err)
+        g = np.array([np.median(err[t][good[t]]) if good[t].sum() >= base.min_tracks else np.nan
+                      for t in range(err.shape[0])])
+        if np.isfinite(g).sum() >= 2:
+            flick.append(g[np.isfinite(g)] - np.mean(g[np.isfinite(g)]))
+        res = np.where(good & np.isfinite(g)[:, None], err - g[:, None], np.nan)
+        resid.append(res[np.isfinite(res)])
+        for k in semi:
+            if res.shape[0] > k:
+                dk = res[k:] - res[:-k]
+                semi[k].append(dk[np.isfinite(dk)])
+    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
+    inc1_v, inc1_o, incl, flick, resid = cat(inc1_v), cat(inc1_o), cat(incl), cat(flick), cat(resid)
+    common = np.asarray(common)
+    if inc1_v.size < 10 or resid.size < 10:
+        raise ValueError("too few frames with ratios and samples to fit the fusion's noise levels")
+    q1 = _robust_var(inc1_v)
+    q = _robust_var(incl) / lag if incl.size >= 10 else q1
+    q_occ = q * (_robust_var(inc1_o) / q1) if inc1_o.size >= 10 and q1 > 0 else 2.0 * q
+    lags = np.array([k for k in semi if cat(semi[k]).size >= 10])
+    gam = np.array([_robust_var(cat(semi[k])) / 2.0 for k in lags])
+    if lags.size >= 3:
+        white, bias, corr = semivariogram_fit(lags, gam)
+    else:
+        white, bias, corr = _robust_var(resid), 0.0, 0.0
+    params = replace(base, ratio_noise=max(q, 1e-8), ratio_noise_occluded=max(q_occ, q, 1e-8),
+                     depth_noise=max(_robust_var(resid), 1e-8), depth_bias=0.0, depth_bias_corr=0.0,
+                     flicker=float(np.var(flick)) if flick.size >= 2 else 0.0,
+                     common_drift=float(np.var(common)) if common.size >= 2 else 0.0)
+    stats = {"increments_visible": int(inc1_v.size), "increments_occluded": int(inc1_o.size),
+             "frames": int(flick.size), "samples": int(resid.size),
+             "source_error": {"white": white, "bias": bias, "corr": corr,
+                              "semivariogram": {int(k): float(v) for k, v in zip(lags, gam)}}}
+    return params, stats
+
+
+_PIXEL_THRESHOLDS = np.array([1, 2, 4, 8, 16]) / 256.0
+
+
+def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
+    """Quick stand-ins of the bench's depth metrics on one fit scene: (APD-like fraction of
+    visible frames within the relative depth thresholds 1..16 / 256 after per-track anchoring
+    at the track's first visible frame, the same after one median factor per scene, mean
+    |second difference| of the log depth error). A missing depth is never within."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ld = np.log(np.asarray(d.depth, np.float64))
+        x = np.log(np.asarray(depth, np.float64))
+    known = np.isfinite(np.asarray(d.ratio)) & np.asarray(d.vis, bool)
+    if not known.any():
+        return float("nan"), float("nan"), float("nan")
+    first = np.argmax(known, axis=0)
+    n = np.arange(x.shape[1])
+    e_pt = np.nan_to_num((x - x[first, n]) - (ld - ld[first, n]), nan=9.0)
+    off = np.nanmedian(np.where(known & np.isfinite(x), x - ld, np.nan))
+    e_md = np.nan_to_num(x - ld - off, nan=9.0)
+    within = lambda e: float(np.mean([(np.abs(e[known]) < th).mean() for th in _PIXEL_THRESHOLDS]))  # noqa: E731
+    a = (x[2:] - 2 * x[1:-1] + x[:-2]) - (ld[2:] - 2 * ld[1:-1] + ld[:-2])
+    m = known[2:] & known[1:-1] & known[:-2] & np.isfinite(a)
+    return within(e_pt), within(e_md), float(np.mean(np.abs(a[m]))) if m.any() else float("nan")
+
+
+def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = 8, stride: int = 4,
+                       smoothing=(1.0, 0.5, 0.25, 0.1), ratio_scale=(1.0, 2.0, 4.0),
+                       lookahead=(True, False)) -> tuple[FusionParams, list[dict]]:
+    """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:
+    the published level's `smoothing`, a factor on the measured ratio noise (the increments'
+    errors are heavy-tailed: their robust variance understates them), and whether every track
+    starts from the look-ahead. Picks the highest mean of the two APD-like scores. Returns
+    (params, one row per candidate)."""
+    rows, best, best_score = [], params, -1.0
+    for a in smoothing:
+        for qs in ratio_scale:
+            for la in lookahead:
+                p = replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
+                            ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la))
+                sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
+                               for d in data])
+                pt, md, tc = np.nanmean(sc, axis=0)
+                rows.append({"smoothing": float(a), "ratio_scale": float(qs), "lookahead": bool(la),
+                             "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc)})
+                if (pt + md) / 2 > best_score:
+                    best, best_score = p, (pt + md) / 2
+    return best, rows
+
+
+def write_presets(path: str | Path, presets: Mapping[str, FusionParams], meta: Mapping | None = None) -> None:
+    """Write {kind: params} (and `meta`: how they were fitted) as a fusion JSON."""
+    doc = {"meta": dict(meta or {}), "presets": {k: asdict(v) for k, v in presets.items()}}
+    Path(path).write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")

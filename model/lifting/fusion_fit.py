@@ -1,0 +1,98 @@
+"""Fit the causal fusion's noise levels on the training world and write `model/weights/fusion.json`.
+
+    python -m model.lifting.fusion_fit --scenes 2 --out model/weights/fusion.json
+
+For every training scene (`--scenes` per camera family, the "train" split, rendered, noisy
+tracker) the model runs as the node runs it (1 iteration, 16x16 supporting grid, W 8, S 4,
+no metric), and the chained ratios, the depth source sampled at the tracked positions as the
+lifter samples it, and the true depth go to `fusion.fit_fusion_params` (the measured noise
+levels) and `fusion.tune_fusion_params` (the choices they do not settle), once per kind of
+depth source (`model.depth_sources.DEPTH_KINDS`).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import sys
+import time
+
+import numpy as np
+
+from model.lifting.fusion import FUSION_FILE, FitSample, fit_fusion_params, tune_fusion_params, write_presets
+
+#: the node's configuration (seurat_ros.node defaults)
+NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = 1, 16, 8, 4
+
+
+def scene_fit_samples(scene, ratio: np.ndarray, kinds) -> dict[str, FitSample]:
+    """{kind: FitSample} of one scene with its chained ratios (T, N) in query columns."""
+    from model.depth_sources import scene_depth_source
+    from model.predict import frame_tracks
+    from model.windows import bilinear_sample
+
+    T, N = ratio.shape
+    col = {int(i): j for j, i in enumerate(np.asarray(scene.query.ids).tolist())}
+    vis = np.zeros((T, N), bool)
+    uv = np.full((T, N, 2), np.nan, np.float32)
+    for t in range(T):
+        ids, u, v = frame_tracks(scene.query, t, scene.height, scene.width)
+        c = np.array([col[int(i)] for i in ids], np.int64)
+        vis[t, c], uv[t, c] = v, u
+    out = {}
+    for kind in kinds:
+        src = scene_depth_source(scene, kind)
+        samples = np.full((T, N), np.nan)
+        for t in range(T):
+            c = np.flatnonzero(vis[t])
+            samples[t, c] = bilinear_sample(src[t], uv[t, c])
+        out[kind] = FitSample(ratio, vis, samples, np.asarray(scene.query_depth, np.float64))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m model.lifting.fusion_fit", description=__doc__.split("\n")[0])
+    ap.add_argument("--scenes", type=int, default=2, help="training scenes per camera family (default 2)")
+    ap.add_argument("--frames", type=int, default=24, help="frames per scene (default 24)")
+    ap.add_argument("--out", default=str(FUSION_FILE), help="fusion JSON to write (default: the shipped one)")
+    ap.add_argument("--checkpoint", default=None, help="model weights (default: the shipped ones)")
+    args = ap.parse_args(argv)
+    from tqdm import tqdm
+
+    from model import synth
+    from model.depth_sources import DEPTH_KINDS
+    from model.predict import predict_scene
+    from model.windows import WindowPredictor
+
+    pred = WindowPredictor.from_checkpoint(args.checkpoint, iters=NODE_ITERATIONS)
+    fams = list(synth.CAMERA_FAMILIES)
+    seeds = synth.scene_seeds("train", args.scenes * len(fams))
+    data: dict[str, list[FitSample]] = {k: [] for k in DEPTH_KINDS}
+    t0 = time.perf_counter()
+    for i, seed in enumerate(tqdm(seeds, desc="fit-fusion", unit="scene")):
+        cfg = synth.SceneConfig(num_frames=args.frames, family=fams[i % len(fams)], render=True)
+        scene = synth.make_scene(int(seed), cfg)
+        ratio = predict_scene(scene, pred, window=NODE_WINDOW, stride=NODE_STRIDE, metric="none", grid=NODE_GRID)["ratio"]
+        for kind, s in scene_fit_samples(scene, ratio.astype(np.float64), DEPTH_KINDS).items():
+            data[kind].append(s)
+    presets, stats = {}, {}
+    for kind in DEPTH_KINDS:
+        measured, stats[kind] = fit_fusion_params(data[kind])
+        presets[kind], rows = tune_fusion_params(data[kind], measured, NODE_WINDOW, NODE_STRIDE)
+        stats[kind]["measured"] = {k: v for k, v in measured.__dict__.items()}
+        stats[kind]["candidates"] = rows
+        for r in rows:
+            print(f"  {kind} {r}")
+        print(f"{kind}: {presets[kind]}")
+    meta = {"fitted": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+            "command": "python -m model.lifting.fusion_fit " + " ".join(sys.argv[1:] if argv is None else argv),
+            "scenes": len(seeds), "split": "train", "frames": args.frames,
+            "model": f"{args.checkpoint or 'shipped weights'}, {NODE_ITERATIONS} iteration, grid {NODE_GRID}, "
+                     f"W {NODE_WINDOW}, S {NODE_STRIDE}",
+            "counts": stats, "seconds": round(time.perf_counter() - t0, 1)}
+    write_presets(args.out, presets, meta)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,249 @@
+"""The causal fusion of chained ratios with a depth source (model.lifting.fusion), the depth
+sources (model.depth_sources) and the lifter's /points invariants."""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from model.depth_sources import DepthCameraModel, depth_camera, scene_with_depth, to_16uc1
+from model.lifting.fusion import (
+    FUSION_FILE,
+    CausalFusion,
+    FitSample,
+    FusionParams,
+    fit_fusion_params,
+    fuse_tracks,
+    load_presets,
+    lookahead_init,
+)
+
+MONO = FusionParams(ratio_noise=4e-5, ratio_noise_occluded=7e-4, depth_noise=8e-3, flicker=3.6e-3,
+                    common_drift=2.5e-5, smoothing=1.0)
+
+
+def world(seed=0, t=40, n=300, flicker=0.06, noise=0.09, ratio_noise=0.0, holes=0.0):
+    """True log depth (T, N), exact or noisy chained ratios, a source with per-frame flicker and
+    white per-sample noise, visibility all True."""
+    rng = np.random.default_rng(seed)
+    ld0 = rng.uniform(np.log(2.0), np.log(10.0), n)
+    steps = rng.normal(0.0, 0.02, (t, n))
+    steps[0] = 0
+    ld = ld0[None] + np.cumsum(steps, axis=0)
+    lr = ld - ld[:1] + np.cumsum(rng.normal(0.0, ratio_noise, (t, n)), axis=0) * (ratio_noise > 0)
+    f = rng.normal(0.0, flicker, t)
+    src = np.exp(ld + f[:, None] + rng.normal(0.0, noise, (t, n)))
+    if holes:
+        src[rng.random((t, n)) < holes] = np.nan
+    return np.exp(ld), np.exp(lr), np.ones((t, n), bool), src
+
+
+def log_err(z, d):
+    return np.log(z) - np.log(d)
+
+
+def test_fusion_beats_the_source_and_removes_the_frame_flicker():
+    d, r, vis, src = world()
+    z = fuse_tracks(r, vis, src, MONO)
+    assert np.isfinite(z).all()
+    e_src, e_fu = log_err(src, d), log_err(z, d)
+    # per-track level error after the global scale (what per-trajectory / median scaling keep)
+    e_src -= np.median(e_src)
+    e_fu -= np.median(e_fu)
+    assert np.std(e_fu[10:]) < 0.3 * np.std(e_src[10:])
+    # frame-to-frame jitter
+    assert np.std(np.diff(e_fu[10:], axis=0)) < 0.1 * np.std(np.diff(e_src[10:], axis=0))
+    # the flicker common to a frame does not reach the fused depth: the frame's median error
+    # hardly moves from frame to frame, much less than when the filter ignores the flicker
+    common = lambda e: np.std(np.diff(np.median(e[10:], axis=1)))  # noqa: E731
+    no_flicker_model = log_err(fuse_tracks(r, vis, src, replace(MONO, flicker=0.0)), d)
+    assert common(e_fu) < 0.03 * common(e_src)
+    assert common(e_fu) < 0.3 * common(no_flicker_model)
+
+
+def test_depth_camera_kind_fused_is_smoother_and_not_worse():
+    d, r, vis, src = world(seed=1, flicker=0.0, noise=0.01, ratio_noise=0.003)
+    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=1e-4, flicker=0.0)
+    z = fuse_tracks(r, vis, src, p)
+    e_src, e_fu = np.abs(log_err(src, d)), np.abs(log_err(z, d))
+    assert np.mean(e_fu[5:]) <= np.mean(e_src[5:])
+    acc = lambda e: np.mean(np.abs(np.diff(e, 2, axis=0)))  # noqa: E731
+    assert acc(log_err(z, d)) < 0.5 * acc(log_err(src, d))
+
+
+def test_no_estimate_before_the_first_valid_sample_and_holes_keep_prediction():
+    d, r, vis, src = world(seed=2, t=12, n=20, flicker=0.0, noise=0.0)
+    src[:5, :10] = np.nan     # the first 10 tracks start in a hole
+    src[7:9, 10:] = np.nan    # the others lose the source for two frames
+    fu = CausalFusion(replace(MONO, flicker=0.0))
+    fu.ensure(20)
+    cols = np.arange(20)
+    out = np.array([fu.step(cols, r[t], vis[t], src[t]) for t in range(12)])
+    assert np.isnan(out[:5, :10]).all() and np.isfinite(out[5:, :10]).all()
+    assert np.isfinite(out[:, 10:]).all()
+    # exact ratios carry the exact depth through the hole
+    np.testing.assert_allclose(out[7:9, 10:], d[7:9, 10:], rtol=1e-9)
+    np.testing.assert_allclose(out[5:, :10], d[5:, :10], rtol=1e-9)
+
+
+def test_lookahead_init_carries_later_samples_back_exactly():
+    d, r, vis, src = world(seed=3, t=8, n=30, flicker=0.0, noise=0.0)
+    src[0] = np.nan           # a hole at the track's first frame
+    init, var = lookahead_init(r, vis, src, 0, 8, MONO)
+    np.testing.assert_allclose(init, d[0], rtol=1e-9)
+    assert np.all(var < MONO.depth_noise)
+    none, v0 = lookahead_init(r, np.zeros_like(vis), src, 0, 8, MONO)
+    assert np.isnan(none).all() and np.isinf(v0).all()
+    # the fusion starts a track from it
+    fu = CausalFusion(MONO)
+    fu.ensure(30)
+    out = fu.step(np.arange(30), r[0], vis[0], src[0], init, var)
+    np.testing.assert_allclose(out, d[0], rtol=1e-9)
+    # with lookahead off, only tracks without a sample take it
+    fu = CausalFusion(replace(MONO, lookahead=False))
+    fu.ensure(30)
+    s0 = d[0] * 1.1
+    s0[:5] = np.nan
+    out = fu.step(np.arange(30), r[0], vis[0], s0, init, var)
+    np.testing.assert_allclose(out[:5], d[0, :5], rtol=1e-9)
+    np.testing.assert_allclose(out[5:], 1.1 * d[0, 5:], rtol=1e-9)
+
+
+def test_outliers_are_down_weighted_and_nothing_non_finite_comes_out():
+    d, r, vis, src = world(seed=4, t=30, n=50, flicker=0.0, noise=0.01)
+    bad = src.copy()
+    bad[15, :] *= 5.0                                # a broken frame
+    bad[20, :3] = [np.inf, -1.0, 0.0]                # invalid samples
+    p = replace(MONO, flicker=0.0, depth_noise=1e-4)
+    fu = CausalFusion(p)
+    z = fuse_tracks(r, vis, bad, p)
+    assert np.isfinite(z).all() and (z > 0).all()
+    assert np.median(np.abs(log_err(z[15], d[15]))) < 0.2 * np.log(5.0)
+    del fu
+
+
+def test_fit_recovers_known_noise_levels():
+    data = []
+    for s in range(6):
+        d, r, vis, src = world(seed=10 + s, t=24, n=200, flicker=0.05, noise=0.1, ratio_noise=0.004)
+        data.append(FitSample(r, vis, src, d))
+    p, stats = fit_fusion_params(data, lag=1)
+    assert p.ratio_noise == pytest.approx(0.004 ** 2, rel=0.15)
+    assert p.depth_noise == pytest.approx(0.1 ** 2, rel=0.15)
+    assert p.flicker == pytest.approx(0.05 ** 2, rel=0.35)
+    assert stats["samples"] > 10_000
+    # a white source: its error's semivariogram is flat at the variance (no slowly varying part)
+    sv = stats["source_error"]["semivariogram"]
+    assert sv[1] == pytest.approx(0.1 ** 2, rel=0.15) and sv[16] == pytest.approx(sv[1], rel=0.1)
+
+
+def test_params_validation_and_the_shipped_presets(tmp_path):
+    with pytest.raises(ValueError):
+        FusionParams(depth_noise=0.0)
+    with pytest.raises(ValueError):
+        FusionParams(ratio_noise=float("nan"))
+    with pytest.raises(ValueError):
+        FusionParams(smoothing=0.0)
+    with pytest.raises(ValueError):
+        FusionParams.preset("lidar")
+    presets = load_presets()
+    assert set(presets) == {"mono", "camera"}, f"{FUSION_FILE} must hold both fitted presets"
+    mono, cam = FusionParams.preset("mono"), FusionParams.preset("camera")
+    assert mono.flicker > 10 * cam.flicker          # a depth camera does not flicker
+    assert mono.depth_noise > 10 * cam.depth_noise  # and is far less noisy
+    meta = json.loads(FUSION_FILE.read_text())["meta"]
+    assert meta["split"] == "train" and meta["scenes"] >= 5
+    assert FusionParams.preset("mono", depth_noise=0.5).depth_noise == 0.5
+    assert FusionParams.preset("mono", depth_noise=0.0).depth_noise == mono.depth_noise
+    with pytest.raises(FileNotFoundError):
+        FusionParams.preset("mono", path=tmp_path / "none.json")
+
+
+# ----------------------------------------------------------------------------------------------
+# depth sources
+
+
+def test_depth_camera_noise_holes_and_16uc1():
+    rng = np.random.default_rng(0)
+    d = np.full((3, 40, 50), 4.0, np.float32)
+    d[:, :, 25:] = 8.0                     # a step: the far side's edge is a hole
+    d[:, :5, :5] = 30.0                    # beyond the range
+    m = DepthCameraModel(speckle=0.0)
+    cam = depth_camera(d, rng, m)
+    assert cam.dtype == np.float32 and cam.shape == d.shape
+    assert np.isnan(cam[:, :5, :5]).all()
+    assert np.isnan(cam[:, 10:, 25]).all() and np.isfinite(cam[:, 10:, 24]).all()  # the far side's shadow
+    ok = np.isfinite(cam)
+    rel = (cam[ok] - d[ok]) / d[ok]
+    assert 0.001 < np.std(rel) < 0.02
+    mm = to_16uc1(cam)
+    assert mm.dtype == np.uint16 and (mm[~ok] == 0).all()
+    np.testing.assert_allclose(mm[ok] / 1000.0, cam[ok], atol=6e-4)
+    # the same scene and seed give the same camera maps
+    import msg_adapters as ma
+
+    img = ma.make_image(ma.ROSBAGS, ma.ROSBAGS.header(1, "f"), mm[0], "16UC1")
+    back = ma.depth_image_to_metres(img)
+    assert np.isnan(back[~ok[0]]).all()
+    np.testing.assert_allclose(back[ok[0]], mm[0][ok[0]] / 1000.0, rtol=1e-6)
+
+
+def test_scene_with_depth_is_deterministic_and_keeps_the_scene():
+    from model.scene import Scene, Tracks
+
+    t, h, w = 2, 8, 8
+    tr = Tracks(np.zeros((t, 1, 2), np.float32), np.ones((t, 1), bool), np.ones((t, 1), bool), np.array([1], np.uint32))
+    sc = Scene(seed=5, family="static", K=np.eye(3), height=h, width=w, query=tr, query_gt=tr,
+               query_first=np.zeros(1, int), query_depth=np.ones((t, 1), np.float32),
+               query_xyz=np.zeros((t, 1, 3), np.float32), support=tr, support_gt=tr,
+               support_depth=np.ones((t, 1), np.float32), depth=np.full((t, h, w), 3.0, np.float32),
+               mono_depth=np.full((t, h, w), 2.0, np.float32))
+    assert scene_with_depth(sc, "mono") is sc
+    a, b = scene_with_depth(sc, "camera"), scene_with_depth(sc, "camera")
+    np.testing.assert_array_equal(a.mono_depth, b.mono_depth)
+    assert a.meta["depth_kind"] == "camera" and "depth_kind" not in sc.meta
+    assert np.nanmean(a.mono_depth) == pytest.approx(3.0, rel=0.02)
+    np.testing.assert_array_equal(sc.mono_depth, 2.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# the streaming lifter: /points only for tracks with an estimate, never non-finite
+
+
+class StaticPredictor:
+    """No depth change in any window."""
+
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+        return np.zeros(q_uv.shape[:2], np.float32)
+
+
+def test_lifter_points_only_with_an_estimate_and_always_finite():
+    from model.windows import FrameInput, StreamingLifter
+
+    h, w, n, t_all = 40, 60, 12, 24
+    K = np.array([[50.0, 0, 29.5], [0, 50.0, 19.5], [0, 0, 1]])
+    uv = np.stack([np.linspace(3, 56, n), np.full(n, 20.0)], -1).astype(np.float32)
+    left = uv[:, 0] < 29.0
+    for fusion in (MONO, replace(MONO, lookahead=False)):
+        lifter = StreamingLifter(StaticPredictor(), 8, 4, grid=4, metric="causal", fusion=fusion)
+        outs = []
+        for t in range(t_all):
+            depth = np.full((h, w), 5.0, np.float32)
+            if t < 14:
+                depth[:, :30] = np.nan if t % 2 else 0.0   # no depth for the left tracks (NaN or 0)
+            depth[0, 0] = np.inf                            # junk pixels stay data
+            outs += lifter.push(FrameInput(1000 + t, K, h, w, np.arange(n, dtype=np.uint32), uv, np.ones(n, bool),
+                                           depth=depth))
+        outs += lifter.flush()
+        assert len(outs) == t_all
+        for t, o in enumerate(outs):
+            assert np.isnan(o.xyz[left]).all() == (t < 8)
+            ids, xyz, vis = o.finite_points()
+            assert np.isfinite(xyz).all() and xyz.dtype == np.float32
+            # frames 8..11 are decided by the window of frames 8..15, which already holds frames
+            # 14, 15 with depth: the look-ahead starts the left tracks at frame 8, not before
+            want = set(range(n)) if t >= 8 else set(np.flatnonzero(~left).tolist())
+            assert set(ids.tolist()) == want
+            np.testing.assert_allclose(xyz[:, 2], 5.0, rtol=1e-5)

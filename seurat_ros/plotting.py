@@ -28,6 +28,7 @@ from seurat_ros.errors import SeuratError
 #: Line style per curve name in depth-over-time plots (others get matplotlib's defaults).
 CURVE_STYLE: dict[str, dict] = {
     "ours": dict(color="C0", lw=2.0),
+    "ours: node /points": dict(color="C0", lw=2.0),
     "truth": dict(color="k", lw=1.5, ls="--"),
     "per-frame lift": dict(color="C1", lw=1.0, alpha=0.8),
 }

@@ -7,7 +7,10 @@ Contract bag (CONTRACT §2, docs/design.md): per frame, every message carries th
 - `/tracks`          query tracks alive at the frame and inside the image (tracker visibility)
 - `/support_tracks`  dense supporting tracks, same rule and layout
 - `/image`           rgb8 (when the scene has images)
-- `/depth`           32FC1 metres: the scene's `mono_depth` (the robot's monocular estimate)
+- `/depth`           the depth source, registered to the image: by default 32FC1 metres of the
+                     scene's `mono_depth` (a monocular network's estimate); `depth_kind="camera"`
+                     a simulated depth camera (`model.depth_sources`: small noise, no flicker,
+                     holes); `depth_encoding="16UC1"` millimetres with 0 for holes (32FC1: NaN)
 - `/gt/points`       every query track with t >= its first frame: true xyz and true visibility
 """
 from __future__ import annotations
@@ -86,25 +89,41 @@ def _check_scene(scene: Scene) -> None:
         raise SeuratError("scene: frame stamps must be T strictly increasing integers")
 
 
+DEPTH_ENCODINGS = ("32FC1", "16UC1")
+
+
 def write_scene_bag(scene: Scene, out: str | os.PathLike, *, frame_id: str = "camera_optical_frame",
-                    with_images: bool = True, with_depth: bool = True, progress: bool = True) -> dict:
+                    with_images: bool = True, with_depth: bool = True, progress: bool = True,
+                    depth_kind: str = "mono", depth_encoding: str = "32FC1") -> dict:
     """Write the contract bag of `scene` to `out` (a bag directory, or one file if it ends in .mcap).
 
     `/image` is written when `with_images` and the scene has images; `/depth` when `with_depth`
-    and the scene has `mono_depth`. Returns a summary dict (frames, topics, message counts).
+    and the scene has `mono_depth` (`depth_kind` "mono") or true depth maps ("camera": a
+    simulated depth camera), in `depth_encoding` (32FC1 metres, NaN holes; 16UC1 millimetres,
+    0 holes). Returns a summary dict (frames, topics, message counts).
     """
     from tqdm import tqdm
 
     from seurat_ros.bagio import BagWriter
 
     _check_scene(scene)
+    if depth_encoding not in DEPTH_ENCODINGS:
+        raise SeuratError(f"depth encoding {depth_encoding!r} is not one of {', '.join(DEPTH_ENCODINGS)}")
+    depth_maps = None
+    if with_depth:
+        from model.depth_sources import DEPTH_KINDS, scene_depth_source, to_16uc1
+
+        if depth_kind not in DEPTH_KINDS:
+            raise SeuratError(f"depth kind {depth_kind!r} is not one of {', '.join(DEPTH_KINDS)}")
+        if (scene.mono_depth if depth_kind == "mono" else scene.depth) is not None:
+            depth_maps = scene_depth_source(scene, depth_kind)
     f = ma.ROSBAGS
     T, H, W = scene.num_frames, int(scene.height), int(scene.width)
     stamps = scene.frame_stamps()
     topics = ["/camera_info", "/tracks", "/support_tracks"]
     if with_images and scene.images is not None:
         topics.append("/image")
-    if with_depth and scene.mono_depth is not None:
+    if depth_maps is not None:
         topics.append("/depth")
     topics.append("/gt/points")
     counts = {t: 0 for t in topics}
@@ -125,7 +144,9 @@ def write_scene_bag(scene: Scene, out: str | os.PathLike, *, frame_id: str = "ca
             if "/image" in counts:
                 msgs["/image"] = ma.make_image(f, h, scene.images[t], "rgb8")
             if "/depth" in counts:
-                msgs["/depth"] = ma.make_image(f, h, scene.mono_depth[t].astype(np.float32), "32FC1")
+                d = depth_maps[t]
+                msgs["/depth"] = (ma.make_image(f, h, to_16uc1(d), "16UC1") if depth_encoding == "16UC1"
+                                  else ma.make_image(f, h, d.astype(np.float32), "32FC1"))
             msgs["/gt/points"] = ma.make_points_cloud(f, h, *gt_frame(scene, t))
             for topic, msg in msgs.items():
                 w.write(topic, msg, stamp)
@@ -133,6 +154,7 @@ def write_scene_bag(scene: Scene, out: str | os.PathLike, *, frame_id: str = "ca
     return {"path": str(out), "frames": T, "height": H, "width": W, "queries": scene.query.num_tracks,
             "support": scene.support.num_tracks, "mean_tracks_per_frame": n_tracks / max(T, 1),
             "mean_support_per_frame": n_support / max(T, 1), "topics": counts,
+            "depth": f"{depth_kind} {depth_encoding}" if depth_maps is not None else None,
             "stamps": (int(stamps[0]), int(stamps[-1])) if T else None}
 
 

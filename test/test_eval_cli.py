@@ -290,8 +290,12 @@ def test_bench_cli_writes_tables_json_and_png(tmp_path, capsys):
     assert "family static (1 scenes)" in out and "average over all scenes" in out
     data = json.loads(js.read_text())
     assert data["meta"]["plan"][0][0] == "static"
-    assert set(data["results"]) == {"constant", "oracle"}
+    # both kinds of depth source by default: camera rows, the oracle (no depth source) once
+    assert set(data["results"]) == {"constant", "constant@camera", "oracle"}
+    assert data["meta"]["depth"] == "both"
     assert data["summary"]["oracle"]["APD(traj)"] > 0.8
+    # the depth camera is far closer to the truth than the monocular network
+    assert data["summary"]["constant@camera"]["APD(med)"] > data["summary"]["constant"]["APD(med)"]
     assert png.stat().st_size > 1000
 
 
@@ -320,7 +324,7 @@ def test_bench_extra_model_rows(tmp_path, capsys):
     ck = tiny_checkpoint(tmp_path / "tiny.pt")
     js = tmp_path / "b.json"
     rc = main(["bench", "--scenes", "1", "--family", "static", "--frames", "10", "--method", "constant",
-               "--method", "tiny_whole", "--method", "tiny_causal",
+               "--method", "tiny_whole", "--method", "tiny_causal", "--depth", "mono",
                "--extra", f"tiny_whole={ck},window=0", "--extra", f"tiny_causal={ck},metric=causal",
                "--json", str(js), "--png", "", "--no-progress"])
     assert rc == 0, capsys.readouterr().err

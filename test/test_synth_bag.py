@@ -65,7 +65,7 @@ def _mcap(out: Path) -> Path:
     return next(out.glob("*.mcap")) if out.is_dir() else out
 
 
-def check_contract_layout(out: Path, expect_topics=CONTRACT_TOPICS) -> dict[str, dict[int, object]]:
+def check_contract_layout(out: Path, expect_topics=CONTRACT_TOPICS, depth_encoding: str = "32FC1") -> dict[str, dict[int, object]]:
     """Read with mcap_ros2 only; assert topics, types, layouts and identical stamps; return topic -> stamp -> msg."""
     by_topic: dict[str, dict[int, object]] = defaultdict(dict)
     for m in read_ros2_messages(str(_mcap(out))):
@@ -86,7 +86,8 @@ def check_contract_layout(out: Path, expect_topics=CONTRACT_TOPICS) -> dict[str,
         elif topic == "/image":
             assert msg.encoding == "rgb8" and msg.step == 3 * msg.width
         elif topic == "/depth":
-            assert msg.encoding == "32FC1" and msg.step == 4 * msg.width and not msg.is_bigendian
+            size = {"32FC1": 4, "16UC1": 2}[depth_encoding]
+            assert msg.encoding == depth_encoding and msg.step == size * msg.width and not msg.is_bigendian
         elif topic == "/camera_info":
             assert msg.k[0] > 0 and msg.width > 0 and msg.height > 0
     assert set(by_topic) == set(expect_topics)
@@ -141,6 +142,30 @@ def test_scene_bag_contents(tmp_path, name):
     np.testing.assert_array_equal(np.isfinite(g.xyz[..., 0]), present)
     np.testing.assert_array_equal(g.xyz[present], sc.query_xyz[:, order][present])
     np.testing.assert_array_equal(g.vis, sc.query_gt.vis[:, order] & present)
+
+
+def test_scene_bag_depth_camera_16uc1(tmp_path):
+    from model.depth_sources import scene_depth_source, to_16uc1
+
+    sc = hand_scene()
+    sc.depth = (sc.mono_depth * 1.3).astype(np.float32)
+    sc.depth[:, :2, :3] = 25.0                     # beyond the depth camera's range: holes
+    out = tmp_path / "cam.mcap"
+    summary = write_scene_bag(sc, out, progress=False, depth_kind="camera", depth_encoding="16UC1")
+    assert summary["depth"] == "camera 16UC1"
+    msgs = check_contract_layout(out, depth_encoding="16UC1")
+    want = scene_depth_source(sc, "camera")
+    for t, s in enumerate(sc.frame_stamps()):
+        m = msgs["/depth"][int(s)]
+        raw = np.frombuffer(bytes(m.data), "<u2").reshape(m.height, m.width)
+        np.testing.assert_array_equal(raw, to_16uc1(want[t]))
+        assert (raw[:2, :3] == 0).all()
+        d = ma.depth_image_to_metres(m)
+        ok = np.isfinite(want[t])
+        assert np.isnan(d[~ok]).all()
+        np.testing.assert_allclose(d[ok], sc.depth[t][ok], rtol=0.03)
+    with pytest.raises(SeuratError, match="depth encoding"):
+        write_scene_bag(sc, tmp_path / "x.mcap", progress=False, depth_encoding="8UC1")
 
 
 def test_read_predictions_dense(tmp_path):
@@ -222,6 +247,19 @@ def test_seurat_synth_rendered(tmp_path):
         assert d.shape == (32, 32) and np.nanmin(d) > 0
     fs = read_contract_bag(out)
     assert len(fs) == 5 and fs.frames[0].image.shape == (32, 32, 3)
+
+
+def test_seurat_synth_depth_camera(tmp_path):
+    pytest.importorskip("model.synth_render", reason="model.synth_render (the renderer) is not in this build yet")
+    out = tmp_path / "cam.mcap"
+    res = _seurat(str(out), "--frames", "4", "--size", "48", "--queries", "8", "--seed", "3", "--no-images",
+                  "--depth-kind", "camera", "--depth-encoding", "16UC1", "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert "depth camera 16UC1" in res.stdout
+    msgs = check_contract_layout(out, ("/camera_info", "/tracks", "/support_tracks", "/depth", "/gt/points"),
+                                 depth_encoding="16UC1")
+    d = np.stack([ma.depth_image_to_metres(m) for m in msgs["/depth"].values()])
+    assert d.shape == (4, 48, 48) and np.isfinite(d).mean() > 0.3 and np.nanmin(d) > 0
 
 
 @pytest.mark.parametrize("args,reason", [

@@ -3,7 +3,10 @@
 Scenes: `scene_seeds("test", ...)` of the synthetic world, `--scenes` per camera family, rendered
 with monocular depth, tracker noise on (`--oracle-tracker` turns it off). Methods: the baselines
 of `model.baselines` and whatever else registered itself there (the model does so when
-`model.predict` is importable). Prints one table per family and the average, writes JSON and a
+`model.predict` is importable). `--depth`: the kind of depth source the methods get - "mono"
+(the scene's monocular depth; rows under the method's name), "camera" (a simulated depth camera,
+`model.depth_sources`; rows named `METHOD@camera`) or both (default); `oracle` ignores the depth
+source and is scored once. Prints one table per family and the average, writes JSON and a
 PNG bar chart. `--method NAME --write-bag OUT --seed S` instead writes that method's prediction
 for one scene as a bag (/depth_ratios + /points) for `seurat eval`.
 """
@@ -11,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -43,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--png", default="out/bench.png", metavar="FILE", help="bar chart (default %(default)s)")
     p.add_argument("--write-bag", metavar="OUT", help="with one --method and --seed: write its prediction bag")
     p.add_argument("--seed", type=int, metavar="S", help="scene seed for --write-bag")
+    p.add_argument("--depth", default="both", choices=("mono", "camera", "both"),
+                   help="depth source of the methods: the monocular network, a depth camera (rows METHOD@camera) "
+                        "or both (default)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -157,6 +164,35 @@ def iter_scenes(plan: list[tuple[str, int]], frames: int, oracle_tracker: bool) 
         yield make_bench_scene(fam, seed, frames, oracle_tracker)
 
 
+#: methods that do not read the depth source (scored once, not per kind)
+DEPTH_FREE = ("oracle",)
+
+
+def with_depth_kinds(methods: dict, depth: str) -> dict:
+    """The rows of `methods` for the kinds of depth source in `depth` ("mono", "camera",
+    "both"): camera rows are named METHOD@camera and see the scene with a depth camera's maps
+    (`model.depth_sources.scene_with_depth`, computed once per scene)."""
+    from model.depth_sources import scene_with_depth
+
+    memo: dict = {}
+
+    def camera_scene(scene):
+        if memo.get("id") is not scene:
+            memo["id"], memo["scene"] = scene, scene_with_depth(scene, "camera")
+        return memo["scene"]
+
+    out = {}
+    if depth in ("mono", "both"):
+        out.update(methods)
+    if depth in ("camera", "both"):
+        for name, fn in methods.items():
+            if name in DEPTH_FREE:
+                out.setdefault(name, fn)
+                continue
+            out[f"{name}@camera"] = (lambda scene, fn=fn: fn(camera_scene(scene)))
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # writing a prediction bag
 
@@ -226,13 +262,20 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     plan = bench_scene_list(args.scenes, fams)
+    t0 = time.perf_counter()
+    methods = with_depth_kinds(methods, args.depth)
     results = B.run_bench(iter_scenes(plan, args.frames, args.oracle_tracker), methods, total=len(plan),
                           progress=not args.no_progress)
+    seconds = time.perf_counter() - t0
     tracker = "oracle tracker" if args.oracle_tracker else "noisy tracker"
-    print(f"seurat bench: {len(plan)} test scenes, {args.frames} frames, {tracker}; APD, 3D-AJ, δ1 in %, TC in m")
+    kinds = {"mono": "monocular depth", "camera": "depth camera (rows @camera)",
+             "both": "monocular depth and a depth camera (rows @camera)"}[args.depth]
+    print(f"seurat bench: {len(plan)} test scenes, {args.frames} frames, {tracker}, {kinds}; "
+          f"APD, 3D-AJ, δ1 in %, TC in m; {seconds:.0f} s")
     print(B.format_tables(results))
     meta = {"scenes": len(plan), "frames": args.frames, "oracle_tracker": bool(args.oracle_tracker),
-            "families": fams, "methods": list(methods), "plan": [[f, s] for f, s in plan]}
+            "depth": args.depth, "families": fams, "methods": list(methods), "plan": [[f, s] for f, s in plan],
+            "seconds": round(seconds, 1)}
     if args.json:
         write_json(args.json, {"meta": meta, "results": results, "summary": B.summary_rows(results, "all")})
         print(f"wrote {args.json}")

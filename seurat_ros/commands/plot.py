@@ -93,13 +93,14 @@ def frame_numbers(stamps: np.ndarray) -> np.ndarray:
 
 
 def depth_curves(cols: np.ndarray, ids: np.ndarray, t: np.ndarray, ours: np.ndarray,
-                 truth: np.ndarray | None, lift: np.ndarray | None, as_ratio: bool) -> dict[int, dict]:
-    """{track id: {"ours"|"truth"|"per-frame lift": (t, y)}}; ours/truth/lift (T, N).
+                 truth: np.ndarray | None, lift: np.ndarray | None, as_ratio: bool,
+                 ours_name: str = "ours") -> dict[int, dict]:
+    """{track id: {ours_name|"truth"|"per-frame lift": (t, y)}}; ours/truth/lift (T, N).
     With `as_ratio`, truth and lift are divided by their value at the track's first frame of ours."""
     curves: dict[int, dict] = {}
     for c in cols:
         first = np.flatnonzero(np.isfinite(ours[:, c]))
-        named = {"ours": (t, ours[:, c])}
+        named = {ours_name: (t, ours[:, c])}
         for name, arr in (("truth", truth), ("per-frame lift", lift)):
             if arr is None or not np.isfinite(arr[:, c]).any():
                 continue
@@ -270,8 +271,8 @@ def make_plots(replayed: str | Path, out_dir: str | Path, input_bag: str | Path 
     if metric:
         ours = preds.xyz[..., 2]
         curves = depth_curves(cols, preds.ids, t, ours, None if truth_xyz is None else truth_xyz[..., 2], lift_z,
-                              as_ratio=False)
-        ylabel, title = "depth z (m)", "depth over time (ours: /points)"
+                              as_ratio=False, ours_name="ours: node /points")
+        ylabel, title = "depth z (m)", "depth over time: the node's /points (causal fusion) against the truth"
     else:
         curves = depth_curves(cols, preds.ids, t, preds.ratio, None if truth_xyz is None else truth_xyz[..., 2],
                               lift_z, as_ratio=True)

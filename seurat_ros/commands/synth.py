@@ -30,6 +30,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--oracle-tracker", action="store_true", help="tracks are the truth (no tracker noise)")
     p.add_argument("--mono-strength", type=float, default=1.0,
                    help="error strength of the monocular depth on /depth (0 = true depth; default 1)")
+    p.add_argument("--depth-kind", default="mono", choices=("mono", "camera"),
+                   help="/depth from a monocular network (the scene's mono depth: flicker, smooth errors; default) "
+                        "or a depth camera (small noise growing with depth, no flicker, holes at edges, "
+                        "beyond 20 m and in speckles)")
+    p.add_argument("--depth-encoding", default="32FC1", choices=("32FC1", "16UC1"),
+                   help="/depth as 32FC1 metres (holes NaN; default) or 16UC1 millimetres (holes 0)")
     p.add_argument("--rate", type=float, default=30.0, help="frame rate of the stamps in Hz (default 30)")
     p.add_argument("--frame-id", default="camera_optical_frame", help="header.frame_id of every message")
     p.add_argument("--no-images", action="store_true", help="omit /image (smaller bag)")
@@ -110,9 +116,12 @@ def run(args: argparse.Namespace) -> int:
     scene.stamps_ns = scene.frame_stamps(rate_hz=args.rate)
     t1 = time.perf_counter()
     summary = write_scene_bag(scene, args.out, frame_id=args.frame_id, with_images=not args.no_images,
-                              progress=not args.quiet)
+                              progress=not args.quiet, depth_kind=args.depth_kind,
+                              depth_encoding=args.depth_encoding)
     t2 = time.perf_counter()
     print(f"wrote {args.out}: scene seed {seed} ({scene.family}, "
-          f"{'oracle' if args.oracle_tracker else 'noisy'} tracker, mono strength {cfg.mono_depth_strength:g}), "
+          f"{'oracle' if args.oracle_tracker else 'noisy'} tracker, "
+          f"{'depth camera' if args.depth_kind == 'camera' else f'mono strength {cfg.mono_depth_strength:g}'}"
+          f" {args.depth_encoding}), "
           f"{scene_summary(summary)}; {t1 - t0:.1f} s scene + {t2 - t1:.1f} s bag")
     return 0

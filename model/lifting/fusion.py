@@ -371,7 +371,7 @@ def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = Non
       k = 1..`max_lag`, is fitted too and returned in stats["source_error"]; the presets keep
       `depth_bias` 0 (the scalar filter): with the fitted bias state the gain stays near 0.3 (a
       monocular source's error changes by ~5 % from frame to frame), which shows as jitter
-      (2.5x the offline piecewise median's on the training world).
+      (on the training world 2.4x the scalar filter's, 5.8x the offline piecewise median's).
     Returns (params, stats) with the number of values behind each figure in stats."""
     base = base if base is not None else FusionParams()
     inc1_v, inc1_o, incl, common, flick, resid = [], [], [], [], [], []

@@ -139,6 +139,27 @@ def test_fit_recovers_known_noise_levels():
     assert sv[1] == pytest.approx(0.1 ** 2, rel=0.15) and sv[16] == pytest.approx(sv[1], rel=0.1)
 
 
+def test_depth_noise_vs_depth_recovers_a_camera_like_model():
+    from model.lifting.fusion import depth_noise_vs_depth
+
+    rng = np.random.default_rng(5)
+    d = rng.uniform(1.0, 20.0, 200_000)
+    e = rng.normal(0.0, np.sqrt(2e-5 + 1e-6 * d * d))
+    c0, c1, bins = depth_noise_vs_depth(e, d)
+    assert c0 == pytest.approx(2e-5, rel=0.3) and c1 == pytest.approx(1e-6, rel=0.1) and len(bins) == 8
+    c0, c1, _ = depth_noise_vs_depth(rng.normal(0.0, 0.1, d.size), d)   # no depth dependence
+    assert c0 == pytest.approx(0.01, rel=0.1) and c1 * 400 < 0.1 * c0
+    # the fusion weighs far samples less: a far track follows the ratios more than a near one
+    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-5, depth_noise=1e-5, depth_noise_z2=1e-5, flicker=0.0)
+    fu = CausalFusion(p)
+    fu.ensure(2)
+    for _ in range(30):  # to the steady state
+        fu.step(np.arange(2), np.ones(2), np.ones(2, bool), np.array([2.0, 20.0]))
+    out = fu.step(np.arange(2), np.ones(2), np.ones(2, bool), np.array([2.0, 20.0]) * 1.01)
+    moved = np.log(out / np.array([2.0, 20.0]))
+    assert moved[0] > 1.5 * moved[1] > 0
+
+
 def test_params_validation_and_the_shipped_presets(tmp_path):
     with pytest.raises(ValueError):
         FusionParams(depth_noise=0.0)

@@ -49,8 +49,40 @@ def test_replay_writes_one_output_per_frame_with_input_stamps(data, capsys):
         if t == 0:  # every track is a query from the first frame it appears in: ratio 1 there
             np.testing.assert_allclose(arr["ratio"], 1.0, atol=1e-6)
         _, pts = got["/points"][s]
-        assert np.array_equal(pts["track_id"], arr["track_id"])
-        assert np.isfinite(pts["z"][arr["visible"] == 1]).mean() > 0.5
+        # a track is in /points once it has a depth estimate; no coordinate is ever non-finite
+        assert np.isin(pts["track_id"], arr["track_id"]).all()
+        assert all(np.isfinite(pts[c]).all() for c in ("x", "y", "z")) and (pts["z"] > 0).all()
+        assert np.isin(arr["track_id"][arr["visible"] == 1], pts["track_id"]).mean() > 0.5
+
+
+def test_replay_depth_camera_16uc1_with_holes(data, capsys):
+    """A depth camera's 16UC1 millimetres with holes (0) through replay's depth-camera preset:
+    /points only for tracks with an estimate, all finite, close to the truth; --metric offline too."""
+    from seurat_ros.scene_bag import write_scene_bag
+
+    scene = data["scene"]
+    if scene.depth is None:
+        pytest.skip("the renderer is not in this build")
+    bag = data["dir"] / "cam.mcap"
+    write_scene_bag(scene, bag, progress=False, depth_kind="camera", depth_encoding="16UC1")
+    for metric in ("causal", "offline"):
+        out = data["dir"] / f"cam_out_{metric}.mcap"
+        rc, _, err = _replay(capsys, str(bag), str(out), "--depth-source", "camera", "--metric", metric)  # shipped weights
+        assert rc == 0, err
+        got = rh.read_output_bag(out)
+        assert sorted(got["/points"]) == [int(s) for s in scene.frame_stamps()]
+        col = {int(i): j for j, i in enumerate(scene.query.ids.tolist())}
+        errs = []
+        for t, s in enumerate(scene.frame_stamps()):
+            _, pts = got["/points"][int(s)]
+            assert all(np.isfinite(pts[c]).all() for c in ("x", "y", "z"))
+            c = np.array([col[int(i)] for i in pts["track_id"]], np.int64)
+            if c.size:
+                errs.append(np.abs(pts["z"] / scene.query_depth[t, c] - 1.0)[pts["visible"] == 1])
+        assert np.median(np.concatenate(errs)) < 0.05, metric   # metric depth from the camera
+    with pytest.raises(SystemExit):  # argparse: an unknown kind of depth source
+        _replay(capsys, str(bag), str(data["dir"] / "x.mcap"), "--depth-source", "lidar")
+    assert not (data["dir"] / "x.mcap").exists()
 
 
 def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):

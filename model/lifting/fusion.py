@@ -60,6 +60,7 @@ class FusionParams:
     ratio_noise: float = 4e-4            # q: one frame's log-ratio increment error, visible track
     ratio_noise_occluded: float = 1e-3   # q while the track is occluded
     depth_noise: float = 1e-3            # R: white part of a sample's log error (after the global scale)
+    depth_noise_z2: float = 0.0          # R grows by this x (depth in m)^2 (a depth camera's noise ~ z^2)
     depth_bias: float = 7e-3             # variance of the slowly varying part of the source's error
     depth_bias_corr: float = 0.9         # its correlation from one frame to the next
     flicker: float = 3.6e-3              # variance of the frame's global log scale (0: none)
@@ -179,7 +180,8 @@ class CausalFusion:
             z_ok = vis & np.isfinite(samples) & (samples > 0)
             z = np.where(z_ok, np.log(np.where(z_ok, samples, 1.0)), 0.0)
         has = self._has[slots]
-        rho, vb, r = prm.depth_bias_corr, prm.depth_bias, prm.depth_noise
+        rho, vb = prm.depth_bias_corr, prm.depth_bias
+        r = prm.depth_noise + prm.depth_noise_z2 * np.where(z_ok, samples, 0.0) ** 2   # (K,) per sample
         # 1. prediction by the ratio increments; the source's error decorrelates
         dl = np.where(has & lr_ok, lr - self._lr[slots], 0.0)
         x = self._x[slots] + dl
@@ -203,7 +205,7 @@ class CausalFusion:
             if n >= prm.min_tracks:
                 g = float(np.median(z[meas] - x[meas] - b[meas]))
                 # variance of the median of n innovations of variance ~ S
-                s_mean = float(np.mean(pxx[meas] + 2 * pxb[meas] + pbb[meas])) + r
+                s_mean = float(np.mean(pxx[meas] + 2 * pxb[meas] + pbb[meas] + r[meas]))
                 var_g = prm.flicker + 1.5708 * s_mean / n
                 k = self._pc / (self._pc + var_g)
                 self._c += k * (g - self._c)
@@ -229,14 +231,14 @@ class CausalFusion:
             # the states absorbed part of the common offset
             self._c -= float(np.median(((kx + kb) * v)[meas]))
         # 4. start tracks with their first valid sample (or the look-ahead's median)
-        x0, r0 = zc, np.full(zc.shape, r)
+        x0, r0 = zc, r
         new = ~has & z_ok
         if init is not None:
             with np.errstate(invalid="ignore", divide="ignore"):
                 hint = np.isfinite(init) & (np.asarray(init) > 0) & ~has
                 if not prm.lookahead:
                     hint &= ~z_ok
-                iv = np.asarray(init_var if init_var is not None else np.full(hint.shape, r), np.float64)
+                iv = np.asarray(init_var if init_var is not None else r, np.float64)
                 x0 = np.where(hint, np.log(np.where(hint, init, 1.0)) - f, x0)
                 r0 = np.where(hint, np.minimum(iv, r), r0)
             new = new | hint
@@ -260,7 +262,7 @@ def lookahead_init(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, t: i
                    params: FusionParams | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(init (N,) metres, var (N,)): each track's depth at frame t from the valid samples of
     frames t..hi-1 carried back to frame t by the ratios, y(b) = log s(b) - log r(b) + log r(t),
-    each of variance depth_noise + ratio_noise (b - t): their inverse-variance weighted mean
+    each of variance depth_noise (+ depth_noise_z2 s(b)^2) + ratio_noise (b - t): their inverse-variance weighted mean
     after those further than `huber` standard deviations from the median are dropped, and its
     variance (NaN, inf: no valid sample). ratio, vis, samples (L, N), frames 0..L-1 of a window."""
     prm = params if params is not None else FusionParams()
@@ -280,7 +282,8 @@ def lookahead_init(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, t: i
     if cols.size == 0:
         return init, var
     y, ok = y[:, cols], ok[:, cols]
-    v = prm.depth_noise + prm.ratio_noise * np.arange(y.shape[0], dtype=np.float64)[:, None]  # (L, 1)
+    v = (prm.depth_noise + prm.depth_noise_z2 * np.where(ok, s[:, cols], 0.0) ** 2
+         + prm.ratio_noise * np.arange(y.shape[0], dtype=np.float64)[:, None])                 # (L, n)
     med = np.nanmedian(y, axis=0)
     ok &= np.abs(np.nan_to_num(y - med[None, :])) <= prm.huber * np.sqrt(v)
     ok[np.nanargmin(np.where(np.isfinite(y), np.abs(y - med[None, :]), np.inf), axis=0), np.arange(cols.size)] = True
@@ -354,6 +357,33 @@ def semivariogram_fit(lags: np.ndarray, gamma: np.ndarray) -> tuple[float, float
     return best[1], best[2], best[3]
 
 
+def depth_noise_vs_depth(resid: np.ndarray, depth: np.ndarray, nbins: int = 8) -> tuple[float, float, list]:
+    """(c0, c1, bins): robust variance of the log errors `resid` in `nbins` quantile bins of the
+    sample depth, fitted by non-negative least squares as c0 + c1 depth^2 (weighted by counts).
+    bins: [(median depth, variance, count)]."""
+    ok = np.isfinite(resid) & np.isfinite(depth) & (depth > 0)
+    resid, depth = resid[ok], depth[ok]
+    if resid.size < 10 * nbins:
+        return _robust_var(resid), 0.0, []
+    edges = np.quantile(depth, np.linspace(0.0, 1.0, nbins + 1))
+    idx = np.clip(np.searchsorted(edges, depth, side="right") - 1, 0, nbins - 1)
+    bins = []
+    for b in range(nbins):
+        m = idx == b
+        if m.sum() >= 10:
+            bins.append((float(np.median(depth[m])), _robust_var(resid[m]), int(m.sum())))
+    dz, var, cnt = (np.array(c, np.float64) for c in zip(*bins))
+    a = np.stack([np.ones_like(dz), dz * dz], axis=1) * np.sqrt(cnt)[:, None]
+    coef, *_ = np.linalg.lstsq(a, var * np.sqrt(cnt), rcond=None)
+    if coef[1] < 0 or coef[0] < 0:  # non-negative: one of the two terms alone
+        c0 = float(np.average(var, weights=cnt))
+        c1 = float(np.sum(cnt * var * dz * dz) / np.sum(cnt * dz ** 4))
+        e0 = float(np.sum(cnt * (var - c0) ** 2))
+        e1 = float(np.sum(cnt * (var - c1 * dz * dz) ** 2))
+        coef = np.array([c0, 0.0]) if e0 <= e1 else np.array([0.0, c1])
+    return float(coef[0]), float(coef[1]), bins
+
+
 def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = None, lag: int = 8,
                       max_lag: int = 16) -> tuple[FusionParams, dict]:
     """Noise levels measured on scenes with known true depth (robust, MAD-based variances: the
@@ -374,7 +404,7 @@ def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = Non
       (on the training world 2.4x the scalar filter's, 5.8x the offline piecewise median's).
     Returns (params, stats) with the number of values behind each figure in stats."""
     base = base if base is not None else FusionParams()
-    inc1_v, inc1_o, incl, common, flick, resid = [], [], [], [], [], []
+    inc1_v, inc1_o, incl, common, flick, resid, resid_d = [], [], [], [], [], [], []
     semi: dict[int, list[np.ndarray]] = {k: [] for k in range(1, max_lag + 1)}
     for d in data:
         ratio = np.asarray(d.ratio, np.float64)
@@ -401,12 +431,14 @@ def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = Non
             flick.append(g[np.isfinite(g)] - np.mean(g[np.isfinite(g)]))
         res = np.where(good & np.isfinite(g)[:, None], err - g[:, None], np.nan)
         resid.append(res[np.isfinite(res)])
+        resid_d.append(np.asarray(d.samples, np.float64)[np.isfinite(res)])
         for k in semi:
             if res.shape[0] > k:
                 dk = res[k:] - res[:-k]
                 semi[k].append(dk[np.isfinite(dk)])
     cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
-    inc1_v, inc1_o, incl, flick, resid = cat(inc1_v), cat(inc1_o), cat(incl), cat(flick), cat(resid)
+    inc1_v, inc1_o, incl, flick, resid, resid_d = (cat(inc1_v), cat(inc1_o), cat(incl), cat(flick), cat(resid),
+                                                   cat(resid_d))
     common = np.asarray(common)
     if inc1_v.size < 10 or resid.size < 10:
         raise ValueError("too few frames with ratios and samples to fit the fusion's noise levels")
@@ -419,12 +451,14 @@ def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = Non
         white, bias, corr = semivariogram_fit(lags, gam)
     else:
         white, bias, corr = _robust_var(resid), 0.0, 0.0
+    r0, r2, bins = depth_noise_vs_depth(resid, resid_d)
     params = replace(base, ratio_noise=max(q, 1e-8), ratio_noise_occluded=max(q_occ, q, 1e-8),
                      depth_noise=max(_robust_var(resid), 1e-8), depth_bias=0.0, depth_bias_corr=0.0,
                      flicker=float(np.var(flick)) if flick.size >= 2 else 0.0,
                      common_drift=float(np.var(common)) if common.size >= 2 else 0.0)
     stats = {"increments_visible": int(inc1_v.size), "increments_occluded": int(inc1_o.size),
              "frames": int(flick.size), "samples": int(resid.size),
+             "depth_noise_vs_depth": {"at_0m": r0, "per_m2": r2, "bins": bins},
              "source_error": {"white": white, "bias": bias, "corr": corr,
                               "semivariogram": {int(k): float(v) for k, v in zip(lags, gam)}}}
     return params, stats
@@ -457,22 +491,30 @@ def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
 
 def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = 8, stride: int = 4,
                        smoothing=(1.0, 0.5, 0.25, 0.1), ratio_scale=(1.0, 2.0, 4.0),
-                       lookahead=(True, False)) -> tuple[FusionParams, list[dict]]:
+                       lookahead=(True, False), depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
     """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:
     the published level's `smoothing`, a factor on the measured ratio noise (the increments'
     errors are heavy-tailed: their robust variance understates them), and whether every track
-    starts from the look-ahead. Picks the highest mean of the two APD-like scores. Returns
-    (params, one row per candidate)."""
+    starts from the look-ahead; with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
+    `depth_noise_vs_depth`) also whether the sample noise grows with depth (depth_noise c0,
+    depth_noise_z2 c1) or is one variance. Picks the highest mean of the two APD-like scores.
+    Returns (params, one row per candidate)."""
     rows, best, best_score = [], params, -1.0
-    for a in smoothing:
-        for qs in ratio_scale:
-            for la in lookahead:
+    noise_models = [(params.depth_noise, params.depth_noise_z2)]
+    if depth_model is not None and depth_model.get("per_m2", 0.0) > 0:
+        noise_models.append((max(float(depth_model["at_0m"]), 1e-8), float(depth_model["per_m2"])))
+    for a, qs, la, (r0, r2) in ((a, qs, la, nm) for a in smoothing for qs in ratio_scale for la in lookahead
+                                for nm in noise_models):
+        if True:
+            if True:
                 p = replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
-                            ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la))
+                            ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
+                            depth_noise=r0, depth_noise_z2=r2)
                 sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
                                for d in data])
                 pt, md, tc = np.nanmean(sc, axis=0)
                 rows.append({"smoothing": float(a), "ratio_scale": float(qs), "lookahead": bool(la),
+                             "depth_noise": r0, "depth_noise_z2": r2,
                              "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc)})
                 if (pt + md) / 2 > best_score:
                     best, best_score = p, (pt + md) / 2

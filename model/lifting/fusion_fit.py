@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     presets, stats = {}, {}
     for kind in DEPTH_KINDS:
         measured, stats[kind] = fit_fusion_params(data[kind])
-        presets[kind], rows = tune_fusion_params(data[kind], measured, NODE_WINDOW, NODE_STRIDE)
+        presets[kind], rows = tune_fusion_params(data[kind], measured, NODE_WINDOW, NODE_STRIDE,
+                                                 depth_model=stats[kind]["depth_noise_vs_depth"])
         stats[kind]["measured"] = {k: v for k, v in measured.__dict__.items()}
         stats[kind]["candidates"] = rows
         for r in rows:

@@ -57,17 +57,18 @@ DEPTH_KINDS = ("mono", "camera")
 class FusionParams:
     """Noise levels of the fusion (variances in log depth, per frame)."""
 
-    ratio_noise: float = 4e-4            # q: one frame's log-ratio increment error, visible track
-    ratio_noise_occluded: float = 1e-3   # q while the track is occluded
-    depth_noise: float = 1e-3            # R: white part of a sample's log error (after the global scale)
-    depth_noise_z2: float = 0.0          # R grows by this x (depth in m)^2 (a depth camera's noise ~ z^2)
-    depth_bias: float = 7e-3             # variance of the slowly varying part of the source's error
-    depth_bias_corr: float = 0.9         # its correlation from one frame to the next
-    flicker: float = 3.6e-3              # variance of the frame's global log scale (0: none)
-    common_drift: float = 1e-5           # per-frame variance of the slow common offset
+    # defaults: the fitted "mono" preset (model/weights/fusion.json), rounded
+    ratio_noise: float = 3.7e-5          # q: one frame's log-ratio increment error, visible track
+    ratio_noise_occluded: float = 6.7e-4  # q while the track is occluded
+    depth_noise: float = 7.8e-3          # R: a sample's log error (after the global scale) ...
+    depth_noise_z2: float = 4.2e-6       # ... grows by this x (depth in m)^2 (a depth camera's noise ~ z^2)
+    depth_bias: float = 0.0              # variance of a slowly varying part of the source's error (0: none)
+    depth_bias_corr: float = 0.0         # its correlation from one frame to the next
+    flicker: float = 3.7e-3              # variance of the frame's global log scale (0: none)
+    common_drift: float = 2.5e-5         # per-frame variance of the slow common offset
     lookahead: bool = True               # every track starts from the look-ahead (False: only those
                                          # without a valid sample at their first frame)
-    smoothing: float = 1.0               # a in (0, 1]: the published level follows the filter's at rate a
+    smoothing: float = 0.1               # a in (0, 1]: the published level follows the filter's at rate a
     huber: float = 2.5                   # outlier gate, in standard deviations of the innovation
     min_tracks: int = 8                  # tracks needed to estimate a frame's global scale
 

@@ -22,8 +22,14 @@
     threads: 0
     # model checkpoint path; empty: the weights shipped in the package
     checkpoint: ""
-    # metric depth from `depth`: causal piecewise median scale matching, or none [causal | none]
+    # metric depth from `depth`: causal (the ratios fused frame by frame with the depth source), or none [causal | none]
     metric: "causal"
+    # kind of `depth`, picks the fusion's fitted noise levels: mono (a monocular depth network: scale flicker, smooth errors) or camera (a depth camera) [mono | camera]
+    depth_source: "mono"
+    # variance of a depth sample's log error after the frame's global scale; 0: the depth_source preset's [0.0..10.0]
+    depth_noise: 0.0
+    # variance of one frame's log depth-ratio increment error; 0: the preset's [0.0..10.0]
+    ratio_noise: 0.0
     # reliability of the input subscriptions (sensor-data QoS by default) [best_effort | reliable]
     qos_reliability: "best_effort"
     # history depth of the input subscriptions [1..1000]
@@ -50,5 +56,5 @@
     intrinsics: "p"
     # ignore a depth or image whose frame_id differs from camera_info's (counted); false: count and warn but use it (dynamic)
     strict_frame_id: true
-    # tracks in `points`: all (every track known at the frame, NaN where not metric yet), finite (only those with metric depth) or visible (finite and visible) [all | finite | visible] (dynamic)
+    # tracks in `points`: all (every track with a metric depth estimate) or visible (those that are also visible at the frame) [all | visible] (dynamic)
     points_filter: "all"

@@ -31,8 +31,9 @@ ARGS = {
     "checkpoint": "model checkpoint (the shipped weights where the params file has none)",
     "metric": "causal or none",
     "qos_reliability": "best_effort or reliable",
-    "points_filter": "tracks in `points`: all, finite or visible",
+    "points_filter": "tracks in `points`: all (with a depth estimate) or visible",
     "intrinsics": "fx, fy, cx, cy from camera_info's p (rectified) or k",
+    "depth_source": "kind of the depth topic: mono (monocular network) or camera (depth camera)",
 }
 #: the node's topics, each a launch argument that remaps it (default: the name itself)
 TOPICS = ("camera_info", "tracks", "support_tracks", "image", "depth", "depth_ratios", "points", "debug_image")

@@ -36,7 +36,7 @@ DEFAULT_SUPPORT_GRID = 16
 #: values of the `precision` parameter ("auto" and model.windows.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 #: values of `points_filter`: which tracks of a frame `points` carries
-POINTS_FILTERS = ("all", "finite", "visible")
+POINTS_FILTERS = ("all", "visible")
 
 
 class StartupError(Exception):
@@ -55,6 +55,9 @@ class NodeParams:
     threads: int
     checkpoint: str
     metric: str
+    depth_source: str
+    depth_noise: float
+    ratio_noise: float
     qos_reliability: str
     qos_depth: int
     max_tracks: int
@@ -87,7 +90,13 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
                          "cameras, twice the model time)", None),
     "threads": (0, "torch CPU threads; 0: torch's default", (0, 256)),
     "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
-    "metric": ("causal", "metric depth from `depth`: causal piecewise median scale matching, or none", ("causal", "none")),
+    "metric": ("causal", "metric depth from `depth`: causal (the ratios fused frame by frame with the depth source), "
+                         "or none", ("causal", "none")),
+    "depth_source": ("mono", "kind of `depth`, picks the fusion's fitted noise levels: mono (a monocular depth "
+                             "network: scale flicker, smooth errors) or camera (a depth camera)", ("mono", "camera")),
+    "depth_noise": (0.0, "variance of a depth sample's log error after the frame's global scale; 0: the "
+                         "depth_source preset's", (0.0, 10.0)),
+    "ratio_noise": (0.0, "variance of one frame's log depth-ratio increment error; 0: the preset's", (0.0, 10.0)),
     "qos_reliability": ("best_effort", "reliability of the input subscriptions (sensor-data QoS by default)",
                         ("best_effort", "reliable")),
     "qos_depth": (10, "history depth of the input subscriptions", (1, 1000)),
@@ -108,8 +117,8 @@ PARAMETERS: dict[str, tuple[Any, str, Any]] = {
                         "all zero) or k", ("p", "k")),
     "strict_frame_id": (True, "ignore a depth or image whose frame_id differs from camera_info's (counted); false: "
                               "count and warn but use it", None),
-    "points_filter": ("all", "tracks in `points`: all (every track known at the frame, NaN where not metric yet), "
-                             "finite (only those with metric depth) or visible (finite and visible)", POINTS_FILTERS),
+    "points_filter": ("all", "tracks in `points`: all (every track with a metric depth estimate) or visible (those "
+                             "that are also visible at the frame)", POINTS_FILTERS),
 }
 #: parameters every node has, or that rclpy's QoS overrides use
 ALWAYS_ALLOWED = ("use_sim_time", "start_type_description_service")
@@ -190,19 +199,29 @@ def _qos(params: NodeParams) -> Any:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=params.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
+def fusion_params(depth_source: str, depth_noise: float = 0.0, ratio_noise: float = 0.0) -> Any:
+    """The causal fusion's noise levels: the fitted preset of `depth_source` with the overrides
+    that are > 0 (shared by the node and `seurat replay`)."""
+    from model.lifting.fusion import FusionParams
+
+    return FusionParams.preset(depth_source, depth_noise=depth_noise, ratio_noise=ratio_noise)
+
+
 class LifterFactory:
     """Makes StreamingLifters (a fresh one when the stream restarts) around one shared WindowPredictor."""
 
-    def __init__(self, predictor: Any, params: NodeParams, checkpoint: str) -> None:
+    def __init__(self, predictor: Any, params: NodeParams, checkpoint: str, fusion: Any = None) -> None:
         self.predictor = predictor
         self.params = params
         self.checkpoint = checkpoint  # the file the weights came from
+        self.fusion = fusion          # the causal fusion's noise levels (model.lifting.fusion.FusionParams)
 
     def __call__(self) -> Any:
         from model.windows import StreamingLifter
 
         p = self.params
-        return StreamingLifter(self.predictor, window=p.window, stride=p.stride, grid=p.support_grid, metric=p.metric)
+        return StreamingLifter(self.predictor, window=p.window, stride=p.stride, grid=p.support_grid, metric=p.metric,
+                               fusion=self.fusion)
 
 
 def build_lifter(params: NodeParams) -> LifterFactory:
@@ -230,21 +249,13 @@ def build_lifter(params: NodeParams) -> LifterFactory:
         raise StartupError(f"checkpoint not found: {where}") from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
-    make = LifterFactory(predictor, params, checkpoint)
+    try:
+        fusion = fusion_params(params.depth_source, params.depth_noise, params.ratio_noise)
+    except (ValueError, OSError) as exc:
+        raise StartupError(f"fusion parameters: {exc}") from None
+    make = LifterFactory(predictor, params, checkpoint, fusion)
     make()  # parameters the lifter rejects fail here, at start-up
     return make
-
-
-def points_mask(points_filter: str, xyz: Any, visible: Any) -> Any:
-    """(N,) bool of the tracks `points` keeps under `points_filter` (None: all of them)."""
-    import numpy as np
-
-    if points_filter == "all":
-        return None
-    keep = np.isfinite(xyz).all(axis=1)
-    if points_filter == "visible":
-        keep &= np.asarray(visible, bool)
-    return keep
 
 
 class LifterNode:
@@ -350,12 +361,10 @@ class LifterNode:
         header = self._factory.header(int(out.stamp_ns), frame_id)
         self.pub_ratios.publish(self._ma.make_ratio_cloud(self._factory, header, out.ids, out.uv, out.ratio,
                                                           out.visible))
-        xyz = getattr(out, "xyz", None)
-        if xyz is not None:
-            keep = points_mask(self.params.points_filter, xyz, out.visible)
-            ids, vis = out.ids, out.visible
-            if keep is not None:
-                ids, xyz, vis = ids[keep], xyz[keep], vis[keep]
+        if getattr(out, "xyz", None) is not None:
+            ids, xyz, vis = out.finite_points()  # a track without a depth estimate yet is left out
+            if self.params.points_filter == "visible":
+                ids, xyz, vis = ids[vis], xyz[vis], vis[vis]
             self.pub_points.publish(self._ma.make_points_cloud(self._factory, header, ids, xyz, vis))
         self._publish_debug(out, header)
 

@@ -10,7 +10,6 @@ import msg_adapters as ma
 import ros_helpers as rh
 from seurat_ros.camera_model import CameraChecks, model_warnings, same_frame
 from seurat_ros.debug_image import CANVAS_GREY, ImageCache, render
-from seurat_ros.node import points_mask
 from seurat_ros.pipeline import LifterPipeline, PipelineConfig
 
 try:
@@ -164,14 +163,6 @@ def test_reconfigure_changes_max_tracks_and_trims_the_queue(model):
     with pytest.raises(ValueError, match="cannot change window while running"):
         pipe.reconfigure(window=4)
     assert pipe.config.queue_size == 16
-
-
-def test_points_mask():
-    xyz = np.array([[0, 0, 1], [np.nan, np.nan, np.nan], [1, 1, 2], [0, 1, np.inf]], np.float32)
-    vis = np.array([True, True, False, True])
-    assert points_mask("all", xyz, vis) is None
-    assert points_mask("finite", xyz, vis).tolist() == [True, False, True, False]
-    assert points_mask("visible", xyz, vis).tolist() == [True, False, False, False]
 
 
 def test_debug_image_draws_tracks_coloured_by_ratio():

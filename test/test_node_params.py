@@ -119,7 +119,7 @@ def _run_dynamic(g, lp, scene, stamps, debug) -> None:
         ok, why = set_parameters(g, "/lifter", {"queue_size": 0})[0]
         assert not ok and "range" in why, why
         ok, why = set_parameters(g, "/lifter", {"points_filter": "some"})[0]
-        assert (ok, why) == (False, "parameter 'points_filter'='some' must be one of: all, finite, visible")
+        assert (ok, why) == (False, "parameter 'points_filter'='some' must be one of: all, visible")
         ok, why = set_parameters(g, "/lifter", {"max_tracks": "many"})[0]
         assert not ok, why
         assert get_parameters(g, "/lifter", ["window", "queue_size", "points_filter", "max_tracks"]) == {

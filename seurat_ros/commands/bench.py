@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--oracle-tracker", action="store_true", help="true 2D tracks instead of the noisy tracker")
     p.add_argument("--static-drift", type=int, default=0, metavar="N",
                    help="also measure static drift: |log ratio| of static points after 100 frames on N static-camera "
-                        "test scenes, for the model in the node's configuration (and each --extra checkpoint)")
+                        "test scenes, for the model (--checkpoint) in the node's configuration, plain and symmetric")
     p.add_argument("--checkpoint", metavar="PATH", help="model weights for the \"seurat\" method (default: the shipped ones)")
     p.add_argument("--extra", action="append", default=[], metavar="NAME=CKPT[,window=W,stride=S,metric=M]",
                    help="another model row, e.g. an ablation: seurat_1branch=runs/abl/best.pt, "
@@ -295,7 +295,7 @@ def run(args: argparse.Namespace) -> int:
                        higher_is_better={c[0]: c[3] for c in B.COLUMNS})
         print(f"wrote {args.png}")
     if args.static_drift > 0:
-        drift = static_drift_rows(args, parse_extra(args.extra))
+        drift = static_drift_rows(args)
         print("\n== static drift: static points of static-camera test scenes (node configuration) ==")
         for name, d in drift.items():
             print(f"{name}: {d.row()}")
@@ -308,22 +308,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def static_drift_rows(args: argparse.Namespace, extra: dict[str, dict]) -> dict:
-    """{row: Drift} of the shipped (or --checkpoint) weights and each --extra checkpoint in the
-    node's configuration (`seurat_ros.drift.synthetic_static_drift`), plain and time-symmetric."""
-    from model.predict import SEURAT_WEIGHTS, predict_scene
+def static_drift_rows(args: argparse.Namespace) -> dict:
+    """{row: Drift} of the shipped (or --checkpoint) weights in the node's configuration
+    (`seurat_ros.drift.synthetic_static_drift`), plain and time-symmetric."""
+    from model.predict import predict_scene
+    from model.shipped import default_weights
     from model.windows import WindowPredictor
     from seurat_ros.drift import synthetic_static_drift
     from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
 
-    ckpts = {"seurat": args.checkpoint or str(SEURAT_WEIGHTS)}
-    ckpts.update({n: e["checkpoint"] for n, e in extra.items() if "window" not in e})
+    ck = args.checkpoint or str(default_weights())
     rows = {}
-    for name, ck in ckpts.items():
-        for sym in (False, True):
-            p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULT_ITERATIONS, symmetric=sym)
-            fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULT_SUPPORT_GRID)["ratio"]  # noqa: E731
-            rows[name + (" symmetric" if sym else "")] = synthetic_static_drift(fn, args.static_drift,
-                                                                                progress=not args.no_progress)
+    for sym in (False, True):
+        p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULT_ITERATIONS, symmetric=sym)
+        fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULT_SUPPORT_GRID)["ratio"]  # noqa: E731
+        rows["seurat_node" + ("_symmetric" if sym else "")] = synthetic_static_drift(fn, args.static_drift,
+                                                                                   progress=not args.no_progress)
     return rows
-

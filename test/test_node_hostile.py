@@ -136,7 +136,8 @@ def test_node_survives_hostile_frames_and_keeps_publishing(data, graph):
         p = graph.points.arrays[s]
         finite = bool(np.isfinite(np.stack([p["x"], p["y"], p["z"]])).all())
         assert graph.points.dense[s] == finite, s
-    assert not any(graph.points.dense[stamps[t]] for t in (0, 1, 2))
+    # no NaN is ever published, also for the frames whose depth was all NaN (only tracks with an estimate)
+    assert all(graph.points.dense[s] for s in good)
     d = graph.last_diag()
     assert int(d["skipped/malformed_tracks"]) == 1 and int(d["skipped/malformed_camera_info"]) == 1, d
     assert int(d["skipped/image_size_mismatch"]) == 1 and int(d["skipped/stamp_jump"]) == 1, d

@@ -8,7 +8,8 @@ of `model.baselines` and whatever else registered itself there (the model does s
 `model.depth_sources`; rows named `METHOD@camera`) or both (default); `oracle` ignores the depth
 source and is scored once. Prints one table per family and the average, writes JSON and a
 PNG bar chart. `--method NAME --write-bag OUT --seed S` instead writes that method's prediction
-for one scene as a bag (/depth_ratios + /points) for `seurat eval`.
+for one scene of the world `seurat synth --seed S` writes, as a bag (/depth_ratios + /points) for
+`seurat eval`.
 """
 from __future__ import annotations
 
@@ -128,14 +129,16 @@ def _synth():
         raise
 
 
-def scene_config(frames: int, oracle_tracker: bool, family: str | None = None):
-    """A SceneConfig of the varied world (every image shape, frame rate and tracker-noise
-    strength) that renders mono depth, with the tracker noise on or off."""
+def scene_config(frames: int, oracle_tracker: bool, family: str | None = None, varied: bool = True):
+    """A SceneConfig that renders mono depth, with the tracker noise on or off: the varied world
+    (every image shape, frame rate and tracker-noise strength: the test split), or with
+    varied=False the world `seurat synth` writes (256x256, 30 Hz, one tracker-noise setting)."""
     synth = _synth()
+    varied = varied and hasattr(synth, "IMAGE_SIZES")
     noise = synth.TrackerNoise.oracle() if oracle_tracker else (
-        synth.TrackerNoise.family() if hasattr(synth.TrackerNoise, "family") else synth.TrackerNoise())
+        synth.TrackerNoise.family() if varied else synth.TrackerNoise())
     kw = {"num_frames": int(frames), "tracker_noise": noise}
-    if hasattr(synth, "IMAGE_SIZES"):
+    if varied:
         kw.update(image_sizes=synth.IMAGE_SIZES, frame_rates=synth.FRAME_RATES)
     names = set(getattr(synth.SceneConfig, "__dataclass_fields__", {}))
     if "render" in names:
@@ -264,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
     if args.write_bag is not None:
         name = next(iter(methods))
         synth = _synth()
-        scene = synth.make_scene(int(args.seed), scene_config(args.frames, args.oracle_tracker))
+        scene = synth.make_scene(int(args.seed), scene_config(args.frames, args.oracle_tracker, varied=False))
         n = write_prediction_bag(args.write_bag, scene, methods[name](scene))
         print(f"wrote {args.write_bag}: {name} on scene {args.seed} ({scene.family}), {scene.num_frames} frames, {n} messages")
         return 0

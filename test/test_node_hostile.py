@@ -26,11 +26,6 @@ def data(tmp_path_factory):
     return {"dir": d, "scene": rh.small_scene(frames=16, render=False), "ckpt": rh.tiny_checkpoint(d / "tiny.pt")}
 
 
-@pytest.fixture()
-def graph():
-    g = rh.Graph("")
-    yield g
-    g.close()
 
 
 def _start(data, graph, topics, **params):

@@ -24,11 +24,6 @@ def data(tmp_path_factory):
     return {"dir": d, "scene": rh.small_scene(frames=40, render=False), "ckpt": rh.tiny_checkpoint(d / "tiny.pt")}
 
 
-@pytest.fixture()
-def graph():
-    g = rh.Graph("")
-    yield g
-    g.close()
 
 
 def _levels(g: rh.Graph) -> list[int]:

@@ -2,7 +2,7 @@
 
     python -m model.lifting.fusion_fit --scenes 2 --out model/weights/fusion.json
 
-For every training scene (`--scenes` per camera family, the "train" split, rendered, noisy
+For every training scene (`--scenes` per camera family of the varied world, the "train" split, rendered, noisy
 tracker) the model runs as the node runs it (1 iteration, 16x16 supporting grid, W 8, S 4,
 no metric), and the chained ratios, the depth source sampled at the tracked positions as the
 lifter samples it, and the true depth go to `fusion.fit_fusion_params` (the measured noise
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     data: dict[str, list[FitSample]] = {k: [] for k in DEPTH_KINDS}
     t0 = time.perf_counter()
     for i, seed in enumerate(tqdm(seeds, desc="fit-fusion", unit="scene")):
-        cfg = synth.SceneConfig(num_frames=args.frames, family=fams[i % len(fams)], render=True)
+        cfg = synth.SceneConfig.varied(num_frames=args.frames, family=fams[i % len(fams)], render=True)
         scene = synth.make_scene(int(seed), cfg)
         ratio = predict_scene(scene, pred, window=NODE_WINDOW, stride=NODE_STRIDE, metric="none", grid=NODE_GRID)["ratio"]
         for kind, s in scene_fit_samples(scene, ratio.astype(np.float64), DEPTH_KINDS).items():

@@ -4,17 +4,23 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "seurat_ros"
+#: top-level folders of the repository installed inside the package: model/ is `seurat_ros.model`,
+#: msg_adapters/ is `seurat_ros.msg_adapters` (nothing generic lands at the top of site-packages)
+NESTED = ("model", "msg_adapters")
+PACKAGES = find_packages(include=[PACKAGE, PACKAGE + ".*"]) + [
+    f"{PACKAGE}.{folder}{'.' + sub if sub else ''}" for folder in NESTED for sub in ["", *find_packages(where=folder)]]
 
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["seurat_ros", "seurat_ros.*", "msg_adapters", "msg_adapters.*", "model", "model.*"]),
+    packages=PACKAGES,
+    package_dir={PACKAGE + "." + folder: folder for folder in NESTED},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/launch", glob("launch/*.py")),
         ("share/" + PACKAGE + "/config", glob("config/*.yaml") + glob("config/*.xml")),
-        # the shipped weights: found by model.shipped.default_weights() in <prefix>/share/seurat_ros/weights
+        # the shipped weights: found by seurat_ros.model.shipped.default_weights() in <prefix>/share/seurat_ros/weights
         ("share/" + PACKAGE + "/weights", glob("model/weights/*.pt") + glob("model/weights/*.json")
          + glob("model/weights/*.md")),
     ],

@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from model.scene import Scene
+from seurat_ros.model.scene import Scene
 
 Method = Callable[[Scene], np.ndarray]
 METHODS: dict[str, Method] = {}

@@ -8,7 +8,7 @@ A training sample is one window of W frames of one scene, cut at a random start 
   tracker-noise augmentation (jitter, slow drift, visibility flips);
 * supporting tracks re-chosen at the window start: one dense track per cell of a grid x grid
   partition, the one visible at the window's first frame nearest to the cell centre
-  (`model.windows.select_support_grid`); cells without one are filled by repeating chosen
+  (`seurat_ros.model.windows.select_support_grid`); cells without one are filled by repeating chosen
   tracks so that a batch has a fixed M;
 * targets: the true log depth of every frame minus the log depth at the reference frame, scored
   only where the true track is alive (in front of the camera, not ended) and depth >= MIN_DEPTH.
@@ -27,7 +27,7 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from model.scene import Scene, Tracks
+from seurat_ros.model.scene import Scene, Tracks
 
 
 MIN_DEPTH = 0.1   # metres: targets closer than this (or of frames where the true track is not alive) are not scored
@@ -160,7 +160,7 @@ def choose_supports(tracks: Tracks, s: int, height: int, width: int, grid: int,
     Empty cells are filled by repeating chosen tracks (so M is fixed); raises ValueError when
     no dense track is visible at frame s.
     """
-    from model.windows import select_support_grid
+    from seurat_ros.model.windows import select_support_grid
 
     idx = select_support_grid(tracks.uv[s], tracks.vis[s], tracks.alive[s], height, width, grid)
     ok = idx[idx >= 0]
@@ -197,7 +197,7 @@ def choose_queries(first: np.ndarray, vis: np.ndarray, s: int, w: int, n: int,
 
 def tracked_own(scene: Scene) -> np.ndarray:
     """(T, N) bool: frames where the reported query track still follows its own point (False
-    after the simulated tracker stuck it to another surface; `model.synth_noise`)."""
+    after the simulated tracker stuck it to another surface; `seurat_ros.model.synth_noise`)."""
     own = scene.meta.get("query_tracked_own")
     return np.ones(scene.query.vis.shape, bool) if own is None else np.asarray(own, bool)
 
@@ -333,7 +333,7 @@ def make_chain(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
 
 def scene_factory(cfg: DataConfig, oracle: bool = False) -> Callable[[int], Scene]:
     """seed -> tracks-only synthetic scene (the synthetic world's fast path)."""
-    from model.synth import SceneConfig, TrackerNoise, make_scene
+    from seurat_ros.model.synth import SceneConfig, TrackerNoise, make_scene
 
     kw = dict(render=False, num_frames=cfg.num_frames, num_queries=cfg.scene_queries, families=tuple(cfg.families))
     if cfg.world == "varied":
@@ -350,7 +350,7 @@ def scene_factory(cfg: DataConfig, oracle: bool = False) -> Callable[[int], Scen
 
 
 def split_seeds(split: str, n: int) -> np.ndarray:
-    from model.synth import scene_seeds
+    from seurat_ros.model.synth import scene_seeds
 
     return np.asarray(scene_seeds(split, n), dtype=np.int64)
 

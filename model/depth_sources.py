@@ -3,7 +3,7 @@
 Two kinds (`DEPTH_KINDS`):
 - "mono": a monocular depth network - the synthetic world's `Scene.mono_depth` (per-scene scale
   error, per-frame scale flicker and range compression, a smooth spatial error drifting over
-  time, smeared edges; `model.synth_render.mono_depth`);
+  time, smeared edges; `seurat_ros.model.synth_render.mono_depth`);
 - "camera": a depth camera (`depth_camera`): no flicker, small per-pixel noise growing with the
   square of the depth (stereo / structured light), millimetre quantisation, holes (0 in 16UC1,
   NaN in 32FC1) at depth discontinuities (shadowed edges), beyond the maximum range, and in

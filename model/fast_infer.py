@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from model.network import (
+from seurat_ros.model.network import (
     DISP0_BASE,
     DISPPREV_BASE,
     POS_BASE,

@@ -35,7 +35,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model.shipped import SOURCE_WEIGHTS, default_weights
+from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
 
 #: the checkpoint shipped with the package, in a source checkout (`default_weights()` also finds an install's)
 DEFAULT_WEIGHTS = SOURCE_WEIGHTS

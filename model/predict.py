@@ -12,12 +12,12 @@ from typing import Iterator
 
 import numpy as np
 
-from model.lifting.fusion import FusionParams
-from model.scene import Scene, Tracks
-from model.shipped import SOURCE_WEIGHTS, default_weights
-from model.windows import FrameInput, Predictor, StreamingLifter, WindowPredictor, resolve_precision
+from seurat_ros.model.lifting.fusion import FusionParams
+from seurat_ros.model.scene import Scene, Tracks
+from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
+from seurat_ros.model.windows import FrameInput, Predictor, StreamingLifter, WindowPredictor, resolve_precision
 
-#: the shipped weights (of a source checkout; `model.shipped.default_weights()` also finds an install's)
+#: the shipped weights (of a source checkout; `seurat_ros.model.shipped.default_weights()` also finds an install's)
 SEURAT_WEIGHTS = SOURCE_WEIGHTS
 
 
@@ -128,7 +128,7 @@ _PREDICTORS: dict[tuple, Predictor] = {}
 def make_method(checkpoint: str | Path | None = None, window: int = 8, stride: int = 4, device: str = "cpu",
                 metric: str = "offline", grid: int = 24, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False):
-    """A `model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
+    """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
     window" ablation). precision / iters / symmetric configure the `WindowPredictor`. The
@@ -161,13 +161,13 @@ NODE_ROWS = {"seurat_node": "causal", "seurat_node_offline": "offline", "seurat_
 def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str | Path | None = None,
                             device: str = "cpu") -> list[str]:
     """Register "seurat" (the shipped weights, when present) and named extra checkpoints in
-    `model.baselines.METHODS`, and the node's configuration with its metric estimators
+    `seurat_ros.model.baselines.METHODS`, and the node's configuration with its metric estimators
     (`NODE_ROWS`). extra: {name: {"checkpoint": path, "window": 8, "stride": 4,
     "metric": "offline", "precision": "fp32", "iters": 4, "symmetric": 0}} (window <= 0: whole
     sequence). Depth is the ratio scale-matched to the scene's mono depth, so per-trajectory /
     median scaling in the metrics stays meaningful.
     Returns the registered names."""
-    from model.baselines import register_method
+    from seurat_ros.model.baselines import register_method
 
     names = []
     w = Path(weights) if weights is not None else default_weights()

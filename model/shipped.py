@@ -1,7 +1,7 @@
 """Where the shipped weights are: `share/seurat_ros/weights/` of an install, or `model/weights/` of a checkout.
 
-The repository keeps them in `model/weights/` (a source checkout, `pip install -e .`, `colcon build
---symlink-install` all find them next to this file); an install (`colcon build`, `pip install .`)
+The repository keeps them in `model/weights/` (a source checkout and `pip install -e .` find them
+next to this file); an install (`colcon build`, `pip install .`)
 puts them in `<prefix>/share/seurat_ros/weights/`, found from where this module is installed, from
 the Python prefix and from every prefix of `AMENT_PREFIX_PATH`.
 """

@@ -1,12 +1,12 @@
 """The synthetic world: a procedural, deterministic stand-in for Kubric MOVi-F.
 
-`make_scene(seed, cfg)` builds one scene and returns a `model.scene.Scene` with query tracks
+`make_scene(seed, cfg)` builds one scene and returns a `seurat_ros.model.scene.Scene` with query tracks
 (TAPVid-style), dense supporting tracks, their truth (2D, visibility from a depth test, depth,
 3D) and, when `cfg.render`, RGB images, true depth maps and an imperfect per-frame "monocular"
 depth. The families (`CAMERA_FAMILIES`, grouped in `FAMILY_GROUPS`) cover what robots see:
 
 - a textured room (floor, walls, ceiling) with moving solids (boxes, spheres, cylinders,
-  non-rigid deforming ellipsoids) and articulated people and animals (`model.synth_bodies`),
+  non-rigid deforming ellipsoids) and articulated people and animals (`seurat_ros.model.synth_bodies`),
   watched by a static camera ("static"; "studio": mostly people, animals and a deforming blob),
   a dolly, an orbit, handheld shake, a panning camera, or a handheld camera whose motion is
   mostly rotation ("handheld");
@@ -15,15 +15,15 @@ depth. The families (`CAMERA_FAMILIES`, grouped in `FAMILY_GROUPS`) cover what r
 
 Image size and aspect ratio (`SceneConfig.image_sizes`: 1:1, 4:3, 16:9, portrait), field of
 view and frame rate (`frame_rates`; motion is defined per second) are drawn per scene, and so
-are the tracker's noise strengths (`TrackerNoise.family()`, `model.synth_noise`).
+are the tracker's noise strengths (`TrackerNoise.family()`, `seurat_ros.model.synth_noise`).
 
-Everything is analytic ray casting (`model.synth_geometry`). The tracks-only path
+Everything is analytic ray casting (`seurat_ros.model.synth_geometry`). The tracks-only path
 (`render=False`) casts rays only at track pixels; the render path computes exactly the same
-tracks and then renders every pixel (`model.synth_render`). Random streams are separate per
+tracks and then renders every pixel (`seurat_ros.model.synth_render`). Random streams are separate per
 purpose (geometry, tracker noise, textures, monocular depth), so a seed gives the same tracks
 with or without rendering.
 
-`python -m model.synth --bench` prints the speed of both paths.
+`python -m seurat_ros.model.synth --bench` prints the speed of both paths.
 """
 from __future__ import annotations
 
@@ -33,11 +33,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model import synth_world as world_parts
-from model.scene import Scene, Tracks
-from model.synth_geometry import (ROOM, World, first_hit, object_normals, object_points, occluded,
+from seurat_ros.model import synth_world as world_parts
+from seurat_ros.model.scene import Scene, Tracks
+from seurat_ros.model.synth_geometry import (ROOM, World, first_hit, object_normals, object_points, occluded,
                                   occluded_frame_major, pixel_rays, project)
-from model.synth_noise import TrackerNoise, apply_tracker_noise, stick_to_neighbours, validate_noise
+from seurat_ros.model.synth_noise import TrackerNoise, apply_tracker_noise, stick_to_neighbours, validate_noise
 
 CAMERA_FAMILIES = ("static", "dolly", "orbit", "shake", "rotation", "handheld", "studio", "driving")
 #: families by what the camera does (the bench reports each group; the leave-one-out study holds one out)
@@ -419,7 +419,7 @@ def make_scene(seed: int, cfg: SceneConfig | None = None) -> Scene:
     if cfg.frame_rates:
         scene.stamps_ns = scene.frame_stamps(rate_hz=info["fps"])
     if cfg.render:
-        from model.synth_render import render_scene
+        from seurat_ros.model.synth_render import render_scene
         scene.images, scene.depth, scene.mono_depth = render_scene(
             world, rngs["texture"], rngs["mono"], cfg.mono_depth_strength, progress=cfg.progress)
     return scene
@@ -449,7 +449,7 @@ def bench(n: int = 20, render_n: int = 2) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model.synth", description="synthetic world tools")
+    ap = argparse.ArgumentParser(prog="python -m seurat_ros.model.synth", description="synthetic world tools")
     ap.add_argument("--bench", action="store_true", help="time make_scene (tracks only and rendered)")
     ap.add_argument("-n", type=int, default=20, help="scenes for the tracks-only timing")
     ap.add_argument("--render-n", type=int, default=2, help="scenes for the render timing")

@@ -3,7 +3,7 @@
 Everything here returns solids in the world's own format, one tuple per rigid part:
 `(kind, R (T, 3, 3) object-to-world, centre p (T, 3), size (T, 3), bounding radius, rigid)`, so
 a body is a set of rigid limbs whose poses come from forward kinematics (joint angles over time),
-and `model.synth_geometry` ray-casts them like any other solid.
+and `seurat_ros.model.synth_geometry` ray-casts them like any other solid.
 
 World frame: x right, y down (the floor is at y = floor), z forward, metres. Time `tt` (T,) is in
 units of 30 Hz frames (a scene at another frame rate samples it more or less densely), so speeds
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.synth_geometry import KIND_BOX, KIND_CYLINDER, KIND_ELLIPSOID, rotvec_to_matrix
+from seurat_ros.model.synth_geometry import KIND_BOX, KIND_CYLINDER, KIND_ELLIPSOID, rotvec_to_matrix
 
 Solid = tuple  # (kind, R (T,3,3), p (T,3), size (T,3), bound, rigid)
 

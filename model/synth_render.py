@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.synth_geometry import (KIND_BOX, KIND_ELLIPSOID, ROOM, World, first_hit, pixel_rays,
+from seurat_ros.model.synth_geometry import (KIND_BOX, KIND_ELLIPSOID, ROOM, World, first_hit, pixel_rays,
                                   room_exit)
 
 _OCTAVES = 2.0 ** np.arange(-2, 7)     # cycles per metre

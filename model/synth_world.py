@@ -1,15 +1,15 @@
-"""Camera paths and the things in the synthetic world (`model.synth.build_world` assembles them).
+"""Camera paths and the things in the synthetic world (`seurat_ros.model.synth.build_world` assembles them).
 
 Times `tt` (T,) are in units of 30 Hz frames, so a scene at another frame rate samples the same
 motion more or less densely; speeds are metres (radians) per 1/30 s. Objects are tuples
-`(kind, R (T,3,3), p (T,3), size (T,3), bounding radius, rigid)` (`model.synth_bodies`).
+`(kind, R (T,3,3), p (T,3), size (T,3), bounding radius, rigid)` (`seurat_ros.model.synth_bodies`).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from model import synth_bodies as bodies
-from model.synth_geometry import KIND_BOX, KIND_CYLINDER, KIND_ELLIPSOID, look_at, rotvec_to_matrix
+from seurat_ros.model import synth_bodies as bodies
+from seurat_ros.model.synth_geometry import KIND_BOX, KIND_CYLINDER, KIND_ELLIPSOID, look_at, rotvec_to_matrix
 
 NEAR_Z = 0.1            # metres: a point closer to (or behind) the camera ends its track
 

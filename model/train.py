@@ -26,8 +26,8 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-from model.data import DataConfig, WindowStream, collate, fixed_windows
-from model.network import ModelConfig, SeuratNet
+from seurat_ros.model.data import DataConfig, WindowStream, collate, fixed_windows
+from seurat_ros.model.network import ModelConfig, SeuratNet
 
 
 @dataclass
@@ -81,7 +81,7 @@ def ratio_l1(pred: torch.Tensor, tgt: torch.Tensor, ref: torch.Tensor, mask: tor
 def position_l1(pred_p: torch.Tensor, gt_uv: torch.Tensor, occ: torch.Tensor, image_hw: torch.Tensor,
                 scale: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Auxiliary loss on occluded positions. pred_p (B, K, W, 2) normalised, gt_uv (B, K, W, 2) px."""
-    from model.network import normalise_positions
+    from seurat_ros.model.network import normalise_positions
 
     gt = normalise_positions(gt_uv, image_hw)
     e = (pred_p - gt).abs().sum(-1) * scale                         # (B, K, W)
@@ -95,7 +95,7 @@ def chain_log_ratios(lr: torch.Tensor, ref: torch.Tensor, stride: int) -> torch.
     lr (B, K, N, W) log ratio of each window's frames to its frame 0, windows S apart; ref (B, N)
     long the span frame each query's chain starts at. Returns (B, N, F), F = W + (K-1) S: the
     log ratio of span frame f to frame ref, frame f decided by window min(f // S, K-1), windows
-    linked through their frame S (as `model.windows.chain_windows` does at inference).
+    linked through their frame S (as `seurat_ros.model.windows.chain_windows` does at inference).
     """
     b, k, n, w = lr.shape
     span = w + (k - 1) * stride
@@ -113,7 +113,7 @@ def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainC
     """Total loss of one batch and its parts (last iteration) for logging.
 
     chain (K, S): the batch holds B samples of K windows S apart, flattened to B*K windows, and
-    `batch` has the chained targets c_lr / c_ref / c_mask (`model.data.make_chain`)."""
+    `batch` has the chained targets c_lr / c_ref / c_mask (`seurat_ros.model.data.make_chain`)."""
     n_it = len(out["q_log_ratio_iters"])
     total = torch.zeros((), device=batch["s_uv"].device)
     parts: dict[str, float] = {}
@@ -477,7 +477,7 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
     make_scene / train_seeds / val_seeds default to the synthetic world's fast path and its
     TRAIN / VALIDATION splits.
     """
-    from model.data import scene_factory, split_seeds
+    from seurat_ros.model.data import scene_factory, split_seeds
 
     rank, world, local = dist_env()
     ddp = world > 1
@@ -638,7 +638,7 @@ def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "
     card = f"""# Seurat window model — model card
 
 Checkpoint `seurat.pt`: step {int(ck['step'])} of run `{run.name}` (best validation step), {nparams:,} parameters,
-{(dest / 'seurat.pt').stat().st_size / 1e6:.1f} MB. Load with `model.network.load_model()` (`torch.load(weights_only=True)`).
+{(dest / 'seurat.pt').stat().st_size / 1e6:.1f} MB. Load with `seurat_ros.model.network.load_model()` (`torch.load(weights_only=True)`).
 
 ## Architecture (paper Sec. 3.2-3.4)
 Two-branch trajectory transformer (`two_branch={m['two_branch']}`): hidden {m['hidden']}, L={m['layers']} layers,

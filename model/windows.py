@@ -12,7 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
-from model.lifting.fusion import CausalFusion, FusionParams, lookahead_init
+from seurat_ros.model.lifting.fusion import CausalFusion, FusionParams, lookahead_init
 
 # ----------------------------------------------------------------------------------------
 # Supporting grid
@@ -586,7 +586,7 @@ class WindowPredictor:
     Queries are independent in the network, so they are split in chunks of `chunk` that share
     the window's supporting tracks (bounded memory for many queries). With `fast` (default) and
     a two-branch model, the supporting branch runs once per window and the query chunks read
-    its cached cross-attention keys/values (`model.fast_infer`; the same numbers as
+    its cached cross-attention keys/values (`seurat_ros.model.fast_infer`; the same numbers as
     `SeuratNet.forward`); `fast=False` runs the plain forward per chunk. `bf16` autocasts to
     bfloat16; `pure_bf16` runs a bfloat16 copy of the weights without autocast (fastest on CPUs
     with AMX). `precision` names these: "fp32", "bf16" (autocast) or "bf16_weights" (pure).
@@ -604,7 +604,7 @@ class WindowPredictor:
                  precision: str | None = None, symmetric: bool = False):
         import torch
 
-        from model.fast_infer import supports_fast_path
+        from seurat_ros.model.fast_infer import supports_fast_path
 
         if int(chunk) < 1:
             raise ValueError(f"chunk={chunk} must be >= 1")
@@ -636,7 +636,7 @@ class WindowPredictor:
 
     @classmethod
     def from_checkpoint(cls, path=None, device: str = "cpu", bf16: bool = False, **kw) -> "WindowPredictor":
-        from model.network import load_model
+        from seurat_ros.model.network import load_model
 
         net, _cfg = load_model(path, device=device)
         return cls(net, device=device, bf16=bf16, **kw)
@@ -676,7 +676,7 @@ class WindowPredictor:
                  height: int, width: int) -> np.ndarray:
         import torch
 
-        from model.fast_infer import encode_support, predict_queries
+        from seurat_ros.model.fast_infer import encode_support, predict_queries
 
         n, w, _ = q_uv.shape
         dev = self.device
@@ -873,7 +873,7 @@ class StreamingLifter:
     support tracks (None) the query tracks serve as support.
 
     Metric (`FrameOutput.xyz`, only for frames that carry `depth`): "causal" - the chained
-    ratios fused frame by frame with the depth samples (`model.lifting.fusion.CausalFusion`
+    ratios fused frame by frame with the depth samples (`seurat_ros.model.lifting.fusion.CausalFusion`
     with `fusion`, default the fitted "mono" preset), for the live node; "causal_median" -
     Eq. 10 on the visible run so far (latest `max_run` frames; the earlier node's estimator,
     for comparison); "offline" - Eq. 10 on whole runs: every frame is held until `flush()`
@@ -1159,7 +1159,7 @@ class StreamingLifter:
                    lo: int) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The causal fusion's start of the tracks of `fr` without a depth estimate yet: their
         samples at `fr` and at the window's later frames (already received), carried back by
-        the window's ratios (`model.lifting.fusion.lookahead_init`); (None, None) if none."""
+        the window's ratios (`seurat_ros.model.lifting.fusion.lookahead_init`); (None, None) if none."""
         if self.metric != "causal":
             return None, None
         new = np.flatnonzero(~self._scaler.has(fr.known))

@@ -3,19 +3,19 @@
 Readers work by attribute access on rclpy messages and on rosbags message objects alike; writers
 take a factory (`ROSBAGS` or `rclpy_factory()`). Malformed input raises `MessageError`.
 """
-from msg_adapters.camera import INTRINSICS_SOURCES, Intrinsics, camera_info_to_intrinsics, make_camera_info
-from msg_adapters.cloud import (
+from seurat_ros.msg_adapters.camera import INTRINSICS_SOURCES, Intrinsics, camera_info_to_intrinsics, make_camera_info
+from seurat_ros.msg_adapters.cloud import (
     DATATYPE_DTYPE, FLOAT32, FLOAT64, INT8, INT16, INT32, POINTS_LAYOUT, RATIO_LAYOUT, TRACKS_LAYOUT,
     TRACKS_POINT_STEP, UINT8, UINT16, UINT32, TrackArrays, cloud_fields, cloud_to_array, make_cloud,
     make_points_cloud, make_ratio_cloud, make_tracks_cloud, read_tracks,
 )
-from msg_adapters.errors import MessageError
-from msg_adapters.factory import ROSBAGS, MessageFactory, RclpyFactory, RosbagsFactory, rclpy_factory
-from msg_adapters.image import (
+from seurat_ros.msg_adapters.errors import MessageError
+from seurat_ros.msg_adapters.factory import ROSBAGS, MessageFactory, RclpyFactory, RosbagsFactory, rclpy_factory
+from seurat_ros.msg_adapters.image import (
     COLOR_ENCODINGS, DEPTH_ENCODINGS, ENCODINGS, depth_image_to_metres, image_to_array, image_to_gray,
     image_to_rgb, make_image,
 )
-from msg_adapters.stamps import ns_to_stamp, stamp_to_ns
+from seurat_ros.msg_adapters.stamps import ns_to_stamp, stamp_to_ns
 
 __all__ = [
     "MessageError", "INTRINSICS_SOURCES", "Intrinsics", "camera_info_to_intrinsics", "make_camera_info",

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from msg_adapters.errors import MessageError
+from seurat_ros.msg_adapters.errors import MessageError
 
 
 def data_view(data: object, what: str) -> np.ndarray:

@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from msg_adapters._buffer import as_int
-from msg_adapters.errors import MessageError
+from seurat_ros.msg_adapters._buffer import as_int
+from seurat_ros.msg_adapters.errors import MessageError
 
 WHAT = "CameraInfo"
 

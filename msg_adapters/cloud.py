@@ -12,8 +12,8 @@ from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from msg_adapters._buffer import as_int, data_view
-from msg_adapters.errors import MessageError
+from seurat_ros.msg_adapters._buffer import as_int, data_view
+from seurat_ros.msg_adapters.errors import MessageError
 
 WHAT = "PointCloud2"
 

@@ -13,7 +13,7 @@ from typing import Any, Protocol, Sequence
 
 import numpy as np
 
-from msg_adapters.stamps import split_ns
+from seurat_ros.msg_adapters.stamps import split_ns
 
 
 class MessageFactory(Protocol):

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from msg_adapters._buffer import as_int, data_view
-from msg_adapters.errors import MessageError
+from seurat_ros.msg_adapters._buffer import as_int, data_view
+from seurat_ros.msg_adapters.errors import MessageError
 
 WHAT = "Image"
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from msg_adapters.errors import MessageError
+from seurat_ros.msg_adapters.errors import MessageError
 
 NS_PER_S = 1_000_000_000
 _INT32_MIN, _INT32_MAX = -(2**31), 2**31 - 1

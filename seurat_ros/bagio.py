@@ -23,7 +23,7 @@ from contextlib import suppress
 from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
 
-from msg_adapters import ROSBAGS
+from seurat_ros.msg_adapters import ROSBAGS
 from seurat_ros.errors import SeuratError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -358,7 +358,7 @@ class BagWriter:
         self._conns[name] = (conn, msgtype)
 
     def write(self, topic: str, msg: Any, log_time_ns: int) -> None:
-        """Serialise a rosbags message (msg_adapters.ROSBAGS factory) on `topic` at `log_time_ns`."""
+        """Serialise a rosbags message (seurat_ros.msg_adapters.ROSBAGS factory) on `topic` at `log_time_ns`."""
         if self._writer is None:
             raise SeuratError("BagWriter.write outside its with-block")
         if topic not in self._conns:

@@ -5,7 +5,7 @@
 - `format_tables(results)`         the text tables (one per family and the average)
 - `summary_rows(results, family)`  the headline numbers per method (the bench columns)
 
-A method is `Scene -> (T, N) depth` (`model.baselines.METHODS`); its 3D tracks are
+A method is `Scene -> (T, N) depth` (`seurat_ros.model.baselines.METHODS`); its 3D tracks are
 `lift(tracker uv, depth, K)` and its visibility is the tracker's, for every method alike.
 """
 from __future__ import annotations
@@ -15,8 +15,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from model.baselines import lift, started_mask, track_start
-from model.scene import Scene
+from seurat_ros.model.baselines import lift, started_mask, track_start
+from seurat_ros.model.scene import Scene
 from seurat_ros import metrics as M
 
 SCALINGS: tuple[str, ...] = ("per_trajectory", "median", "scale_and_shift")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 
 #: skip reason (a /diagnostics key under `skipped/`) for a depth or image whose frame_id is not camera_info's
 SKIP_FRAME_ID = "frame_id_mismatch_{topic}"

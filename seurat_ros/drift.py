@@ -60,7 +60,7 @@ def static_mask(scene) -> np.ndarray:
 def synthetic_static_drift(ratio_of: Callable, n_scenes: int = 6, after: int = 100,
                            progress: bool = True) -> Drift:
     """`ratio_of(scene) -> (T, N) ratio` on `n_scenes` static-camera test scenes of after+1 frames."""
-    from model.synth import SceneConfig, make_scene, scene_seeds
+    from seurat_ros.model.synth import SceneConfig, make_scene, scene_seeds
 
     seeds = scene_seeds("test", n_scenes)
     vals = []

@@ -25,7 +25,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from model.scene import Tracks
+from seurat_ros.model.scene import Tracks
 from seurat_ros.lk_support import inside_image, lk_forward_backward, to_gray
 
 __all__ = ["to_gray", "track_step", "KLTTracker", "FrameTracks", "LKParams", "frames_to_tracks", "good_features",

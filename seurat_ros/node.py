@@ -33,7 +33,7 @@ DEFAULT_ITERATIONS = 1
 #: against 45.9 at 24 x 24, 1 iteration) at about two thirds of the model time and under half of
 #: the Lucas-Kanade time when the node tracks its own grid (docs/perf.md, docs/bench.txt)
 DEFAULT_SUPPORT_GRID = 16
-#: values of the `precision` parameter ("auto" and model.windows.WindowPredictor.PRECISIONS)
+#: values of the `precision` parameter ("auto" and seurat_ros.model.windows.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 #: values of `points_filter`: which tracks of a frame `points` carries
 POINTS_FILTERS = ("all", "visible")
@@ -202,7 +202,7 @@ def _qos(params: NodeParams) -> Any:
 def fusion_params(depth_source: str, depth_noise: float = 0.0, ratio_noise: float = 0.0) -> Any:
     """The causal fusion's noise levels: the fitted preset of `depth_source` with the overrides
     that are > 0 (shared by the node and `seurat replay`)."""
-    from model.lifting.fusion import FusionParams
+    from seurat_ros.model.lifting.fusion import FusionParams
 
     return FusionParams.preset(depth_source, depth_noise=depth_noise, ratio_noise=ratio_noise)
 
@@ -214,10 +214,10 @@ class LifterFactory:
         self.predictor = predictor
         self.params = params
         self.checkpoint = checkpoint  # the file the weights came from
-        self.fusion = fusion          # the causal fusion's noise levels (model.lifting.fusion.FusionParams)
+        self.fusion = fusion          # the causal fusion's noise levels (seurat_ros.model.lifting.fusion.FusionParams)
 
     def __call__(self) -> Any:
-        from model.windows import StreamingLifter
+        from seurat_ros.model.windows import StreamingLifter
 
         p = self.params
         return StreamingLifter(self.predictor, window=p.window, stride=p.stride, grid=p.support_grid, metric=p.metric,
@@ -228,8 +228,8 @@ def build_lifter(params: NodeParams) -> LifterFactory:
     """A factory of StreamingLifters sharing the checkpoint's WindowPredictor (a fresh one when the
     stream restarts); StartupError with a one-line reason."""
     try:
-        from model.shipped import default_weights
-        from model.windows import WindowPredictor, resolve_precision
+        from seurat_ros.model.shipped import default_weights
+        from seurat_ros.model.windows import WindowPredictor, resolve_precision
     except ImportError as exc:
         raise StartupError(f"the model is not available in this build ({exc})") from None
     import torch
@@ -266,7 +266,7 @@ class LifterNode:
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-        import msg_adapters as ma
+        import seurat_ros.msg_adapters as ma
         from seurat_ros.debug_image import ImageCache
         from seurat_ros.pipeline import LifterPipeline, PipelineConfig
 

@@ -4,7 +4,7 @@ live-node latency over DDS, memory growth). All numbers come from one run on thi
 Sections (each a pure-ish function returning plain dicts, so the JSON is the table):
   latency   per-window latency of the window predictor for N query tracks (W frames, a
             grid x grid supporting grid, every refinement iteration), float32 and bfloat16
-            autocast, the shipped `WindowPredictor` and its `fast` path (`model.fast_infer`)
+            autocast, the shipped `WindowPredictor` and its `fast` path (`seurat_ros.model.fast_infer`)
   flops     matmul FLOPs of one window, analytic (from the config) and counted
             (`torch.utils.flop_counter.FlopCounterMode`), achieved GFLOP/s, fraction of a
             large matmul's GFLOP/s in the same dtype
@@ -37,7 +37,7 @@ from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
 SECTIONS: tuple[str, ...] = ("latency", "flops", "speedups", "replay", "node", "memory")
 DTYPES: tuple[str, ...] = ("float32", "bfloat16")
-#: shipped: model.windows.WindowPredictor; fast: model.fast_infer (support once); fast_pure: the
+#: shipped: seurat_ros.model.windows.WindowPredictor; fast: seurat_ros.model.fast_infer (support once); fast_pure: the
 #: same with bfloat16 weights and activations (its "bfloat16" rows; it has no float32 rows)
 PREDICTORS: tuple[str, ...] = ("shipped", "fast", "fast_pure")
 MAX_QUERIES = 1 << 17          # per window, checked before allocating the synthetic window
@@ -213,7 +213,7 @@ def machine_info(threads: int) -> dict[str, Any]:
 def default_variant() -> tuple[str, str]:
     """(predictor, dtype) of the node's and replay's default `precision:=auto` on this machine:
     bfloat16 weights where the CPU multiplies bfloat16 natively, else float32."""
-    from model.windows import resolve_precision
+    from seurat_ros.model.windows import resolve_precision
 
     return ("fast_pure", "bfloat16") if resolve_precision("auto") == "bf16_weights" else ("fast", "float32")
 
@@ -232,7 +232,7 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
     not depend on the weight values) saved to workdir so replay and the node can load it."""
     import torch
 
-    from model.network import DEFAULT_WEIGHTS, PRESETS, SeuratNet, load_model
+    from seurat_ros.model.network import DEFAULT_WEIGHTS, PRESETS, SeuratNet, load_model
 
     if checkpoint is not None:
         if not Path(checkpoint).is_file():
@@ -260,7 +260,7 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
 
 
 def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: int) -> Any:
-    from model.windows import WindowPredictor
+    from seurat_ros.model.windows import WindowPredictor
 
     bf16 = dtype == "bfloat16"
     if kind == "shipped":
@@ -334,7 +334,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     path, and the fitted fixed + per-query cost."""
     import torch
 
-    from model.fast_infer import encode_support, supports_fast_path
+    from seurat_ros.model.fast_infer import encode_support, supports_fast_path
 
     h = w_img = opt.image_size
     m = opt.grid * opt.grid
@@ -414,7 +414,7 @@ def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, pat
     """Analytic matmul FLOPs of one window (B = 1) by branch and component.
 
     path "forward": `SeuratNet.forward` on all N queries at once; "fast":
-    `model.fast_infer` (support once, cached cross keys/values, last support layer and the
+    `seurat_ros.model.fast_infer` (support once, cached cross keys/values, last support layer and the
     position heads skipped, the embedding's position part once per window). Elementwise work
     (norms, GELU, softmax, Fourier features) is not counted, as in `FlopCounterMode`."""
     it = cfg.iters if iters is None else int(iters)
@@ -481,7 +481,7 @@ def counted_flops(net: Any, n: int, m: int, w: int, iters: int | None, path: str
     import torch
     from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
-    from model.fast_infer import encode_support, predict_queries
+    from seurat_ros.model.fast_infer import encode_support, predict_queries
 
     q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, w, 256, 256, seed=7)
     qu, qv = torch.from_numpy(q_uv)[None], torch.from_numpy(q_vis)[None]
@@ -573,7 +573,7 @@ def speedups_section(mut: ModelUnderTest, opt: PerfOptions, ceilings: dict[str, 
     from the flops section; without them the dtype is ignored)."""
     import torch
 
-    from model.network import ModelConfig, SeuratNet
+    from seurat_ros.model.network import ModelConfig, SeuratNet
 
     n, m, w = opt.flops_queries, opt.grid * opt.grid, opt.window
     h = opt.image_size
@@ -588,7 +588,7 @@ def speedups_section(mut: ModelUnderTest, opt: PerfOptions, ceilings: dict[str, 
     torch.manual_seed(0)
     small = SeuratNet(small_cfg).eval()
     small_fl = sum(window_flops(small_cfg, n, m, w, iters, "fast").values())
-    from model.windows import WindowPredictor
+    from seurat_ros.model.windows import WindowPredictor
 
     f32, bf = "float32", "bfloat16"
     steps = [  # name, predictor, executed matmul FLOPs, dtype of the matmuls
@@ -657,7 +657,7 @@ def replay_once(bag: Path, out: Path, make_lifter: Callable[[], Any], use_suppor
 
 
 def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: Any = None) -> dict[str, Any]:
-    from model.windows import StreamingLifter
+    from seurat_ros.model.windows import StreamingLifter
 
     bag = make_synth_bag(workdir / "replay_in", opt.replay_frames, opt.replay_queries, opt.image_size, images=True)
     rows = []
@@ -685,9 +685,9 @@ def node_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path) -> dict[s
     /depth_ratios message (includes the window's inherent W-1 frames of latency)."""
     import random
 
-    from model.synth import SceneConfig, make_scene
+    from seurat_ros.model.synth import SceneConfig, make_scene
 
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
 
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -831,10 +831,10 @@ def _frame_msgs(fac: Any, ma: Any, scene: Any, t: int, header: Any, loop: int = 
 def memory_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> dict[str, Any]:
     """Feed a `LifterPipeline` (blocking, support from support_tracks, fast bfloat16 predictor)
     a looped synthetic stream of `mem_frames` frames; RSS at frame `mem_first` and at the end."""
-    from model.synth import SceneConfig, make_scene
-    from model.windows import StreamingLifter
+    from seurat_ros.model.synth import SceneConfig, make_scene
+    from seurat_ros.model.windows import StreamingLifter
 
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
     from seurat_ros.pipeline import LifterPipeline, PipelineConfig
 
     scene = make_scene(9, SceneConfig(num_frames=120, num_queries=opt.mem_queries, height=opt.image_size,
@@ -878,7 +878,7 @@ def _memory_child(opt: PerfOptions, checkpoint: str, conn: Any) -> None:
 
     try:
         torch.set_num_threads(opt.threads)
-        from model.network import load_model
+        from seurat_ros.model.network import load_model
 
         net, cfg = load_model(checkpoint)
         conn.send(("ok", memory_section(ModelUnderTest(net, cfg, "child", Path(checkpoint)), opt)))

@@ -9,7 +9,7 @@ Contract bag (CONTRACT §2, docs/design.md): per frame, every message carries th
 - `/image`           rgb8 (when the scene has images)
 - `/depth`           the depth source, registered to the image: by default 32FC1 metres of the
                      scene's `mono_depth` (a monocular network's estimate); `depth_kind="camera"`
-                     a simulated depth camera (`model.depth_sources`: small noise, no flicker,
+                     a simulated depth camera (`seurat_ros.model.depth_sources`: small noise, no flicker,
                      holes); `depth_encoding="16UC1"` millimetres with 0 for holes (32FC1: NaN)
 - `/gt/points`       every query track with t >= its first frame: true xyz and true visibility
 """
@@ -21,8 +21,8 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-import msg_adapters as ma
-from model.scene import Scene, Tracks
+import seurat_ros.msg_adapters as ma
+from seurat_ros.model.scene import Scene, Tracks
 from seurat_ros.errors import SeuratError
 
 PC2 = "sensor_msgs/msg/PointCloud2"
@@ -111,7 +111,7 @@ def write_scene_bag(scene: Scene, out: str | os.PathLike, *, frame_id: str = "ca
         raise SeuratError(f"depth encoding {depth_encoding!r} is not one of {', '.join(DEPTH_ENCODINGS)}")
     depth_maps = None
     if with_depth:
-        from model.depth_sources import DEPTH_KINDS, scene_depth_source, to_16uc1
+        from seurat_ros.model.depth_sources import DEPTH_KINDS, scene_depth_source, to_16uc1
 
         if depth_kind not in DEPTH_KINDS:
             raise SeuratError(f"depth kind {depth_kind!r} is not one of {', '.join(DEPTH_KINDS)}")

@@ -32,7 +32,7 @@ def main() -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
 
     rclpy.init()
     node = rclpy.create_node("seurat_test_driver")

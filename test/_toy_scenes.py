@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.scene import Scene, Tracks
+from seurat_ros.model.scene import Scene, Tracks
 
 
 def _project(xyz: np.ndarray, K: np.ndarray) -> np.ndarray:

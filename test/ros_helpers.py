@@ -19,7 +19,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 
 VENV_BIN = Path(sys.executable).parent
 
@@ -262,7 +262,7 @@ def tiny_checkpoint(path: Path, seed: int = 0) -> Path:
     """A small, randomly initialised SeuratNet checkpoint in the `load_model` format (fast on CPU)."""
     import torch
 
-    from model.network import ModelConfig, SeuratNet
+    from seurat_ros.model.network import ModelConfig, SeuratNet
 
     cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2)
     torch.manual_seed(seed)
@@ -275,12 +275,12 @@ def tiny_checkpoint(path: Path, seed: int = 0) -> Path:
 
 
 def small_scene(seed: int = 3, frames: int = 16, queries: int = 64, size: int = 128, render: bool = True) -> Any:
-    from model.synth import SceneConfig, make_scene
+    from seurat_ros.model.synth import SceneConfig, make_scene
 
     cfg = dict(num_frames=frames, height=size, width=size, num_queries=queries)
     try:
         return make_scene(seed, SceneConfig(render=render, **cfg))
     except ModuleNotFoundError as exc:  # renderer not in this build: tracks only
-        if exc.name != "model.synth_render":
+        if exc.name != "seurat_ros.model.synth_render":
             raise
         return make_scene(seed, SceneConfig(render=False, **cfg))

@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 from mcap.writer import IndexType, Writer
 from mcap_ros2.reader import read_ros2_messages
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 from seurat_ros.bagio import BagWriter, open_bag
 from seurat_ros.errors import SeuratError
 

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from model import baselines as B
-from model.scene import Scene, Tracks
+from seurat_ros.model import baselines as B
+from seurat_ros.model.scene import Scene, Tracks
 
 F, W, H = 80.0, 64, 48
 K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1]])

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 
 from _toy_scenes import toy_scene
-from model.baselines import METHODS
+from seurat_ros.model.baselines import METHODS
 from seurat_ros import bench as B
 
 

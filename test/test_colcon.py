@@ -81,6 +81,39 @@ def test_installed_lifter_starts_and_rejects_bad_window(workspace: Path):
     assert probe.stdout.strip().startswith(str(site)), probe.stdout + probe.stderr
 
 
+def test_nothing_generic_installed_at_top_level(workspace: Path):
+    """model/ and msg_adapters/ install as seurat_ros.model and seurat_ros.msg_adapters: site-packages holds
+    seurat_ros/ (and its egg-info) only, so another `model` on the path cannot shadow the node's."""
+    site = workspace / "install" / "seurat_ros" / "lib" / f"python{sys.version_info[0]}.{sys.version_info[1]}" / "site-packages"
+    top = sorted(p.name for p in site.iterdir() if not p.name.endswith((".egg-info", ".dist-info")))
+    assert top == ["seurat_ros"], top
+    for info in site.glob("*.egg-info"):
+        assert (info / "top_level.txt").read_text().split() == ["seurat_ros"]
+    for name in ("model/__init__.py", "model/windows.py", "model/lifting/fusion.py", "msg_adapters/__init__.py"):
+        assert (site / "seurat_ros" / name).is_file(), name
+    probe = (
+        "import importlib, importlib.util\n"
+        "for name in ('model', 'msg_adapters'):\n"
+        "    assert importlib.util.find_spec(name) is None, name\n"
+        "    try:\n"
+        "        importlib.import_module(name)\n"
+        "    except ModuleNotFoundError as exc:\n"
+        "        assert exc.name == name, exc\n"
+        "    else:\n"
+        "        raise SystemExit(f'import {name} works')\n"
+        "import seurat_ros.model.windows, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters\n"
+        "from seurat_ros.model.shipped import default_weights\n"
+        "for m in (seurat_ros.model.windows, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters):\n"
+        "    print(m.__file__)\n"
+        "print(default_weights())\n")
+    res = subprocess.run([sys.executable, "-c", probe], env=_installed_env(workspace), capture_output=True, text=True,
+                         timeout=60, cwd=workspace)
+    assert res.returncode == 0, res.stdout + res.stderr
+    *files, weights = res.stdout.split()
+    assert files and all(f.startswith(str(site / "seurat_ros")) for f in files), res.stdout
+    assert weights == str(workspace / "install" / "seurat_ros" / "share" / "seurat_ros" / "weights" / "seurat.pt")
+
+
 def _bash(ws: Path, command: str, timeout: float = 60) -> subprocess.CompletedProcess:
     """`source install/setup.bash && COMMAND` in bash, as a user does (the test's ROS_DOMAIN_ID kept)."""
     return subprocess.run(["bash", "-c", f"source '{ws / 'install' / 'setup.bash'}' && {command}"],

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from msg_adapters import ROSBAGS, make_ratio_cloud
+from seurat_ros.msg_adapters import ROSBAGS, make_ratio_cloud
 from seurat_ros.bagio import BagWriter
 from seurat_ros.drift import bag_static_drift, static_mask, summarise
 

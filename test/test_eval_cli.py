@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from msg_adapters import ROSBAGS, make_camera_info, make_points_cloud, make_ratio_cloud
+from seurat_ros.msg_adapters import ROSBAGS, make_camera_info, make_points_cloud, make_ratio_cloud
 from seurat_ros.bagio import BagWriter
 from seurat_ros.cli import main
 from seurat_ros.commands import eval as E
@@ -190,7 +190,7 @@ def test_table_format_has_the_columns():
 
 
 def test_run_bench_scores_the_oracle_perfectly_and_groups_by_family():
-    from model import baselines as Bl
+    from seurat_ros.model import baselines as Bl
     from seurat_ros import bench as SB
     from test_baselines import plane_scene
 
@@ -216,7 +216,7 @@ def test_run_bench_scores_the_oracle_perfectly_and_groups_by_family():
 
 
 def test_prediction_bag_round_trips_through_eval(tmp_path):
-    from model import baselines as Bl
+    from seurat_ros.model import baselines as Bl
     from seurat_ros.commands.bench import write_prediction_bag
     from test_baselines import plane_scene
 

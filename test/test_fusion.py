@@ -1,5 +1,5 @@
-"""The causal fusion of chained ratios with a depth source (model.lifting.fusion), the depth
-sources (model.depth_sources) and the lifter's /points invariants."""
+"""The causal fusion of chained ratios with a depth source (seurat_ros.model.lifting.fusion), the depth
+sources (seurat_ros.model.depth_sources) and the lifter's /points invariants."""
 from __future__ import annotations
 
 import json
@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from model.depth_sources import DepthCameraModel, depth_camera, scene_with_depth, to_16uc1
-from model.lifting.fusion import (
+from seurat_ros.model.depth_sources import DepthCameraModel, depth_camera, scene_with_depth, to_16uc1
+from seurat_ros.model.lifting.fusion import (
     FUSION_FILE,
     CausalFusion,
     FitSample,
@@ -140,7 +140,7 @@ def test_fit_recovers_known_noise_levels():
 
 
 def test_depth_noise_vs_depth_recovers_a_camera_like_model():
-    from model.lifting.fusion import depth_noise_vs_depth
+    from seurat_ros.model.lifting.fusion import depth_noise_vs_depth
 
     rng = np.random.default_rng(5)
     d = rng.uniform(1.0, 20.0, 200_000)
@@ -203,7 +203,7 @@ def test_depth_camera_noise_holes_and_16uc1():
     assert mm.dtype == np.uint16 and (mm[~ok] == 0).all()
     np.testing.assert_allclose(mm[ok] / 1000.0, cam[ok], atol=6e-4)
     # the same scene and seed give the same camera maps
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
 
     img = ma.make_image(ma.ROSBAGS, ma.ROSBAGS.header(1, "f"), mm[0], "16UC1")
     back = ma.depth_image_to_metres(img)
@@ -212,7 +212,7 @@ def test_depth_camera_noise_holes_and_16uc1():
 
 
 def test_scene_with_depth_is_deterministic_and_keeps_the_scene():
-    from model.scene import Scene, Tracks
+    from seurat_ros.model.scene import Scene, Tracks
 
     t, h, w = 2, 8, 8
     tr = Tracks(np.zeros((t, 1, 2), np.float32), np.ones((t, 1), bool), np.ones((t, 1), bool), np.array([1], np.uint32))
@@ -241,7 +241,7 @@ class StaticPredictor:
 
 
 def test_lifter_points_only_with_an_estimate_and_always_finite():
-    from model.windows import FrameInput, StreamingLifter
+    from seurat_ros.model.windows import FrameInput, StreamingLifter
 
     h, w, n, t_all = 40, 60, 12, 24
     K = np.array([[50.0, 0, 29.5], [0, 50.0, 19.5], [0, 0, 1]])

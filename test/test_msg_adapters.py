@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import msg_adapters as ma
-from msg_adapters import MessageError
+import seurat_ros.msg_adapters as ma
+from seurat_ros.msg_adapters import MessageError
 
 rclpy_ser = pytest.importorskip("rclpy.serialization")
 sensor_msgs = pytest.importorskip("sensor_msgs.msg")
@@ -450,7 +450,7 @@ def test_import_needs_numpy_only():
     import subprocess
     import sys
 
-    code = ("import sys, msg_adapters; bad = [m for m in sys.modules if m.split('.')[0] in "
+    code = ("import sys, seurat_ros.msg_adapters; bad = [m for m in sys.modules if m.split('.')[0] in "
             "('rclpy', 'rosbags', 'sensor_msgs', 'torch')]; print(bad); sys.exit(bool(bad))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stdout + res.stderr

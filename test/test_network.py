@@ -6,7 +6,7 @@ import dataclasses
 import pytest
 import torch
 
-from model.network import PRESETS, ModelConfig, SeuratNet, load_model
+from seurat_ros.model.network import PRESETS, ModelConfig, SeuratNet, load_model
 
 torch.set_num_threads(1)
 

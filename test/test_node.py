@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 import ros_helpers as rh
 from seurat_ros import cli
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 import yaml
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 import ros_helpers as rh
 
 torch.set_num_threads(1)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 import ros_helpers as rh
 
 torch.set_num_threads(1)

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from model.fast_infer import encode_support, predict_queries
-from model.network import ModelConfig, SeuratNet
-from model.windows import WindowPredictor
+from seurat_ros.model.fast_infer import encode_support, predict_queries
+from seurat_ros.model.network import ModelConfig, SeuratNet
+from seurat_ros.model.windows import WindowPredictor
 from seurat_ros import perf
 from seurat_ros.cli import main
 from seurat_ros.errors import SeuratError
@@ -50,8 +50,8 @@ def test_fast_predictor_equals_shipped(bf16: bool, layers: int, iters: int) -> N
 
 @pytest.mark.parametrize("disp_freqs,pos_freqs", [(8, 4), (3, 5)])
 def test_grouped_features_are_track_features_reordered(disp_freqs: int, pos_freqs: int) -> None:
-    from model.fast_infer import feature_order, grouped_features
-    from model.network import normalise_positions, track_features
+    from seurat_ros.model.fast_infer import feature_order, grouped_features
+    from seurat_ros.model.network import normalise_positions, track_features
 
     cfg = ModelConfig(hidden=32, layers=1, heads=2, disp_freqs=disp_freqs, pos_freqs=pos_freqs)
     q_uv, q_vis, _s, _sv = perf.synthetic_window(13, 4, 8, 96, 128, seed=5)
@@ -65,7 +65,7 @@ def test_grouped_features_are_track_features_reordered(disp_freqs: int, pos_freq
 
 
 def test_fused_linears_change_nothing(monkeypatch) -> None:
-    import model.fast_infer as fi
+    import seurat_ros.model.fast_infer as fi
 
     if fi._LINEAR_POINTWISE is None or not torch.backends.mkldnn.is_available():
         pytest.skip("this torch build has no oneDNN linear post-ops")
@@ -150,7 +150,7 @@ def test_targets_pass_and_fail() -> None:
 
 
 def test_targets_name_the_node_default_configuration() -> None:
-    from model.windows import resolve_precision
+    from seurat_ros.model.windows import resolve_precision
 
     kind, dtype = perf.default_variant()
     assert (kind, dtype) == (("fast_pure", "bfloat16") if resolve_precision("auto") == "bf16_weights"

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 from seurat_ros import diagnostics as dg
 from seurat_ros.lk_support import LKSupportTracker, grid_seeds, lk_forward_backward
 from seurat_ros.pipeline import FrameSync, PipelineConfig
@@ -336,7 +336,7 @@ from seurat_ros.pipeline import LifterPipeline  # noqa: E402
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from model.windows import WindowPredictor
+    from seurat_ros.model.windows import WindowPredictor
 
     d = tmp_path_factory.mktemp("pipe")
     ckpt = rh.tiny_checkpoint(d / "tiny.pt")
@@ -344,7 +344,7 @@ def model(tmp_path_factory):
 
 
 def _lifter(predictor, **kw):
-    from model.windows import StreamingLifter
+    from seurat_ros.model.windows import StreamingLifter
 
     return StreamingLifter(predictor, window=8, stride=4, grid=24, metric=kw.pop("metric", "causal"), **kw)
 
@@ -364,7 +364,7 @@ def _quiet(level, text):
 
 @pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
 def test_pipeline_equals_direct_lifter_whatever_the_message_order(model, inline):
-    from model.windows import FrameInput
+    from seurat_ros.model.windows import FrameInput
 
     scene = model["scene"]
     rng = np.random.default_rng(0)

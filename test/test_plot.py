@@ -115,7 +115,7 @@ def replays(tmp_path_factory):
 
     import torch
 
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
     from seurat_ros.bagio import BagWriter
     from seurat_ros.cli import main
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from model.predict import frame_tracks, predict_scene, register_seurat_methods, scene_frames
-from model.scene import Scene, Tracks
-from model.windows import WindowPredictor, chain_windows, known_mask, window_log_ratios
+from seurat_ros.model.predict import frame_tracks, predict_scene, register_seurat_methods, scene_frames
+from seurat_ros.model.scene import Scene, Tracks
+from seurat_ros.model.windows import WindowPredictor, chain_windows, known_mask, window_log_ratios
 
 torch.set_num_threads(1)
 
@@ -97,7 +97,7 @@ def test_scene_frames_follow_the_bag_rule_and_need_mono():
 # WindowPredictor on a real (tiny, untrained) SeuratNet
 # ----------------------------------------------------------------------------------------
 def _tiny_net():
-    from model.network import ModelConfig, SeuratNet
+    from seurat_ros.model.network import ModelConfig, SeuratNet
 
     torch.manual_seed(0)
     net = SeuratNet(ModelConfig(hidden=32, layers=1, heads=2, mlp_ratio=2.0, iters=2)).eval()
@@ -165,8 +165,8 @@ def _save_ckpt(path, net):
 
 
 def test_checkpoint_methods_on_a_synth_scene(tmp_path):
-    from model import baselines
-    from model.synth import SceneConfig, make_scene
+    from seurat_ros.model import baselines
+    from seurat_ros.model.synth import SceneConfig, make_scene
 
     net = _tiny_net()
     ckpt = tmp_path / "tiny.pt"
@@ -205,7 +205,7 @@ def test_checkpoint_methods_on_a_synth_scene(tmp_path):
 _FAULTS_SCRIPT = """
 import json, resource, sys
 import numpy as np, torch
-import model.windows as mw
+import seurat_ros.model.windows as mw
 if sys.argv[1] == "keep":
     assert mw.keep_freed_memory() and mw.keep_freed_memory()      # idempotent
 else:

@@ -86,9 +86,9 @@ def test_replay_depth_camera_16uc1_with_holes(data, capsys):
 
 
 def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
-    from model.windows import FrameInput, StreamingLifter, WindowPredictor, resolve_precision
+    from seurat_ros.model.windows import FrameInput, StreamingLifter, WindowPredictor, resolve_precision
 
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
 
     out = data["dir"] / "out_dir"
     rc, _, err = _replay(capsys, str(data["bag"]), str(out), "--checkpoint", str(data["ckpt"]))
@@ -209,7 +209,7 @@ def _write_bag(path: Path, frames, types=TYPES) -> Path:
 
 
 def _scene_msgs(scene, t, **kw):
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
 
     return rh.scene_frame_messages(ma.ROSBAGS, scene, t, **kw)
 
@@ -242,7 +242,7 @@ def test_replay_never_writes_into_or_over_its_input(data, capsys, tmp_path):
 
 
 def test_replay_fails_on_unusable_input(data, capsys, tmp_path):
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
 
     scene = data["scene"]
     ck = ("--checkpoint", str(data["ckpt"]))
@@ -286,7 +286,7 @@ def test_replay_fails_on_unusable_input(data, capsys, tmp_path):
 def test_replay_hostile_bag_gets_every_frame(data, capsys, tmp_path):
     """depth logged two frames after its tracks, a 0x0 image, negative stamps, played twice (a loop):
     every frame of both passes comes out, with /points."""
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
     from mcap_ros2.reader import read_ros2_messages
 
     scene = data["scene"]

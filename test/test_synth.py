@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.scene import Scene
-from model.synth import (CAMERA_FAMILIES, SPLITS, SceneConfig, TrackerNoise, make_scene, scene_seeds,
+from seurat_ros.model.scene import Scene
+from seurat_ros.model.synth import (CAMERA_FAMILIES, SPLITS, SceneConfig, TrackerNoise, make_scene, scene_seeds,
                          split_of)
 
 FAST = SceneConfig(render=False)
@@ -212,9 +212,9 @@ def test_other_sizes_and_no_objects():
 
 
 def test_bench_command_prints_its_figures(capsys):
-    # the speed target (< 50 ms CPU per tracks-only scene) is checked by `python -m model.synth
+    # the speed target (< 50 ms CPU per tracks-only scene) is checked by `python -m seurat_ros.model.synth
     # --bench`, not by a timed test: this checks that the command measures and prints
-    from model.synth import main
+    from seurat_ros.model.synth import main
 
     assert main(["--bench", "-n", "3", "--render-n", "0"]) == 0
     out = capsys.readouterr().out

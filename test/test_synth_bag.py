@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from mcap_ros2.reader import read_ros2_messages
 
-import msg_adapters as ma
-from model.scene import Scene, Tracks
+import seurat_ros.msg_adapters as ma
+from seurat_ros.model.scene import Scene, Tracks
 from seurat_ros.bagio import BagWriter
 from seurat_ros.errors import SeuratError
 from seurat_ros.scene_bag import (CONTRACT_TOPICS, TOPIC_TYPES, frame_tracks, read_contract_bag, read_gt,
@@ -145,7 +145,7 @@ def test_scene_bag_contents(tmp_path, name):
 
 
 def test_scene_bag_depth_camera_16uc1(tmp_path):
-    from model.depth_sources import scene_depth_source, to_16uc1
+    from seurat_ros.model.depth_sources import scene_depth_source, to_16uc1
 
     sc = hand_scene()
     sc.depth = (sc.mono_depth * 1.3).astype(np.float32)
@@ -218,7 +218,7 @@ def test_contract_bag_stamp_errors(tmp_path):
 
 
 def _seurat(*args: str) -> subprocess.CompletedProcess:
-    pytest.importorskip("model.synth", reason="model.synth (the synthetic world) is not in this build")
+    pytest.importorskip("seurat_ros.model.synth", reason="seurat_ros.model.synth (the synthetic world) is not in this build")
     return subprocess.run([sys.executable, "-m", "seurat_ros.cli", "synth", *args], capture_output=True, text=True,
                           timeout=120)
 
@@ -235,7 +235,7 @@ def test_seurat_synth_tracks_only(tmp_path):
 
 
 def test_seurat_synth_rendered(tmp_path):
-    pytest.importorskip("model.synth_render", reason="model.synth_render (the renderer) is not in this build yet")
+    pytest.importorskip("seurat_ros.model.synth_render", reason="seurat_ros.model.synth_render (the renderer) is not in this build yet")
     out = tmp_path / "syn.mcap"
     res = _seurat(str(out), "--frames", "5", "--size", "32", "--queries", "8", "--seed", "7", "--family", "orbit",
                   "--oracle-tracker", "--mono-strength", "0.5")
@@ -250,7 +250,7 @@ def test_seurat_synth_rendered(tmp_path):
 
 
 def test_seurat_synth_depth_camera(tmp_path):
-    pytest.importorskip("model.synth_render", reason="model.synth_render (the renderer) is not in this build yet")
+    pytest.importorskip("seurat_ros.model.synth_render", reason="seurat_ros.model.synth_render (the renderer) is not in this build yet")
     out = tmp_path / "cam.mcap"
     res = _seurat(str(out), "--frames", "4", "--size", "48", "--queries", "8", "--seed", "3", "--no-images",
                   "--depth-kind", "camera", "--depth-encoding", "16UC1", "--quiet")

@@ -216,7 +216,7 @@ def test_intrinsics_from_fov_resize_and_yaml(tmp_path):
 
 def _bag_frames(path):
     """{topic: [(log_time, stamp, msg)]} of a bag."""
-    from msg_adapters import stamp_to_ns
+    from seurat_ros.msg_adapters import stamp_to_ns
     from seurat_ros.bagio import open_bag
 
     out: dict[str, list] = {}
@@ -231,7 +231,7 @@ def _rgb_clip(n=8, du=2.0, dv=1.0):
 
 
 def test_track_video_writes_a_contract_bag(tmp_path, capsys):
-    from msg_adapters import camera_info_to_intrinsics, read_tracks
+    from seurat_ros.msg_adapters import camera_info_to_intrinsics, read_tracks
     from seurat_ros.cli import main
 
     video = tmp_path / "clip.mp4"
@@ -274,7 +274,7 @@ def test_track_video_writes_a_contract_bag(tmp_path, capsys):
 
 
 def test_track_grid_resize_and_camera_yaml(tmp_path):
-    from msg_adapters import camera_info_to_intrinsics, read_tracks
+    from seurat_ros.msg_adapters import camera_info_to_intrinsics, read_tracks
     from seurat_ros.cli import main
 
     video = tmp_path / "clip.mp4"
@@ -295,7 +295,7 @@ def test_track_grid_resize_and_camera_yaml(tmp_path):
 
 
 def test_track_bag_input_keeps_stamps_intrinsics_and_depth(tmp_path):
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
     from seurat_ros.bagio import BagWriter
     from seurat_ros.cli import main
 
@@ -323,7 +323,7 @@ def test_track_bag_input_keeps_stamps_intrinsics_and_depth(tmp_path):
 
 
 def test_track_bad_inputs_fail_with_one_line(tmp_path, capsys):
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
     from seurat_ros.bagio import BagWriter
     from seurat_ros.cli import main
 

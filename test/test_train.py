@@ -15,9 +15,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _toy_scenes import toy_scene  # noqa: E402
 
-from model.data import DataConfig, collate, fill_occluded, make_window  # noqa: E402
-from model.network import ModelConfig, SeuratNet, load_model  # noqa: E402
-from model.train import TrainConfig, load_checkpoint, make_optim, train, train_step, window_loss  # noqa: E402
+from seurat_ros.model.data import DataConfig, collate, fill_occluded, make_window  # noqa: E402
+from seurat_ros.model.network import ModelConfig, SeuratNet, load_model  # noqa: E402
+from seurat_ros.model.train import TrainConfig, load_checkpoint, make_optim, train, train_step, window_loss  # noqa: E402
 
 torch.set_num_threads(1)
 TINY = ModelConfig(hidden=32, layers=1, heads=2, iters=2, window=8)
@@ -118,7 +118,7 @@ def test_train_resume_checkpoints(tmp_path):
     best = load_checkpoint(out / "best.pt")
     k = "s_heads.ratio.weight"
     assert not torch.equal(best["model"][k], ck6["model"][k]) or best["step"] != 6
-    from model.train import export_weights
+    from seurat_ros.model.train import export_weights
 
     cfg_exp = export_weights(out, tmp_path / "weights")
     assert (tmp_path / "weights" / "MODEL_CARD.md").read_text().count("| ") > 5
@@ -132,9 +132,9 @@ DDP_SCRIPT = textwrap.dedent("""
     sys.path.insert(0, {testdir!r})
     import numpy as np, torch
     from _toy_scenes import toy_scene
-    from model.data import DataConfig
-    from model.network import ModelConfig
-    from model.train import TrainConfig, train, load_checkpoint
+    from seurat_ros.model.data import DataConfig
+    from seurat_ros.model.network import ModelConfig
+    from seurat_ros.model.train import TrainConfig, train, load_checkpoint
     def make(seed):
         return toy_scene(int(seed), num_frames=16, num_queries=32, num_support=300)
     cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2, window=8)
@@ -169,7 +169,7 @@ def test_ddp_two_processes_gloo(tmp_path):
 
 
 def test_time_budget_schedule_decays_to_zero_and_resumes():
-    from model.train import Schedule
+    from seurat_ros.model.train import Schedule
 
     p = torch.nn.Parameter(torch.zeros(1))
     opt = torch.optim.SGD([p], lr=1.0)
@@ -188,7 +188,7 @@ def test_time_budget_schedule_decays_to_zero_and_resumes():
 
 def test_time_budget_ends_a_run_still_in_warm_up():
     """A budget shorter than the warm-up still ends the run on time (slow whole-sequence runs)."""
-    from model.train import Schedule
+    from seurat_ros.model.train import Schedule
 
     p = torch.nn.Parameter(torch.zeros(1))
     sch = Schedule(torch.optim.SGD([p], lr=1.0), warmup=1000, steps=5000, budget_s=10.0)
@@ -202,8 +202,8 @@ def test_time_budget_ends_a_run_still_in_warm_up():
 def test_reverse_scene_plays_backwards_and_keeps_windows_valid():
     import numpy as np
 
-    from model.data import DataConfig, make_window, reverse_scene
-    from model.synth import SceneConfig, make_scene
+    from seurat_ros.model.data import DataConfig, make_window, reverse_scene
+    from seurat_ros.model.synth import SceneConfig, make_scene
 
     sc = make_scene(3, SceneConfig(render=False, num_frames=16, num_queries=32))
     rv = reverse_scene(sc)

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from model import synth_bodies as bodies
-from model.data import DataConfig, make_chain, make_window, reverse_scene, tracked_own
-from model.synth import (CAMERA_FAMILIES, FAMILY_GROUPS, FAMILY_WEIGHTS, IMAGE_SIZES, SceneConfig, TrackerNoise,
+from seurat_ros.model import synth_bodies as bodies
+from seurat_ros.model.data import DataConfig, make_chain, make_window, reverse_scene, tracked_own
+from seurat_ros.model.synth import (CAMERA_FAMILIES, FAMILY_GROUPS, FAMILY_WEIGHTS, IMAGE_SIZES, SceneConfig, TrackerNoise,
                          draw_family, make_scene)
-from model.synth_noise import apply_tracker_noise, stick_to_neighbours
-from model.train import chain_log_ratios
-from model.windows import chain_windows
+from seurat_ros.model.synth_noise import apply_tracker_noise, stick_to_neighbours
+from seurat_ros.model.train import chain_log_ratios
+from seurat_ros.model.windows import chain_windows
 
 FRAMES = 24
 
@@ -166,7 +166,7 @@ def test_make_chain_windows_share_queries_and_targets_chain():
 
 
 def test_stream_draws_one_grid_per_batch_so_batches_stack():
-    from model.data import WindowStream, collate, scene_factory, split_seeds
+    from seurat_ros.model.data import WindowStream, collate, scene_factory, split_seeds
 
     cfg = DataConfig(num_frames=16, num_queries=16, grid=4, grid_max=8, chain=2, stride=4, pool=2, scene_queries=48)
     make = scene_factory(cfg)

@@ -33,7 +33,7 @@ frame, in log depth:
    NaN (no point is published).
 
 The noise levels are measured on the training world (`fit_fusion_params`, the command
-`python -m model.lifting.fusion_fit`) for each kind of depth source and shipped in `model/weights/fusion.json`;
+`python -m seurat_ros.model.lifting.fusion_fit`) for each kind of depth source and shipped in `model/weights/fusion.json`;
 `FusionParams.preset("mono" | "camera")` reads them.
 
 Shapes: K tracks at a frame, C slots of state (`ensure` grows, `clear` frees).
@@ -47,7 +47,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-#: fitted presets (written by `python -m model.lifting.fusion_fit`)
+#: fitted presets (written by `python -m seurat_ros.model.lifting.fusion_fit`)
 FUSION_FILE = Path(__file__).resolve().parent.parent / "weights" / "fusion.json"
 #: kinds of depth source with a fitted preset
 DEPTH_KINDS = ("mono", "camera")

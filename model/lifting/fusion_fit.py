@@ -1,13 +1,13 @@
 """Fit the causal fusion's noise levels on the training world and write `model/weights/fusion.json`.
 
-    python -m model.lifting.fusion_fit --scenes 2 --out model/weights/fusion.json
+    python -m seurat_ros.model.lifting.fusion_fit --scenes 2 --out model/weights/fusion.json
 
 For every training scene (`--scenes` per camera family, the "train" split, rendered, noisy
 tracker) the model runs as the node runs it (1 iteration, 16x16 supporting grid, W 8, S 4,
 no metric), and the chained ratios, the depth source sampled at the tracked positions as the
 lifter samples it, and the true depth go to `fusion.fit_fusion_params` (the measured noise
 levels) and `fusion.tune_fusion_params` (the choices they do not settle), once per kind of
-depth source (`model.depth_sources.DEPTH_KINDS`).
+depth source (`seurat_ros.model.depth_sources.DEPTH_KINDS`).
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from model.lifting.fusion import FUSION_FILE, FitSample, fit_fusion_params, tune_fusion_params, write_presets
+from seurat_ros.model.lifting.fusion import FUSION_FILE, FitSample, fit_fusion_params, tune_fusion_params, write_presets
 
 #: the node's configuration (seurat_ros.node defaults)
 NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = 1, 16, 8, 4
@@ -26,9 +26,9 @@ NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = 1, 16, 8, 4
 
 def scene_fit_samples(scene, ratio: np.ndarray, kinds) -> dict[str, FitSample]:
     """{kind: FitSample} of one scene with its chained ratios (T, N) in query columns."""
-    from model.depth_sources import scene_depth_source
-    from model.predict import frame_tracks
-    from model.windows import bilinear_sample
+    from seurat_ros.model.depth_sources import scene_depth_source
+    from seurat_ros.model.predict import frame_tracks
+    from seurat_ros.model.windows import bilinear_sample
 
     T, N = ratio.shape
     col = {int(i): j for j, i in enumerate(np.asarray(scene.query.ids).tolist())}
@@ -50,7 +50,7 @@ def scene_fit_samples(scene, ratio: np.ndarray, kinds) -> dict[str, FitSample]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m model.lifting.fusion_fit", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m seurat_ros.model.lifting.fusion_fit", description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=2, help="training scenes per camera family (default 2)")
     ap.add_argument("--frames", type=int, default=24, help="frames per scene (default 24)")
     ap.add_argument("--out", default=str(FUSION_FILE), help="fusion JSON to write (default: the shipped one)")
@@ -58,10 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
-    from model import synth
-    from model.depth_sources import DEPTH_KINDS
-    from model.predict import predict_scene
-    from model.windows import WindowPredictor
+    from seurat_ros.model import synth
+    from seurat_ros.model.depth_sources import DEPTH_KINDS
+    from seurat_ros.model.predict import predict_scene
+    from seurat_ros.model.windows import WindowPredictor
 
     pred = WindowPredictor.from_checkpoint(args.checkpoint, iters=NODE_ITERATIONS)
     fams = list(synth.CAMERA_FAMILIES)
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {kind} {r}")
         print(f"{kind}: {presets[kind]}")
     meta = {"fitted": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-            "command": "python -m model.lifting.fusion_fit " + " ".join(sys.argv[1:] if argv is None else argv),
+            "command": "python -m seurat_ros.model.lifting.fusion_fit " + " ".join(sys.argv[1:] if argv is None else argv),
             "scenes": len(seeds), "split": "train", "frames": args.frames,
             "model": f"{args.checkpoint or 'shipped weights'}, {NODE_ITERATIONS} iteration, grid {NODE_GRID}, "
                      f"W {NODE_WINDOW}, S {NODE_STRIDE}",

@@ -2,10 +2,10 @@
 
 Scenes: `scene_seeds("test", ...)` of the synthetic world, `--scenes` per camera family, rendered
 with monocular depth, tracker noise on (`--oracle-tracker` turns it off). Methods: the baselines
-of `model.baselines` and whatever else registered itself there (the model does so when
-`model.predict` is importable). `--depth`: the kind of depth source the methods get - "mono"
+of `seurat_ros.model.baselines` and whatever else registered itself there (the model does so when
+`seurat_ros.model.predict` is importable). `--depth`: the kind of depth source the methods get - "mono"
 (the scene's monocular depth; rows under the method's name), "camera" (a simulated depth camera,
-`model.depth_sources`; rows named `METHOD@camera`) or both (default); `oracle` ignores the depth
+`seurat_ros.model.depth_sources`; rows named `METHOD@camera`) or both (default); `oracle` ignores the depth
 source and is scored once. Prints one table per family and the average, writes JSON and a
 PNG bar chart. `--method NAME --write-bag OUT --seed S` instead writes that method's prediction
 for one scene of the world `seurat synth --seed S` writes, as a bag (/depth_ratios + /points) for
@@ -61,13 +61,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 # methods and scenes
 
 
-#: options of an --extra row: the lifter's, then the predictor's (model.predict.PREDICTOR_OPTIONS)
+#: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
 EXTRA_KEYS = ("window", "stride", "grid", "metric", "precision", "iters", "symmetric")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:
     """`NAME=CKPT[,key=value...]` -> {NAME: {"checkpoint": CKPT, key: value}} for
-    `model.predict.register_seurat_methods` (window, stride, grid, iters, symmetric as int;
+    `seurat_ros.model.predict.register_seurat_methods` (window, stride, grid, iters, symmetric as int;
     metric; precision fp32 | bf16 | bf16_weights)."""
     out: dict[str, dict] = {}
     for spec in specs:
@@ -90,13 +90,13 @@ def parse_extra(specs: list[str]) -> dict[str, dict]:
 
 def load_methods(checkpoint: str | None = None, device: str = "cpu", extra: dict[str, dict] | None = None) -> dict:
     """The registry, after the model registered itself ("seurat" from the shipped weights or
-    `checkpoint`, when `model.predict` is in this build and the weights exist)."""
-    from model import baselines
+    `checkpoint`, when `seurat_ros.model.predict` is in this build and the weights exist)."""
+    from seurat_ros.model import baselines
 
     try:
-        predict = importlib.import_module("model.predict")
+        predict = importlib.import_module("seurat_ros.model.predict")
     except ModuleNotFoundError as exc:
-        if exc.name != "model.predict":
+        if exc.name != "seurat_ros.model.predict":
             raise
         predict = None
     if checkpoint is not None and not Path(checkpoint).is_file():
@@ -107,7 +107,7 @@ def load_methods(checkpoint: str | None = None, device: str = "cpu", extra: dict
         except (ValueError, OSError) as exc:
             raise SeuratError(f"cannot load the model: {exc}") from None
     elif checkpoint is not None or extra:
-        raise SeuratError("--checkpoint given but the model (model.predict) is not in this build")
+        raise SeuratError("--checkpoint given but the model (seurat_ros.model.predict) is not in this build")
     return dict(baselines.METHODS)
 
 
@@ -122,10 +122,10 @@ def select_methods(methods: dict, names: list[str] | None) -> dict:
 
 def _synth():
     try:
-        return importlib.import_module("model.synth")
+        return importlib.import_module("seurat_ros.model.synth")
     except ModuleNotFoundError as exc:
-        if exc.name == "model.synth":
-            raise SeuratError("the synthetic world (model.synth) is not available in this build") from None
+        if exc.name == "seurat_ros.model.synth":
+            raise SeuratError("the synthetic world (seurat_ros.model.synth) is not available in this build") from None
         raise
 
 
@@ -182,8 +182,8 @@ DEPTH_FREE = ("oracle",)
 def with_depth_kinds(methods: dict, depth: str) -> dict:
     """The rows of `methods` for the kinds of depth source in `depth` ("mono", "camera",
     "both"): camera rows are named METHOD@camera and see the scene with a depth camera's maps
-    (`model.depth_sources.scene_with_depth`, computed once per scene)."""
-    from model.depth_sources import scene_with_depth
+    (`seurat_ros.model.depth_sources.scene_with_depth`, computed once per scene)."""
+    from seurat_ros.model.depth_sources import scene_with_depth
 
     memo: dict = {}
 
@@ -210,8 +210,8 @@ def with_depth_kinds(methods: dict, depth: str) -> dict:
 
 def write_prediction_bag(out: str, scene, depth: np.ndarray, frame_id: str = "camera_optical_frame") -> int:
     """/depth_ratios and /points of one method on one scene (stamps of the scene); returns messages written."""
-    from model.baselines import depth_to_ratio, lift, started_mask, track_start
-    from msg_adapters import ROSBAGS, make_points_cloud, make_ratio_cloud
+    from seurat_ros.model.baselines import depth_to_ratio, lift, started_mask, track_start
+    from seurat_ros.msg_adapters import ROSBAGS, make_points_cloud, make_ratio_cloud
     from seurat_ros.bagio import BagWriter
 
     T, N = scene.query.vis.shape
@@ -314,9 +314,9 @@ def run(args: argparse.Namespace) -> int:
 def static_drift_rows(args: argparse.Namespace) -> dict:
     """{row: Drift} of the shipped (or --checkpoint) weights in the node's configuration
     (`seurat_ros.drift.synthetic_static_drift`), plain and time-symmetric."""
-    from model.predict import predict_scene
-    from model.shipped import default_weights
-    from model.windows import WindowPredictor
+    from seurat_ros.model.predict import predict_scene
+    from seurat_ros.model.shipped import default_weights
+    from seurat_ros.model.windows import WindowPredictor
     from seurat_ros.drift import synthetic_static_drift
     from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
 

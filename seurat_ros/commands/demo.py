@@ -6,7 +6,7 @@ Stages (each a function, so they can be run and tested one by one):
                                 `/camera_info`, `/gt/points`)
 2. `replay(cfg, dir)`          the lifter pipeline with the shipped weights -> `replay.mcap`
 3. `evaluate(dir)`             `seurat eval` of the replay against the truth -> `eval.json` (+ table)
-4. `compare(scene, dir)`       the replay and the baselines of `model.baselines` scored alike on the
+4. `compare(scene, dir)`       the replay and the baselines of `seurat_ros.model.baselines` scored alike on the
                                 scene (the bench's `score_depth`) -> `compare.json` (+ table)
 5. `pictures(cfg, dir, rows)`  `seurat plot` pictures + the bench-style bar chart `compare.png`
 Everything goes to `--out` (default `out/demo/`); the paths are printed at the end.
@@ -77,7 +77,7 @@ class DemoConfig:
 
 
 def default_seed() -> int:
-    from model.synth import scene_seeds
+    from seurat_ros.model.synth import scene_seeds
 
     return int(scene_seeds("test", DEFAULT_SEED_INDEX + 1)[DEFAULT_SEED_INDEX])
 
@@ -115,8 +115,8 @@ def command(name: str, argv: list[str]) -> int:
 
 def make_scene(cfg: DemoConfig) -> Any:
     """The demo's synthetic scene (rendered: images, depth, monocular depth)."""
-    from model.synth import SceneConfig, TrackerNoise
-    from model.synth import make_scene as synth_scene
+    from seurat_ros.model.synth import SceneConfig, TrackerNoise
+    from seurat_ros.model.synth import make_scene as synth_scene
 
     scfg = SceneConfig(num_frames=cfg.frames, height=cfg.size, width=cfg.size, num_queries=cfg.queries,
                        family=cfg.family, render=True,
@@ -182,7 +182,7 @@ def replay_depth(scene: Any, replay_bag: Path) -> np.ndarray | None:
 def compare(cfg: DemoConfig, scene: Any) -> dict[str, dict[str, float]]:
     """Stage 4: the replay and every baseline on the scene, scored by the bench's rules.
     Returns the bench's summary rows {method: {column: value}} (also written to compare.json)."""
-    from model import baselines
+    from seurat_ros.model import baselines
     from seurat_ros import bench as B
 
     print("[4/5] compare with the baselines", flush=True)

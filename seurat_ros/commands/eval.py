@@ -201,7 +201,7 @@ _KINDS = {"points": ("x", "y", "z", "track_id", "visible"), "ratios": ("track_id
 
 def _cloud_columns(msg, kind: str, where: str) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """(stamp_ns, ids, vis, values, uv) of one cloud; values (n, 3) xyz or (n,) ratio."""
-    from msg_adapters import MessageError, cloud_to_array, stamp_to_ns
+    from seurat_ros.msg_adapters import MessageError, cloud_to_array, stamp_to_ns
 
     try:
         stamp = stamp_to_ns(msg.header.stamp)
@@ -253,7 +253,7 @@ def read_cloud_frames(bag, topic: str, kind: str) -> CloudFrames:
 
 def read_gt(path: str, gt_topic: str = "/gt/points", camera_info_topic: str = "/camera_info") -> tuple[np.ndarray, CloudFrames]:
     """(K (3, 3), ground-truth frames) of a contract bag."""
-    from msg_adapters import MessageError, camera_info_to_intrinsics
+    from seurat_ros.msg_adapters import MessageError, camera_info_to_intrinsics
     from seurat_ros.bagio import open_bag
 
     with open_bag(path) as bag:

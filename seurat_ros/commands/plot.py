@@ -131,8 +131,8 @@ def stream_input(path: str, preds: Any, out_dir: Path, with_video: bool, max_rat
     """One pass over the input bag: per-frame lift from /depth, the MP4 from /image."""
     from tqdm import tqdm
 
-    import msg_adapters as ma
-    from model.baselines import sample_bilinear
+    import seurat_ros.msg_adapters as ma
+    from seurat_ros.model.baselines import sample_bilinear
     from seurat_ros.bagio import open_bag
     from seurat_ros.plotting import RatioVideoWriter, save_image
 
@@ -227,7 +227,7 @@ def make_plots(replayed: str | Path, out_dir: str | Path, input_bag: str | Path 
                num_tracks: int = DEFAULT_NUM_TRACKS, color_by: str = "track", max_ratio: float = 2.0,
                video: bool = True, progress: bool = True) -> list[Path]:
     """Every picture of `seurat plot`; returns the paths written."""
-    from model.baselines import lift
+    from seurat_ros.model.baselines import lift
     from seurat_ros.plotting import plot_depth_over_time, plot_tracks_3d
     from seurat_ros.scene_bag import read_gt, read_predictions
 

@@ -109,7 +109,7 @@ def set_threads(n: int) -> None:
 def build_lifter(args: argparse.Namespace) -> Any:
     """A factory of StreamingLifters for the options (sharing one predictor); SeuratError with a
     one-line reason when unusable."""
-    from model.windows import StreamingLifter, WindowPredictor, resolve_precision
+    from seurat_ros.model.windows import StreamingLifter, WindowPredictor, resolve_precision
 
     set_threads(getattr(args, "threads", 0))
     if args.device == "cuda":
@@ -155,7 +155,7 @@ def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[st
            log: Any = None) -> dict[str, Any]:
     """Feed `reader`'s messages (topic names in `topics`: input -> bag topic) through a blocking
     `LifterPipeline` and write the outputs with `writer`. Returns the summary counts."""
-    import msg_adapters as ma
+    import seurat_ros.msg_adapters as ma
     from seurat_ros.pipeline import LifterPipeline
     from tqdm import tqdm
 

@@ -1,7 +1,7 @@
 """`seurat synth OUT`: an evaluation bag from the synthetic world, ground truth included (CONTRACT §3).
 
 OUT is a rosbag2 directory, or a single MCAP file when it ends in `.mcap`. The scene is
-`model.synth.make_scene(seed, SceneConfig(...))`; the bag layout is `seurat_ros.scene_bag`.
+`seurat_ros.model.synth.make_scene(seed, SceneConfig(...))`; the bag layout is `seurat_ros.scene_bag`.
 """
 from __future__ import annotations
 
@@ -45,9 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _synth(*names: str):
-    """Names from model.synth (the synthetic world), or a one-line SeuratError when it is missing."""
+    """Names from seurat_ros.model.synth (the synthetic world), or a one-line SeuratError when it is missing."""
     try:
-        import model.synth as synth
+        import seurat_ros.model.synth as synth
     except ImportError as exc:
         raise SeuratError(f"the synthetic world is not available in this build ({exc})") from None
     return tuple(getattr(synth, n) for n in names)

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-import msg_adapters as ma
+import seurat_ros.msg_adapters as ma
 from seurat_ros.errors import SeuratError
 from seurat_ros.klt import SUPPORT_ID_BASE, FrameTracks, KLTTracker, to_gray
 from seurat_ros.video import (

@@ -83,7 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _model_config(args):
     import json
 
-    from model.network import PRESETS, ModelConfig
+    from seurat_ros.model.network import PRESETS, ModelConfig
 
     if args.config in PRESETS:
         d = PRESETS[args.config].to_dict()
@@ -111,7 +111,7 @@ def run(args) -> int:
     import torch
 
     if args.export:
-        from model.train import export_weights
+        from seurat_ros.model.train import export_weights
 
         try:
             cfg = export_weights(Path(args.out), Path(args.export), which=args.export_which)
@@ -120,8 +120,8 @@ def run(args) -> int:
         print(f"exported step {cfg['step']} of {args.out} to {args.export}/seurat.pt")
         return 0
 
-    from model.data import DataConfig
-    from model.train import TrainConfig, train
+    from seurat_ros.model.data import DataConfig
+    from seurat_ros.model.train import TrainConfig, train
 
     mcfg = _model_config(args)
     window = 0 if args.whole_sequence else args.window
@@ -150,7 +150,7 @@ def run(args) -> int:
         raise SeuratError(f"--resume: {out / 'last.pt'} does not exist")
     if not args.resume and (out / "last.pt").exists():
         raise SeuratError(f"{out} already holds a run; use --resume or another --out")
-    from model.synth import CAMERA_FAMILIES
+    from seurat_ros.model.synth import CAMERA_FAMILIES
 
     bad = [f for f in args.exclude_family if f not in CAMERA_FAMILIES]
     if bad:

@@ -102,8 +102,13 @@ def test_nothing_generic_installed_at_top_level(workspace: Path):
         "    else:\n"
         "        raise SystemExit(f'import {name} works')\n"
         "import seurat_ros.model.windows, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters\n"
+        "import seurat_ros.commands.replay\n"
         "from seurat_ros.model.shipped import default_weights\n"
-        "for m in (seurat_ros.model.windows, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters):\n"
+        "from seurat_ros.model.lifting.fusion import load_presets, shipped_fusion_file\n"
+        "assert set(load_presets()) == {'mono', 'camera'}, shipped_fusion_file()\n"
+        "assert shipped_fusion_file().parent == default_weights().parent, shipped_fusion_file()\n"
+        "for m in (seurat_ros.model.windows, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters,\n"
+        "          seurat_ros.commands.replay):\n"
         "    print(m.__file__)\n"
         "print(default_weights())\n")
     res = subprocess.run([sys.executable, "-c", probe], env=_installed_env(workspace), capture_output=True, text=True,

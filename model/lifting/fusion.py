@@ -103,9 +103,19 @@ class FusionParams:
         return replace(base, **kw) if kw else base
 
 
+def shipped_fusion_file() -> Path:
+    """The fitted presets beside the shipped weights: the source tree's, else an install's
+    (<prefix>/share/seurat_ros/weights, where `seurat_ros.model.shipped` finds the weights)."""
+    if FUSION_FILE.is_file():
+        return FUSION_FILE
+    from seurat_ros.model.shipped import default_weights
+
+    return default_weights().parent / "fusion.json"
+
+
 def load_presets(path: str | Path | None = None) -> dict[str, dict]:
     """{kind: {parameter: value}} from a fusion JSON (missing file: {})."""
-    p = Path(path) if path is not None else FUSION_FILE
+    p = Path(path) if path is not None else shipped_fusion_file()
     if not p.is_file():
         if path is not None:
             raise FileNotFoundError(f"no fusion parameters at {p}")

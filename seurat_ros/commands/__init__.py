@@ -1,0 +1,1 @@
+"""The `seurat` sub-commands: one module each, `add_arguments(parser)` and `run(args) -> int`."""

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 import seurat_ros.lk_support as lks
-from seurat_ros.model.windows import StreamingLifter
+from seurat_ros.model.lifting.streaming import StreamingLifter
 from seurat_ros.commands.eval import evaluate_bags
 from seurat_ros.perf import load_model_under_test, make_predictor, replay_once
 

@@ -8,7 +8,7 @@ A training sample is one window of W frames of one scene, cut at a random start 
   tracker-noise augmentation (jitter, slow drift, visibility flips);
 * supporting tracks re-chosen at the window start: one dense track per cell of a grid x grid
   partition, the one visible at the window's first frame nearest to the cell centre
-  (`seurat_ros.model.windows.select_support_grid`); cells without one are filled by repeating chosen
+  (`seurat_ros.model.lifting.support.select_support_grid`); cells without one are filled by repeating chosen
   tracks so that a batch has a fixed M;
 * targets: the true log depth of every frame minus the log depth at the reference frame, scored
   only where the true track is alive (in front of the camera, not ended) and depth >= MIN_DEPTH.
@@ -160,7 +160,7 @@ def choose_supports(tracks: Tracks, s: int, height: int, width: int, grid: int,
     Empty cells are filled by repeating chosen tracks (so M is fixed); raises ValueError when
     no dense track is visible at frame s.
     """
-    from seurat_ros.model.windows import select_support_grid
+    from seurat_ros.model.lifting.support import select_support_grid
 
     idx = select_support_grid(tracks.uv[s], tracks.vis[s], tracks.alive[s], height, width, grid)
     ok = idx[idx >= 0]

@@ -15,7 +15,8 @@ import numpy as np
 from seurat_ros.model.lifting.fusion import FusionParams
 from seurat_ros.model.scene import Scene, Tracks
 from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
-from seurat_ros.model.windows import FrameInput, Predictor, StreamingLifter, WindowPredictor, resolve_precision
+from seurat_ros.model.lifting.predictor import Predictor, WindowPredictor, resolve_precision
+from seurat_ros.model.lifting.streaming import FrameInput, StreamingLifter
 
 #: the shipped weights (of a source checkout; `seurat_ros.model.shipped.default_weights()` also finds an install's)
 SEURAT_WEIGHTS = SOURCE_WEIGHTS

@@ -95,7 +95,7 @@ def chain_log_ratios(lr: torch.Tensor, ref: torch.Tensor, stride: int) -> torch.
     lr (B, K, N, W) log ratio of each window's frames to its frame 0, windows S apart; ref (B, N)
     long the span frame each query's chain starts at. Returns (B, N, F), F = W + (K-1) S: the
     log ratio of span frame f to frame ref, frame f decided by window min(f // S, K-1), windows
-    linked through their frame S (as `seurat_ros.model.windows.chain_windows` does at inference).
+    linked through their frame S (as `seurat_ros.model.lifting.chaining.chain_windows` does at inference).
     """
     b, k, n, w = lr.shape
     span = w + (k - 1) * stride

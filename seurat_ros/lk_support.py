@@ -1,6 +1,6 @@
 """Supporting tracks from the camera image when no `support_tracks` topic is published.
 
-A `grid` x `grid` set of points (the cell centres of `seurat_ros.model.windows.select_support_grid`) is seeded
+A `grid` x `grid` set of points (the cell centres of `seurat_ros.model.lifting.support.select_support_grid`) is seeded
 at every window start (every `stride` frames) and tracked frame to frame with OpenCV pyramidal
 Lucas-Kanade. A point stays visible while the forward-backward check passes (track t-1 -> t, then
 back t -> t-1, the round trip must land within `fb_max_px` of where it started) and it stays inside

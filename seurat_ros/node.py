@@ -33,7 +33,7 @@ DEFAULT_ITERATIONS = 1
 #: against 45.9 at 24 x 24, 1 iteration) at about two thirds of the model time and under half of
 #: the Lucas-Kanade time when the node tracks its own grid (docs/perf.md, docs/bench.txt)
 DEFAULT_SUPPORT_GRID = 16
-#: values of the `precision` parameter ("auto" and seurat_ros.model.windows.WindowPredictor.PRECISIONS)
+#: values of the `precision` parameter ("auto" and seurat_ros.model.lifting.predictor.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 #: values of `points_filter`: which tracks of a frame `points` carries
 POINTS_FILTERS = ("all", "visible")
@@ -217,7 +217,7 @@ class LifterFactory:
         self.fusion = fusion          # the causal fusion's noise levels (seurat_ros.model.lifting.fusion.FusionParams)
 
     def __call__(self) -> Any:
-        from seurat_ros.model.windows import StreamingLifter
+        from seurat_ros.model.lifting.streaming import StreamingLifter
 
         p = self.params
         return StreamingLifter(self.predictor, window=p.window, stride=p.stride, grid=p.support_grid, metric=p.metric,
@@ -229,7 +229,7 @@ def build_lifter(params: NodeParams) -> LifterFactory:
     stream restarts); StartupError with a one-line reason."""
     try:
         from seurat_ros.model.shipped import default_weights
-        from seurat_ros.model.windows import WindowPredictor, resolve_precision
+        from seurat_ros.model.lifting.predictor import WindowPredictor, resolve_precision
     except ImportError as exc:
         raise StartupError(f"the model is not available in this build ({exc})") from None
     import torch

@@ -37,7 +37,7 @@ from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
 SECTIONS: tuple[str, ...] = ("latency", "flops", "speedups", "replay", "node", "memory")
 DTYPES: tuple[str, ...] = ("float32", "bfloat16")
-#: shipped: seurat_ros.model.windows.WindowPredictor; fast: seurat_ros.model.fast_infer (support once); fast_pure: the
+#: shipped: seurat_ros.model.lifting.predictor.WindowPredictor; fast: seurat_ros.model.fast_infer (support once); fast_pure: the
 #: same with bfloat16 weights and activations (its "bfloat16" rows; it has no float32 rows)
 PREDICTORS: tuple[str, ...] = ("shipped", "fast", "fast_pure")
 MAX_QUERIES = 1 << 17          # per window, checked before allocating the synthetic window
@@ -213,7 +213,7 @@ def machine_info(threads: int) -> dict[str, Any]:
 def default_variant() -> tuple[str, str]:
     """(predictor, dtype) of the node's and replay's default `precision:=auto` on this machine:
     bfloat16 weights where the CPU multiplies bfloat16 natively, else float32."""
-    from seurat_ros.model.windows import resolve_precision
+    from seurat_ros.model.lifting.predictor import resolve_precision
 
     return ("fast_pure", "bfloat16") if resolve_precision("auto") == "bf16_weights" else ("fast", "float32")
 
@@ -260,7 +260,7 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
 
 
 def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: int) -> Any:
-    from seurat_ros.model.windows import WindowPredictor
+    from seurat_ros.model.lifting.predictor import WindowPredictor
 
     bf16 = dtype == "bfloat16"
     if kind == "shipped":
@@ -588,7 +588,7 @@ def speedups_section(mut: ModelUnderTest, opt: PerfOptions, ceilings: dict[str, 
     torch.manual_seed(0)
     small = SeuratNet(small_cfg).eval()
     small_fl = sum(window_flops(small_cfg, n, m, w, iters, "fast").values())
-    from seurat_ros.model.windows import WindowPredictor
+    from seurat_ros.model.lifting.predictor import WindowPredictor
 
     f32, bf = "float32", "bfloat16"
     steps = [  # name, predictor, executed matmul FLOPs, dtype of the matmuls
@@ -657,7 +657,7 @@ def replay_once(bag: Path, out: Path, make_lifter: Callable[[], Any], use_suppor
 
 
 def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: Any = None) -> dict[str, Any]:
-    from seurat_ros.model.windows import StreamingLifter
+    from seurat_ros.model.lifting.streaming import StreamingLifter
 
     bag = make_synth_bag(workdir / "replay_in", opt.replay_frames, opt.replay_queries, opt.image_size, images=True)
     rows = []
@@ -832,7 +832,7 @@ def memory_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> di
     """Feed a `LifterPipeline` (blocking, support from support_tracks, fast bfloat16 predictor)
     a looped synthetic stream of `mem_frames` frames; RSS at frame `mem_first` and at the end."""
     from seurat_ros.model.synth import SceneConfig, make_scene
-    from seurat_ros.model.windows import StreamingLifter
+    from seurat_ros.model.lifting.streaming import StreamingLifter
 
     import seurat_ros.msg_adapters as ma
     from seurat_ros.pipeline import LifterPipeline, PipelineConfig

@@ -42,12 +42,12 @@ from seurat_ros.sync import (  # noqa: F401 - re-exported: the synchroniser's na
 
 MAX_SUPPORT_TRACKS = 1 << 16
 MAX_IMAGE_PIXELS = 1 << 26  # 8192 x 8192
-MAX_IMAGE_SIDE = 1 << 16    # the lifter's limit (seurat_ros.model.windows.validate_frame)
+MAX_IMAGE_SIDE = 1 << 16    # the lifter's limit (seurat_ros.model.lifting.streaming.validate_frame)
 RESOLUTION_SETTLE = 30      # frames of a new camera_info resolution before it is adopted
 
 
 class Lifter(Protocol):
-    """What the pipeline needs from `seurat_ros.model.windows.StreamingLifter`."""
+    """What the pipeline needs from `seurat_ros.model.lifting.streaming.StreamingLifter`."""
 
     def push(self, frame: Any) -> list: ...
     def flush(self) -> list: ...
@@ -524,7 +524,7 @@ class LifterPipeline:
             self.counters.set("support_source", src)
 
     def _frame_input(self, work: _Work) -> Any:
-        from seurat_ros.model.windows import FrameInput
+        from seurat_ros.model.lifting.streaming import FrameInput
 
         s_ids, s_uv, s_vis = self._support_of(work)
         return FrameInput(stamp_ns=work.stamp, K=work.K, height=work.height, width=work.width,

@@ -24,7 +24,7 @@ F = ma.ROSBAGS
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from seurat_ros.model.windows import WindowPredictor
+    from seurat_ros.model.lifting.predictor import WindowPredictor
 
     d = tmp_path_factory.mktemp("cam")
     ckpt = rh.tiny_checkpoint(d / "tiny.pt")
@@ -33,7 +33,7 @@ def model(tmp_path_factory):
 
 def _run(model, edit=lambda t, topic, msg: msg, **cfg):
     """Every frame of the scene through an inline pipeline; (outputs, stats, log lines)."""
-    from seurat_ros.model.windows import StreamingLifter
+    from seurat_ros.model.lifting.streaming import StreamingLifter
 
     scene = model["scene"]
     outs, logs = [], []
@@ -142,7 +142,7 @@ def test_same_frame_and_model_warnings():
 
 
 def test_reconfigure_changes_max_tracks_and_trims_the_queue(model):
-    from seurat_ros.model.windows import StreamingLifter
+    from seurat_ros.model.lifting.streaming import StreamingLifter
 
     scene = model["scene"]
     outs = []

@@ -89,7 +89,7 @@ def test_nothing_generic_installed_at_top_level(workspace: Path):
     assert top == ["seurat_ros"], top
     for info in site.glob("*.egg-info"):
         assert (info / "top_level.txt").read_text().split() == ["seurat_ros"]
-    for name in ("model/__init__.py", "model/windows.py", "model/lifting/fusion.py", "msg_adapters/__init__.py"):
+    for name in ("model/__init__.py", "model/lifting/streaming.py", "model/lifting/fusion.py", "msg_adapters/__init__.py"):
         assert (site / "seurat_ros" / name).is_file(), name
     probe = (
         "import importlib, importlib.util\n"
@@ -101,13 +101,13 @@ def test_nothing_generic_installed_at_top_level(workspace: Path):
         "        assert exc.name == name, exc\n"
         "    else:\n"
         "        raise SystemExit(f'import {name} works')\n"
-        "import seurat_ros.model.windows, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters\n"
+        "import seurat_ros.model.lifting.streaming, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters\n"
         "import seurat_ros.commands.replay\n"
         "from seurat_ros.model.shipped import default_weights\n"
         "from seurat_ros.model.lifting.fusion import load_presets, shipped_fusion_file\n"
         "assert set(load_presets()) == {'mono', 'camera'}, shipped_fusion_file()\n"
         "assert shipped_fusion_file().parent == default_weights().parent, shipped_fusion_file()\n"
-        "for m in (seurat_ros.model.windows, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters,\n"
+        "for m in (seurat_ros.model.lifting.streaming, seurat_ros.model.lifting.fusion, seurat_ros.msg_adapters,\n"
         "          seurat_ros.commands.replay):\n"
         "    print(m.__file__)\n"
         "print(default_weights())\n")

@@ -241,7 +241,7 @@ class StaticPredictor:
 
 
 def test_lifter_points_only_with_an_estimate_and_always_finite():
-    from seurat_ros.model.windows import FrameInput, StreamingLifter
+    from seurat_ros.model.lifting.streaming import FrameInput, StreamingLifter
 
     h, w, n, t_all = 40, 60, 12, 24
     K = np.array([[50.0, 0, 29.5], [0, 50.0, 19.5], [0, 0, 1]])

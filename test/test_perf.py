@@ -15,7 +15,7 @@ import torch
 
 from seurat_ros.model.fast_infer import encode_support, predict_queries
 from seurat_ros.model.network import ModelConfig, SeuratNet
-from seurat_ros.model.windows import WindowPredictor
+from seurat_ros.model.lifting.predictor import WindowPredictor
 from seurat_ros import perf
 from seurat_ros.cli import main
 from seurat_ros.errors import SeuratError
@@ -150,7 +150,7 @@ def test_targets_pass_and_fail() -> None:
 
 
 def test_targets_name_the_node_default_configuration() -> None:
-    from seurat_ros.model.windows import resolve_precision
+    from seurat_ros.model.lifting.predictor import resolve_precision
 
     kind, dtype = perf.default_variant()
     assert (kind, dtype) == (("fast_pure", "bfloat16") if resolve_precision("auto") == "bf16_weights"

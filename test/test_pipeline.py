@@ -336,7 +336,7 @@ from seurat_ros.pipeline import LifterPipeline  # noqa: E402
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from seurat_ros.model.windows import WindowPredictor
+    from seurat_ros.model.lifting.predictor import WindowPredictor
 
     d = tmp_path_factory.mktemp("pipe")
     ckpt = rh.tiny_checkpoint(d / "tiny.pt")
@@ -344,7 +344,7 @@ def model(tmp_path_factory):
 
 
 def _lifter(predictor, **kw):
-    from seurat_ros.model.windows import StreamingLifter
+    from seurat_ros.model.lifting.streaming import StreamingLifter
 
     return StreamingLifter(predictor, window=8, stride=4, grid=24, metric=kw.pop("metric", "causal"), **kw)
 
@@ -364,7 +364,7 @@ def _quiet(level, text):
 
 @pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
 def test_pipeline_equals_direct_lifter_whatever_the_message_order(model, inline):
-    from seurat_ros.model.windows import FrameInput
+    from seurat_ros.model.lifting.streaming import FrameInput
 
     scene = model["scene"]
     rng = np.random.default_rng(0)

@@ -7,7 +7,9 @@ import torch
 
 from seurat_ros.model.predict import frame_tracks, predict_scene, register_seurat_methods, scene_frames
 from seurat_ros.model.scene import Scene, Tracks
-from seurat_ros.model.windows import WindowPredictor, chain_windows, known_mask, window_log_ratios
+from seurat_ros.model.lifting.chaining import chain_windows
+from seurat_ros.model.lifting.offline import known_mask, window_log_ratios
+from seurat_ros.model.lifting.predictor import WindowPredictor
 
 torch.set_num_threads(1)
 
@@ -205,7 +207,7 @@ def test_checkpoint_methods_on_a_synth_scene(tmp_path):
 _FAULTS_SCRIPT = """
 import json, resource, sys
 import numpy as np, torch
-import seurat_ros.model.windows as mw
+import seurat_ros.model.lifting.predictor as mw
 if sys.argv[1] == "keep":
     assert mw.keep_freed_memory() and mw.keep_freed_memory()      # idempotent
 else:

@@ -86,7 +86,8 @@ def test_replay_depth_camera_16uc1_with_holes(data, capsys):
 
 
 def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
-    from seurat_ros.model.windows import FrameInput, StreamingLifter, WindowPredictor, resolve_precision
+    from seurat_ros.model.lifting.predictor import WindowPredictor, resolve_precision
+    from seurat_ros.model.lifting.streaming import FrameInput, StreamingLifter
 
     import seurat_ros.msg_adapters as ma
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from seurat_ros.model.windows import select_support_grid
+from seurat_ros.model.lifting.support import select_support_grid
 
 
 # ----------------------------------------------------------------------------------------
@@ -80,20 +80,12 @@ def test_grid_empty_and_bad_shapes():
 # helpers: a synthetic track set and an oracle predictor
 # ----------------------------------------------------------------------------------------
 from seurat_ros.model.lifting.fusion import fuse_tracks  # noqa: E402
-from seurat_ros.model.windows import (  # noqa: E402
-    CausalScaler,
-    FrameInput,
-    StreamingLifter,
-    bilinear_sample,
-    chain_windows,
-    known_mask,
-    num_windows,
-    prepare_support,
-    prepare_window,
-    scale_causal,
-    scale_offline,
-    window_log_ratios,
-)
+from seurat_ros.model.geometry import bilinear_sample  # noqa: E402
+from seurat_ros.model.lifting.chaining import chain_windows, num_windows  # noqa: E402
+from seurat_ros.model.lifting.offline import known_mask, window_log_ratios  # noqa: E402
+from seurat_ros.model.lifting.scale import CausalScaler, scale_causal, scale_offline  # noqa: E402
+from seurat_ros.model.lifting.streaming import FrameInput, StreamingLifter  # noqa: E402
+from seurat_ros.model.lifting.support import prepare_support, prepare_window  # noqa: E402
 
 H, W_IMG = 160, 200
 K_CAM = np.array([[150.0, 0, 99.5], [0, 150.0, 79.5], [0, 0, 1]])
@@ -350,7 +342,7 @@ def _runs_problem(seed=0, t=60, n=25, nan_frac=0.3):
     vis = rng.random((t, n)) > 0.3
     ratio = depth / depth[0]
     # a constant per visible run of each track times the true depth
-    from seurat_ros.model.windows import visible_runs
+    from seurat_ros.model.lifting.scale import visible_runs
 
     runs = visible_runs(vis)
     c_of_run = rng.uniform(0.5, 2.0, runs.max() + 1)
@@ -365,7 +357,7 @@ def test_scale_offline_recovers_metric_depth_per_run_despite_nans():
     scale = scale_offline(ratio, vis, samples)
     est = scale * ratio
     # every visible frame of a run that has at least one valid sample is exact
-    from seurat_ros.model.windows import visible_runs
+    from seurat_ros.model.lifting.scale import visible_runs
 
     runs = visible_runs(vis)
     has_valid = np.zeros(runs.max() + 1, bool)
@@ -390,7 +382,7 @@ def test_scale_causal_vs_offline_differ_only_as_documented():
     depth, ratio, vis, samples, _ = _runs_problem(seed=1)
     off = scale_offline(ratio, vis, samples)
     cau = scale_causal(ratio, vis, samples, max_run=1000)
-    from seurat_ros.model.windows import visible_runs
+    from seurat_ros.model.lifting.scale import visible_runs
 
     runs = visible_runs(vis)
     # a source exact per run: the causal scale equals the offline one at every visible frame

@@ -12,7 +12,7 @@ from seurat_ros.model.synth import (CAMERA_FAMILIES, FAMILY_GROUPS, FAMILY_WEIGH
                          draw_family, make_scene)
 from seurat_ros.model.synth_noise import apply_tracker_noise, stick_to_neighbours
 from seurat_ros.model.train import chain_log_ratios
-from seurat_ros.model.windows import chain_windows
+from seurat_ros.model.lifting.chaining import chain_windows
 
 FRAMES = 24
 

@@ -28,7 +28,7 @@ def scene_fit_samples(scene, ratio: np.ndarray, kinds) -> dict[str, FitSample]:
     """{kind: FitSample} of one scene with its chained ratios (T, N) in query columns."""
     from seurat_ros.model.depth_sources import scene_depth_source
     from seurat_ros.model.predict import frame_tracks
-    from seurat_ros.model.windows import bilinear_sample
+    from seurat_ros.model.geometry import bilinear_sample
 
     T, N = ratio.shape
     col = {int(i): j for j, i in enumerate(np.asarray(scene.query.ids).tolist())}
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from seurat_ros.model import synth
     from seurat_ros.model.depth_sources import DEPTH_KINDS
     from seurat_ros.model.predict import predict_scene
-    from seurat_ros.model.windows import WindowPredictor
+    from seurat_ros.model.lifting.predictor import WindowPredictor
 
     pred = WindowPredictor.from_checkpoint(args.checkpoint, iters=NODE_ITERATIONS)
     fams = list(synth.CAMERA_FAMILIES)

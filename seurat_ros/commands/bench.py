@@ -316,7 +316,7 @@ def static_drift_rows(args: argparse.Namespace) -> dict:
     (`seurat_ros.drift.synthetic_static_drift`), plain and time-symmetric."""
     from seurat_ros.model.predict import predict_scene
     from seurat_ros.model.shipped import default_weights
-    from seurat_ros.model.windows import WindowPredictor
+    from seurat_ros.model.lifting.predictor import WindowPredictor
     from seurat_ros.drift import synthetic_static_drift
     from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
 

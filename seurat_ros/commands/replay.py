@@ -109,7 +109,8 @@ def set_threads(n: int) -> None:
 def build_lifter(args: argparse.Namespace) -> Any:
     """A factory of StreamingLifters for the options (sharing one predictor); SeuratError with a
     one-line reason when unusable."""
-    from seurat_ros.model.windows import StreamingLifter, WindowPredictor, resolve_precision
+    from seurat_ros.model.lifting.predictor import WindowPredictor, resolve_precision
+    from seurat_ros.model.lifting.streaming import StreamingLifter
 
     set_threads(getattr(args, "threads", 0))
     if args.device == "cuda":

@@ -1,0 +1,89 @@
+"""Offline reference: the same windows on dense (T, N) arrays (tests and bench compare the
+streaming lifter against it).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from seurat_ros.model.lifting.chaining import check_window_stride, num_windows
+from seurat_ros.model.lifting.predictor import Predictor
+from seurat_ros.model.lifting.support import _last_index, fill_empty_cells, prepare_support, prepare_window, select_support_grid
+
+
+def window_log_ratios(
+    predictor: Predictor,
+    uv: np.ndarray,
+    vis: np.ndarray,
+    present: np.ndarray,
+    height: int,
+    width: int,
+    window: int = 8,
+    stride: int = 4,
+    support: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    grid: int = 24,
+) -> list[np.ndarray]:
+    """Run every window of a whole sequence on dense arrays (what `StreamingLifter` runs).
+
+    uv (T, N, 2), vis (T, N), present (T, N): the query tracks as the frames' inputs hold
+    them. support: (uv (T, M, 2), vis (T, M), present (T, M)) dense tracks, or None (the query
+    tracks serve). Returns [(N, W) float32] for the `num_windows(T, W, S)` windows (feed to
+    `chain_windows`).
+    """
+    window, stride = check_window_stride(window, stride)
+    uv = np.asarray(uv, dtype=np.float32)
+    present = np.asarray(present, dtype=bool)
+    vis = np.asarray(vis, dtype=bool) & present
+    t_all, n = present.shape
+    k_all = num_windows(t_all, window, stride)
+    last_v = _last_index(vis)       # (T, N)
+    last_k = _last_index(present)
+    out = []
+    for k in range(k_all):
+        lo = k * stride
+        idx = np.minimum(np.arange(lo, lo + window), t_all - 1)  # padding repeats the last frame
+        prev_v = _gather_prev(uv, last_v, lo)
+        prev_k = _gather_prev(uv, last_k, lo)
+        q_uv, q_vis = prepare_window(uv[idx], vis[idx], present[idx], prev_v, prev_k)
+        s_uv = s_vis = None
+        if support is not None:
+            su, sv, sp = (np.asarray(a) for a in support)
+            _, s_uv, s_vis = prepare_support(su[idx], sv[idx], sp[idx], height, width, grid)
+            if s_uv.shape[0] == 0:
+                s_uv = None
+        if s_uv is None:
+            sel = fill_empty_cells(select_support_grid(q_uv[:, 0], q_vis[:, 0], present[lo], height, width, grid))
+            sel = sel[sel >= 0]
+            if sel.size == 0:
+                sel = np.arange(n)
+            s_uv, s_vis = q_uv[sel], q_vis[sel]
+        if n == 0:
+            out.append(np.zeros((0, window), np.float32))
+            continue
+        out.append(np.asarray(predictor.predict(q_uv, q_vis, s_uv, s_vis, height, width), dtype=np.float32))
+    return out
+
+
+def _gather_prev(uv: np.ndarray, last: np.ndarray, lo: int) -> np.ndarray:
+    """(N, 2) position at the last flagged frame before `lo` (NaN if none)."""
+    n = uv.shape[1]
+    if lo == 0:
+        return np.full((n, 2), np.nan, np.float32)
+    j = last[lo - 1]
+    res = np.full((n, 2), np.nan, np.float32)
+    ok = j >= 0
+    res[ok] = uv[j[ok], np.flatnonzero(ok)]
+    return res
+
+
+def known_mask(present: np.ndarray, max_missing: int) -> np.ndarray:
+    """(T, N) frames at which `StreamingLifter` outputs a track (dense, no id reuse): from its
+    first appearance while it has been missing for at most `max_missing` frames, until the
+    first frame it has been missing for longer."""
+    present = np.asarray(present, dtype=bool)
+    t = present.shape[0]
+    last = _last_index(present)
+    ar = np.arange(t)[:, None]
+    ok = (last >= 0) & (ar - last <= max_missing)
+    # once ended, a track stays ended (a later appearance would be a new query)
+    ended = np.maximum.accumulate((last >= 0) & ~ok, axis=0)
+    return ok & ~ended

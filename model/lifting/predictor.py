@@ -1,0 +1,189 @@
+"""The network behind the lifting core: `Predictor` (the protocol) and `WindowPredictor`
+(torch in, numpy out), precision selection and the process-wide allocator tuning.
+
+Shapes: N query tracks, M supporting tracks, W window length.
+"""
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class Predictor(Protocol):
+    def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
+                height: int, width: int) -> np.ndarray: ...
+
+
+#: glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MALLOC_KEPT: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
+
+    A window allocates hundreds of activation tensors of 0.1-4 MB. With glibc's defaults most
+    of them are mapped fresh from the kernel (or the heap top is trimmed after they are freed),
+    so every window touches new pages: ~29 000 minor page faults per 1000-query window at 3
+    iterations, ~90 ms of a ~410 ms window on a 2-core VM. With the trim threshold raised and
+    the mmap threshold at glibc's maximum (32 MiB), later windows reuse the same pages (a few
+    dozen page faults, 10-25 % faster there, peak RSS 5-20 MiB higher; docs/perf.md). Process-wide and idempotent;
+    the same effect as MALLOC_TRIM_THRESHOLD_ / MALLOC_MMAP_THRESHOLD_ in the environment.
+    False where the C library is not glibc (nothing is changed).
+    """
+    global _MALLOC_KEPT
+    if _MALLOC_KEPT is None:
+        try:
+            import ctypes
+            import ctypes.util
+
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            mallopt = libc.mallopt
+            mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+            _MALLOC_KEPT = bool(mallopt(_M_TRIM_THRESHOLD, 2**31 - 1)) and bool(mallopt(_M_MMAP_THRESHOLD, 32 << 20))
+        except (OSError, AttributeError):
+            _MALLOC_KEPT = False
+    return _MALLOC_KEPT
+
+
+def cpu_has_fast_bf16() -> bool:
+    """True when this CPU multiplies bfloat16 natively (AMX or AVX512-BF16; Linux cpuinfo flags)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(precision: str, device: str = "cpu") -> str:
+    """"auto" -> bfloat16 weights on a CPU with native bfloat16 (fastest; docs/perf.md), float32
+    otherwise (CUDA included); any other name is checked and returned."""
+    if precision == "auto":
+        return "bf16_weights" if str(device).startswith("cpu") and cpu_has_fast_bf16() else "fp32"
+    if precision not in WindowPredictor.PRECISIONS:
+        raise ValueError(f"precision {precision!r} is not one of auto, {', '.join(WindowPredictor.PRECISIONS)}")
+    return precision
+
+
+class WindowPredictor:
+    """Runs a `SeuratNet` on one window: numpy in, (N, W) float32 log ratios to frame 0 out.
+
+    Queries are independent in the network, so they are split in chunks of `chunk` that share
+    the window's supporting tracks (bounded memory for many queries). With `fast` (default) and
+    a two-branch model, the supporting branch runs once per window and the query chunks read
+    its cached cross-attention keys/values (`seurat_ros.model.fast_infer`; the same numbers as
+    `SeuratNet.forward`); `fast=False` runs the plain forward per chunk. `bf16` autocasts to
+    bfloat16; `pure_bf16` runs a bfloat16 copy of the weights without autocast (fastest on CPUs
+    with AMX). `precision` names these: "fp32", "bf16" (autocast) or "bf16_weights" (pure).
+    `symmetric` also runs the time-reversed window and averages the two estimates for the
+    queries visible at both ends of the window (test-time augmentation; up to twice the cost): a
+    bias towards one direction of depth change cancels.
+    Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
+    On the CPU the constructor calls `keep_freed_memory()` (process-wide; see there).
+    """
+
+    PRECISIONS = ("fp32", "bf16", "bf16_weights")
+
+    def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None,
+                 chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
+                 precision: str | None = None, symmetric: bool = False):
+        import torch
+
+        from seurat_ros.model.fast_infer import supports_fast_path
+
+        if int(chunk) < 1:
+            raise ValueError(f"chunk={chunk} must be >= 1")
+        if str(device).startswith("cpu"):
+            keep_freed_memory()  # no fresh pages (page faults) for every window's activations
+        if precision is not None:
+            if precision not in self.PRECISIONS:
+                raise ValueError(f"precision {precision!r} is not one of {', '.join(self.PRECISIONS)}")
+            bf16, pure_bf16 = precision == "bf16", precision == "bf16_weights"
+        self.symmetric = bool(symmetric)
+        self.fast = bool(fast) and supports_fast_path(net)
+        self.pure_bf16 = bool(pure_bf16) and self.fast
+        if self.pure_bf16:
+            import copy
+
+            net = copy.deepcopy(net).to(torch.bfloat16).eval()
+            bf16 = False
+        self.net = net
+        self.device = torch.device(device)
+        self.bf16 = bool(bf16)
+        self.iters = iters
+        self.chunk = int(chunk)
+        self.nonfinite = 0
+        self.calls = 0
+
+    @property
+    def precision(self) -> str:
+        return "bf16_weights" if self.pure_bf16 else ("bf16" if self.bf16 else "fp32")
+
+    @classmethod
+    def from_checkpoint(cls, path=None, device: str = "cpu", bf16: bool = False, **kw) -> "WindowPredictor":
+        from seurat_ros.model.network import load_model
+
+        net, _cfg = load_model(path, device=device)
+        return cls(net, device=device, bf16=bf16, **kw)
+
+    def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
+                height: int, width: int) -> np.ndarray:
+        """q_uv (N, W, 2), q_vis (N, W), s_uv (M, W, 2), s_vis (M, W) -> (N, W) float32 log ratios."""
+        q_uv = np.ascontiguousarray(q_uv, dtype=np.float32)
+        s_uv = np.ascontiguousarray(s_uv, dtype=np.float32)
+        if q_uv.ndim != 3 or q_uv.shape[-1] != 2:
+            raise ValueError(f"q_uv must be (N, W, 2), got {q_uv.shape}")
+        n, w, _ = q_uv.shape
+        if s_uv.ndim != 3 or s_uv.shape[1:] != (w, 2):
+            raise ValueError(f"s_uv must be (M, {w}, 2), got {s_uv.shape}")
+        q_vis = np.ascontiguousarray(q_vis, dtype=bool)
+        s_vis = np.ascontiguousarray(s_vis, dtype=bool)
+        if q_vis.shape != (n, w) or s_vis.shape != s_uv.shape[:2]:
+            raise ValueError(f"q_vis {q_vis.shape} / s_vis {s_vis.shape} do not match the positions")
+        if n == 0:
+            return np.zeros((0, w), np.float32)
+        self.calls += 1
+        out = self._predict(q_uv, q_vis, s_uv, s_vis, height, width)
+        if self.symmetric:
+            # the reversed window's log ratios r'_k = log d(W-1-k) / d(W-1), so that
+            # log d(t) / d(0) = r'_{W-1-t} - r'_{W-1}
+            # only for queries visible at both ends of the window: the reversed window's reference
+            # frame is the last one, meaningless for a track that is occluded or gone there
+            both = q_vis[:, 0] & q_vis[:, -1]
+            if both.any():
+                flip = lambda a: np.ascontiguousarray(a[:, ::-1])  # noqa: E731 - reverse the W axis
+                rev = self._predict(flip(q_uv[both]), flip(q_vis[both]), flip(s_uv), flip(s_vis),
+                                    height, width)[:, ::-1]
+                out[both] = 0.5 * (out[both] + (rev - rev[:, :1]))
+        return (out - out[:, :1]).astype(np.float32)
+
+    def _predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
+                 height: int, width: int) -> np.ndarray:
+        import torch
+
+        from seurat_ros.model.fast_infer import encode_support, predict_queries
+
+        n, w, _ = q_uv.shape
+        dev = self.device
+        s_uv_t = torch.from_numpy(s_uv)[None].to(dev)                       # (1, M, W, 2)
+        s_vis_t = torch.from_numpy(s_vis)[None].to(dev)                     # (1, M, W)
+        hw = torch.tensor([[float(height), float(width)]], device=dev)       # (1, 2)
+        out = np.empty((n, w), np.float32)
+        with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.bf16):
+            cache = encode_support(self.net, s_uv_t, s_vis_t, hw, self.iters) if self.fast else None
+            for lo in range(0, n, self.chunk):
+                hi = min(n, lo + self.chunk)
+                qu = torch.from_numpy(q_uv[lo:hi])[None].to(dev)            # (1, n', W, 2)
+                qv = torch.from_numpy(q_vis[lo:hi])[None].to(dev)           # (1, n', W)
+                if cache is not None:
+                    lr = predict_queries(self.net, qu, qv, cache)
+                else:
+                    lr = self.net(qu, qv, s_uv_t, s_vis_t, hw, iters=self.iters)["q_log_ratio"]
+                out[lo:hi] = lr[0].float().cpu().numpy()
+        bad = ~np.isfinite(out)
+        if bad.any():
+            self.nonfinite += int(bad.sum())
+            out[bad] = 0.0
+        return out - out[:, :1]

@@ -9,7 +9,9 @@ A training sample is one window of W frames of one scene, cut at a random start 
 * supporting tracks re-chosen at the window start: one dense track per cell of a grid x grid
   partition, the one visible at the window's first frame nearest to the cell centre
   (`seurat_ros.model.lifting.support.select_support_grid`); cells without one are filled by repeating chosen
-  tracks so that a batch has a fixed M;
+  tracks (`fill_empty_cells`, as the lifter does) so that a batch has a fixed M;
+* positions outside the image are not visible (the contract's /tracks never carries them, so the
+  lifter never sees them; `framed`);
 * targets: the true log depth of every frame minus the log depth at the reference frame, scored
   only where the true track is alive (in front of the camera, not ended) and depth >= MIN_DEPTH.
   Supports: reference = window frame 0. Queries: reference = max(0, first visible frame - s),
@@ -71,6 +73,23 @@ class DataConfig:
 
 # --------------------------------------------------------------------------------------------
 # pure helpers
+
+
+def in_frame(uv: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(...,) bool: finite positions inside the image, [-0.5, W-0.5) x [-0.5, H-0.5) (pixel centres
+    at integers): the frames a track is in the contract's /tracks (`seurat_ros.model.predict.frame_tracks`).
+    uv (..., 2)."""
+    uv = np.asarray(uv)
+    with np.errstate(invalid="ignore"):
+        return (np.isfinite(uv).all(-1) & (uv[..., 0] >= -0.5) & (uv[..., 0] < width - 0.5)
+                & (uv[..., 1] >= -0.5) & (uv[..., 1] < height - 0.5))
+
+
+def framed(tracks: Tracks, height: int, width: int) -> np.ndarray:
+    """(T, K) bool: where a track is in the input at inference, alive and inside the image. A
+    position outside the image (a simulated tracker drifts or flips visibility there) is never
+    published, so training treats it as not visible, as the lifter does (train/inference parity)."""
+    return np.asarray(tracks.alive, bool) & in_frame(tracks.uv, height, width)
 
 
 def fill_occluded(uv: np.ndarray, vis: np.ndarray) -> np.ndarray:
@@ -153,23 +172,18 @@ def reverse_scene(scene: Scene) -> Scene:
         stamps_ns=None, meta=meta)
 
 
-def choose_supports(tracks: Tracks, s: int, height: int, width: int, grid: int,
-                    rng: np.random.Generator) -> np.ndarray:
-    """Indices (grid*grid,) of supporting tracks for a window starting at frame s.
-
-    Empty cells are filled by repeating chosen tracks (so M is fixed); raises ValueError when
-    no dense track is visible at frame s.
+def choose_supports(tracks: Tracks, s: int, height: int, width: int, grid: int) -> np.ndarray:
+    """Indices (grid*grid,) of supporting tracks for a window starting at frame s: the grid of
+    the lifter (`select_support_grid` over the tracks in the frame at s), empty cells filled as
+    the lifter fills them (`fill_empty_cells`), so M is fixed. Raises ValueError when no dense
+    track is visible at frame s.
     """
-    from seurat_ros.model.lifting.support import select_support_grid
+    from seurat_ros.model.lifting.support import fill_empty_cells, select_support_grid
 
-    idx = select_support_grid(tracks.uv[s], tracks.vis[s], tracks.alive[s], height, width, grid)
-    ok = idx[idx >= 0]
-    if ok.size == 0:
+    present = np.asarray(tracks.alive[s], bool) & in_frame(tracks.uv[s], height, width)
+    idx = fill_empty_cells(select_support_grid(tracks.uv[s], tracks.vis[s], present, height, width, grid))
+    if not (idx >= 0).any():
         raise ValueError(f"no supporting track visible at frame {s}")
-    missing = idx < 0
-    if missing.any():
-        idx = idx.copy()
-        idx[missing] = rng.choice(ok, size=int(missing.sum()), replace=True)
     return idx
 
 
@@ -228,13 +242,14 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
     # -- queries -------------------------------------------------------------------------------
     first = np.asarray(scene.query_first, dtype=np.int64)
     qvis_in = np.asarray(q_in.vis, dtype=bool) & (np.arange(t_all)[:, None] >= first[None, :])
+    qvis_in &= framed(q_in, scene.height, scene.width)                         # as /tracks carries them
     if qi is None:
         qi = choose_queries(first, qvis_in, s, w, cfg.num_queries, rng)
     q_uv = fill_occluded(q_in.uv[:e, qi], qvis_in[:e, qi])[s:]                # (W, N, 2)
     q_vis = qvis_in[s:e, qi]
     if not use_tracker:
         q_uv, q_vis = augment_tracks(q_uv, q_vis, rng, cfg, protect_first=False)
-        q_vis &= (np.arange(s, e)[:, None] >= first[None, qi])
+        q_vis &= (np.arange(s, e)[:, None] >= first[None, qi]) & in_frame(q_uv, scene.height, scene.width)
     ld, ok = log_depth(scene.query_depth[s:e, qi])                              # (W, N)
     ok &= np.asarray(scene.query_gt.alive[s:e, qi], dtype=bool)                 # the point exists there
     ok &= np.asarray(scene.query_depth[s:e, qi]) >= MIN_DEPTH
@@ -255,12 +270,13 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
     # -- supports ------------------------------------------------------------------------------
     if grid is None:
         grid = draw_grid(cfg, rng)
-    si = choose_supports(s_in, s, scene.height, scene.width, grid, rng)         # (M,)
-    svis_all = np.asarray(s_in.vis[:e, si], dtype=bool)
+    si = choose_supports(s_in, s, scene.height, scene.width, grid)         # (M,)
+    svis_all = np.asarray(s_in.vis[:e, si], dtype=bool) & framed(s_in, scene.height, scene.width)[:e, si]
     s_uv = fill_occluded(s_in.uv[:e, si], svis_all)[s:]                         # (W, M, 2)
     s_vis = svis_all[s:]
     if not use_tracker:
         s_uv, s_vis = augment_tracks(s_uv, s_vis, rng, cfg, protect_first=True)
+        s_vis &= in_frame(s_uv, scene.height, scene.width)
     ld, ok = log_depth(scene.support_depth[s:e, si])
     ok &= np.asarray(scene.support_gt.alive[s:e, si], dtype=bool)
     ok &= np.asarray(scene.support_depth[s:e, si]) >= MIN_DEPTH

@@ -268,10 +268,15 @@ def test_lk_support_tracker_generations_and_visibility():
 def test_lk_support_flat_image_is_not_visible():
     tr = LKSupportTracker(grid=4, window=4, stride=2)
     flat = np.full((50, 50), 128, np.uint8)
-    tr.step(flat)
+    seeds = tr.step(flat)
+    assert seeds.vis.all() and seeds.ids.size == 16          # the seed frame: every grid point, visible
     out = tr.step(flat.copy())
-    # LK cannot lock onto a textureless image: no false visible tracks beyond the seeds
-    assert out.vis[out.ids < 16].sum() <= 16
+    # LK cannot lock onto a textureless image: after the seed frame, no track claims to be visible
+    assert np.array_equal(out.ids, seeds.ids) and not out.vis.any()
+    # the next window's seeds (re-initialised every stride) are visible at their seed frame only
+    third = tr.step(flat.copy())
+    assert third.vis[third.ids >= 16].all() and not third.vis[third.ids < 16].any()
+    assert not tr.step(flat.copy()).vis.any()
 
 
 def test_config_validation():

@@ -2,6 +2,7 @@
 few frames, with the shipped weights; every published track gets a finite ratio."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,8 @@ from seurat_ros.cli import main
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHTS = ROOT / "model" / "weights" / "seurat.pt"
-CLIPS = Path("/work/shared/data/real_videos")
+#: the real clips beside the repository (../shared/data/real_videos), or SEURAT_REAL_CLIPS
+CLIPS = Path(os.environ.get("SEURAT_REAL_CLIPS", ROOT.parent / "shared" / "data" / "real_videos"))
 CLIP = CLIPS / "bear.mp4"
 
 pytestmark = [

@@ -62,7 +62,7 @@ def select_support_grid(
 
 def fill_empty_cells(sel: np.ndarray) -> np.ndarray:
     """(G,) selection with -1 for empty cells -> (G,) with empty cells repeating the chosen
-    tracks cyclically (deterministic; training repeats chosen tracks at random), so M = G as in
+    tracks cyclically (deterministic; training fills its windows with it too), so M = G as in
     training. An all-empty selection is returned unchanged (the caller falls back)."""
     sel = np.asarray(sel, dtype=np.int64)
     ok = sel[sel >= 0]

@@ -2,6 +2,7 @@
 # or the launch file's params_file argument). '/**' matches the node in any namespace.
 # These are the node's defaults; marked (dynamic) can also be set while it runs
 # (ros2 param set /cam/lifter max_tracks 2000); the others are read at start-up.
+# Generated from seurat_ros/config.py (python -m seurat_ros.config > config/lifter.yaml).
 /**:
   ros__parameters:
     # frames per sliding window (W) [2..64]

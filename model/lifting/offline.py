@@ -7,7 +7,7 @@ import numpy as np
 
 from seurat_ros.model.lifting.chaining import check_window_stride, num_windows
 from seurat_ros.model.lifting.predictor import Predictor
-from seurat_ros.model.lifting.support import _last_index, fill_empty_cells, prepare_support, prepare_window, select_support_grid
+from seurat_ros.model.lifting.support import _last_index, prepare_support, prepare_window, queries_as_support
 
 
 def window_log_ratios(
@@ -51,11 +51,7 @@ def window_log_ratios(
             if s_uv.shape[0] == 0:
                 s_uv = None
         if s_uv is None:
-            sel = fill_empty_cells(select_support_grid(q_uv[:, 0], q_vis[:, 0], present[lo], height, width, grid))
-            sel = sel[sel >= 0]
-            if sel.size == 0:
-                sel = np.arange(n)
-            s_uv, s_vis = q_uv[sel], q_vis[sel]
+            s_uv, s_vis = queries_as_support(q_uv, q_vis, present[lo], height, width, grid)
         if n == 0:
             out.append(np.zeros((0, window), np.float32))
             continue

@@ -7,12 +7,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS
 from seurat_ros.model.lifting.fusion import CausalFusion, FusionParams, lookahead_init
 from seurat_ros.model.geometry import bilinear_sample, lift_points
 from seurat_ros.model.lifting.chaining import advance_chain, check_window_stride, link_index, ratio_at, start_chain
 from seurat_ros.model.lifting.predictor import Predictor
 from seurat_ros.model.lifting.scale import CausalScaler, scale_offline
-from seurat_ros.model.lifting.support import fill_empty_cells, prepare_window, select_support_grid
+from seurat_ros.model.lifting.support import fill_empty_cells, prepare_window, queries_as_support, select_support_grid
 
 
 METRICS = ("causal", "causal_median", "offline", "none")
@@ -31,10 +32,11 @@ class FrameInput:
     ids: np.ndarray                    # (N,) uint32 query track ids
     uv: np.ndarray                     # (N, 2) float32 pixels (tracker's estimate also when occluded)
     vis: np.ndarray                    # (N,) bool
-    support_ids: np.ndarray | None = None  # (M,) uint32 dense tracks, or None: queries serve as support
+    support_ids: np.ndarray | None = None  # (M,) uint32 dense tracks; None: queries serve (queries_as_support)
     support_uv: np.ndarray | None = None   # (M, 2)
     support_vis: np.ndarray | None = None  # (M,)
     depth: np.ndarray | None = None        # (H, W) float32 metres (NaN invalid), any resolution
+    meta: object = None                    # opaque: carried untouched to this frame's FrameOutput.meta
 
 
 @dataclass
@@ -45,6 +47,7 @@ class FrameOutput:
     ratio: np.ndarray                  # (N,) float32 d(t) / d(first frame of the track)
     visible: np.ndarray                # (N,) bool
     xyz: np.ndarray | None = None      # (N, 3) float32 metres (NaN: no estimate yet); None without depth
+    meta: object = None                # the frame's FrameInput.meta, untouched
 
     def finite_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(ids (n,), xyz (n, 3), visible (n,)) of the tracks with a finite point: what `points`
@@ -53,6 +56,20 @@ class FrameOutput:
             raise ValueError("this frame has no metric points (no depth)")
         ok = np.isfinite(self.xyz).all(axis=1)
         return self.ids[ok], self.xyz[ok], self.visible[ok]
+
+
+def depth_use(depth: np.ndarray | None, height: int, width: int, metric: str = "causal",
+              other_size: bool = True) -> str | None:
+    """The one depth-resolution policy: how the metric step uses a frame's depth image. "same" -
+    sampled at the tracks' (u, v); "scaled" - an image of another resolution, sampled at (u, v)
+    scaled to it (the lifter's own rule, `other_size`); None - not used (no depth, metric "none",
+    or another resolution where `other_size` is false: the node's pipeline ignores a depth that is
+    not the size of camera_info's image, since it cannot be registered to it)."""
+    if depth is None or metric == "none":
+        return None
+    if tuple(depth.shape[:2]) == (int(height), int(width)):
+        return "same"
+    return "scaled" if other_size else None
 
 
 def _sorted_unique(a: np.ndarray) -> np.ndarray:
@@ -136,7 +153,7 @@ def validate_frame(f: FrameInput) -> FrameInput:
         if d.dtype.kind != "f":
             raise ValueError(f"depth must be float metres (convert 16UC1 millimetres first), got {d.dtype}")
         depth = d.astype(np.float32, copy=False)
-    return FrameInput(stamp, K, height, width, ids, uv, vis, s_ids, s_uv, s_vis, depth)
+    return FrameInput(stamp, K, height, width, ids, uv, vis, s_ids, s_uv, s_vis, depth, f.meta)
 
 
 @dataclass
@@ -160,6 +177,7 @@ class _Frame:
     out_vis: np.ndarray         # (k,)
     samples: np.ndarray | None  # (k,) metric depth at out_uv (NaN invalid / not visible)
     ratio: np.ndarray | None = None  # (k,) once decided
+    meta: object = None              # FrameInput.meta
 
 
 class StreamingLifter:
@@ -179,9 +197,10 @@ class StreamingLifter:
 
     Support. Per window, `grid` x `grid` supporting tracks are chosen at the window's first
     frame from that frame's `support_*` tracks and followed through the window by id; without
-    support tracks (None) the query tracks serve as support.
+    support tracks (None) the query tracks serve as support (`support.queries_as_support`, the
+    one rule of that fallback, which the pipeline and the offline reference rely on too).
 
-    Metric (`FrameOutput.xyz`, only for frames that carry `depth`): "causal" - the chained
+    Metric (`FrameOutput.xyz`, only for frames that carry `depth`; which depth: `depth_use`): "causal" - the chained
     ratios fused frame by frame with the depth samples (`seurat_ros.model.lifting.fusion.CausalFusion`
     with `fusion`, default the fitted "mono" preset), for the live node; "causal_median" -
     Eq. 10 on the visible run so far (latest `max_run` frames; the earlier node's estimator,
@@ -189,14 +208,19 @@ class StreamingLifter:
     (memory grows with the stream; for bench); "none" - no xyz. xyz is NaN for a track that
     has no estimate yet (`FrameOutput.finite_points` leaves it out).
 
+    Window, stride, grid and metric default to the node's (`seurat_ros.config.LifterConfig`).
+    `FrameInput.meta` (anything: the caller's metadata of the frame) comes back untouched as the
+    frame's `FrameOutput.meta`.
+
     `reset_chain()` (after dropped frames): the pending frames are finished as by `flush()`
     and returned by the next `push`/`flush`; then everything restarts as a new stream: window
     indices restart at the next pushed frame and every track is a new query from its next
     appearance (ratio 1 there, new scale runs). Ids, positions and stamps carry on unchanged.
     """
 
-    def __init__(self, predictor: Predictor, window: int = 8, stride: int = 4, grid: int = 24,
-                 metric: str = "causal", max_missing: int = 150, max_run: int = 256,
+    def __init__(self, predictor: Predictor, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride,
+                 grid: int = DEFAULTS.support_grid, metric: str = DEFAULTS.metric, max_missing: int = 150,
+                 max_run: int = 256,
                  fusion: "FusionParams | None" = None):
         self.window, self.stride = check_window_stride(window, stride)
         if self.window < 2:
@@ -359,11 +383,12 @@ class StreamingLifter:
         out_vis[pos] = f.vis
         out_uv = self._last_uv[known].copy()
         samples = None
-        if f.depth is not None and self.metric != "none":
+        use = depth_use(f.depth, f.height, f.width, self.metric)
+        if use is not None:
             samples = np.full(known.size, np.nan, np.float32)
             d = f.depth
             uv = out_uv[out_vis].astype(np.float64)
-            if d.shape != (f.height, f.width):  # a depth image of another resolution
+            if use == "scaled":  # a depth image of another resolution
                 uv = (uv + 0.5) * np.array([d.shape[1] / f.width, d.shape[0] / f.height]) - 0.5
             samples[out_vis] = bilinear_sample(d, uv)
         s_ids = s_uv = s_vis = None
@@ -371,7 +396,7 @@ class StreamingLifter:
             order = np.argsort(f.support_ids, kind="stable")
             s_ids, s_uv, s_vis = f.support_ids[order], f.support_uv[order], f.support_vis[order]
         return _Frame(t, f.stamp_ns, f.K, f.height, f.width, slots, f.uv, f.vis, s_ids, s_uv, s_vis,
-                      known, self._ids[known].copy(), out_uv, out_vis, samples)
+                      known, self._ids[known].copy(), out_uv, out_vis, samples, meta=f.meta)
 
     # -- one window --------------------------------------------------------------------------
     def _window_inputs(self, frames: list[_Frame]):
@@ -406,13 +431,7 @@ class StreamingLifter:
                     suv[j, hit], svis[j, hit], skn[j, hit] = fr.s_uv[p[hit]], fr.s_vis[p[hit]], True
                 s_uv, s_vis = prepare_window(suv, svis, skn)
         if s_uv is None and n:
-            # the query tracks as support: grid over those present at the window's first frame
-            sel = fill_empty_cells(select_support_grid(q_uv[:, 0], q_vis[:, 0], present[0],
-                                                       f0.height, f0.width, self.grid))
-            sel = sel[sel >= 0]
-            if sel.size == 0:
-                sel = np.arange(n)
-            s_uv, s_vis = q_uv[sel], q_vis[sel]
+            s_uv, s_vis = queries_as_support(q_uv, q_vis, present[0], f0.height, f0.width, self.grid)
         return q, q_uv, q_vis, s_uv, s_vis, uv, vis, present
 
     def _run_window(self, final: bool) -> list[FrameOutput]:
@@ -543,7 +562,7 @@ class StreamingLifter:
             if fr.samples is not None:
                 z = est if self.metric == "causal" else est * fr.ratio
                 xyz = lift_points(fr.out_uv, z, fr.K)
-        return [FrameOutput(fr.stamp, fr.out_ids, fr.out_uv, fr.ratio, fr.out_vis, xyz)]
+        return [FrameOutput(fr.stamp, fr.out_ids, fr.out_uv, fr.ratio, fr.out_vis, xyz, fr.meta)]
 
     def _finish_offline(self) -> list[FrameOutput]:
         held, self._held = self._held, []
@@ -565,5 +584,5 @@ class StreamingLifter:
         out = []
         for i, (fr, _u) in enumerate(held):
             xyz = lift_points(fr.out_uv, scale[i, cols[i]] * fr.ratio, fr.K) if fr.samples is not None else None
-            out.append(FrameOutput(fr.stamp, fr.out_ids, fr.out_uv, fr.ratio, fr.out_vis, xyz))
+            out.append(FrameOutput(fr.stamp, fr.out_ids, fr.out_uv, fr.ratio, fr.out_vis, xyz, fr.meta))
         return out

@@ -175,3 +175,19 @@ def prepare_support(
     sel = sel[sel >= 0]
     s_uv, s_vis = prepare_window(uv[:, sel], vis[:, sel], known[:, sel])
     return sel, s_uv, s_vis
+
+
+def queries_as_support(q_uv: np.ndarray, q_vis: np.ndarray, present0: np.ndarray, height: int, width: int,
+                       grid: int) -> tuple[np.ndarray, np.ndarray]:
+    """The one rule for a window without supporting tracks (none given, or none usable at its
+    first frame): the query tracks serve as support - a grid x grid selection over the queries
+    present at the window's first frame (all of them when the grid selects none).
+
+    q_uv (N, W, 2), q_vis (N, W): the window's prepared queries (`prepare_window`); present0 (N,)
+    bool: in the first frame's input. Returns s_uv (M, W, 2), s_vis (M, W).
+    """
+    sel = fill_empty_cells(select_support_grid(q_uv[:, 0], q_vis[:, 0], present0, height, width, grid))
+    sel = sel[sel >= 0]
+    if sel.size == 0:
+        sel = np.arange(q_uv.shape[0])
+    return q_uv[sel], q_vis[sel]

@@ -2,8 +2,10 @@
 
 messages --on_message(topic, msg)--> convert (msg_adapters) --> FrameSync (by header.stamp)
   --> ready frames in stamp order --> validate, assemble --> bounded work queue
-  --> worker thread: supporting tracks (support_tracks | LK on image | query fallback)
-      --> StreamingLifter.push --> on_output(FrameOutput, frame_id), each frame once, in order.
+  --> worker thread: supporting tracks (support_tracks | LK on image | none: the lifter's query
+      fallback) --> StreamingLifter.push --> on_output(FrameOutput, frame_id), each frame once, in
+      order. A frame's arrival time and frame_id travel through the lifter as its opaque
+      `FrameInput.meta` (`FrameMeta`) and come back with its `FrameOutput`.
 
 Synchronisation (`seurat_ros.sync.FrameSync`, see its docstring): a frame is the `tracks` message
 of one stamp; `support_tracks` is matched exactly, `depth` and `image` within `sync_slop` seconds,
@@ -26,19 +28,19 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple, Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 
 import seurat_ros.msg_adapters as ma
 from seurat_ros import diagnostics as dg
 from seurat_ros.camera_model import SKIP_FRAME_ID, CameraChecks, same_frame
-from seurat_ros.lk_support import LKSupportTracker, inside_image
-from seurat_ros.node import DEFAULT_SUPPORT_GRID
-
-from seurat_ros.sync import (  # noqa: F401 - re-exported: the synchroniser's names used to live here
-    INPUT_TOPICS, OPTIONAL_TOPICS, REQUIRED_TOPICS, RESTART_AFTER, FrameSync, Slot,
-)
+from seurat_ros.config import DEFAULTS, LifterConfig
+from seurat_ros.frame_parts import FrameMeta, Framed, Unused, Work, valid_uv
+from seurat_ros.lk_support import LKSupportTracker
+from seurat_ros.logs import Throttle, safe_log, stderr_log
+from seurat_ros.model.lifting.streaming import FrameInput, depth_use
+from seurat_ros.sync import INPUT_TOPICS, REQUIRED_TOPICS, FrameSync, Slot
 
 MAX_SUPPORT_TRACKS = 1 << 16
 MAX_IMAGE_PIXELS = 1 << 26  # 8192 x 8192
@@ -54,109 +56,41 @@ class Lifter(Protocol):
     def reset_chain(self) -> None: ...
 
 
+#: the pipeline's fields of `seurat_ros.config.LifterConfig` (their defaults, ranges and checks are its)
+CONFIG_FIELDS = ("window", "stride", "support_grid", "max_tracks", "max_pending", "queue_size", "use_image_support",
+                 "sync_slop", "intrinsics", "strict_frame_id")
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
-    window: int = 8
-    stride: int = 4
-    support_grid: int = DEFAULT_SUPPORT_GRID
-    max_tracks: int = 4096            # query tracks per frame (checked before allocation)
-    max_pending: int = 8              # incomplete frames held by the synchroniser
-    queue_size: int = 16              # frames waiting for the model worker
-    use_image_support: bool = True    # LK grid on `image` when `support_tracks` is not published
+    window: int = DEFAULTS.window
+    stride: int = DEFAULTS.stride
+    support_grid: int = DEFAULTS.support_grid
+    max_tracks: int = DEFAULTS.max_tracks            # query tracks per frame (checked before allocation)
+    max_pending: int = DEFAULTS.max_pending          # incomplete frames held by the synchroniser
+    queue_size: int = DEFAULTS.queue_size            # frames waiting for the model worker
+    use_image_support: bool = DEFAULTS.use_image_support  # LK grid on `image` when `support_tracks` is not published
     blocking: bool = False            # replay: the producer waits, nothing is dropped
     inline: bool = False              # replay: each frame is processed in the caller's thread (no worker)
     log_period_s: float = 5.0         # throttle of repeated warnings (per reason)
-    sync_slop: float = 0.0            # seconds: depth / image matched to a frame within this (0: exact)
-    intrinsics: str = "p"             # fx, fy, cx, cy from camera_info's P (K where P is zero) or "k"
-    strict_frame_id: bool = True      # a depth / image whose frame_id is not camera_info's is ignored (else used)
+    sync_slop: float = DEFAULTS.sync_slop            # seconds: depth / image matched to a frame within this (0: exact)
+    intrinsics: str = DEFAULTS.intrinsics            # fx, fy, cx, cy from camera_info's P (K where P is zero) or "k"
+    strict_frame_id: bool = DEFAULTS.strict_frame_id  # depth / image not in camera_info's frame: ignored (else used)
+
+    @classmethod
+    def from_config(cls, config: LifterConfig, **extra: Any) -> "PipelineConfig":
+        """The pipeline's part of a lifter configuration; `extra`: blocking, inline, log_period_s."""
+        return cls(**{name: getattr(config, name) for name in CONFIG_FIELDS}, **extra)
 
     def validate(self) -> None:
         """ValueError with a one-line reason for an unusable configuration."""
-        checks = [
-            (2 <= self.window <= 64, f"window={self.window} must be in 2..64"),
-            (1 <= self.stride <= self.window, f"stride={self.stride} must be in 1..window ({self.window})"),
-            (1 <= self.support_grid <= 128, f"support_grid={self.support_grid} must be in 1..128"),
-            (1 <= self.max_tracks <= 1 << 20, f"max_tracks={self.max_tracks} must be in 1..1048576"),
-            (1 <= self.max_pending <= 1024, f"max_pending={self.max_pending} must be in 1..1024"),
-            (1 <= self.queue_size <= 4096, f"queue_size={self.queue_size} must be in 1..4096"),
-            (0.0 <= self.sync_slop <= 1.0, f"sync_slop={self.sync_slop} must be in 0..1 seconds"),
-            (self.intrinsics in ma.INTRINSICS_SOURCES,
-             f"intrinsics='{self.intrinsics}' must be one of: {', '.join(ma.INTRINSICS_SOURCES)}"),
-        ]
-        for ok, why in checks:
-            if not ok:
-                raise ValueError(why)
+        DEFAULTS.replace(**{name: getattr(self, name) for name in CONFIG_FIELDS}).validate(CONFIG_FIELDS)
 
 
 @dataclass
 class CloseReport:
     flushed: int = 0          # frames output by the final flush
     pending_dropped: int = 0  # frames that were pending and not output (close(flush=False) or incomplete)
-
-
-# ------------------------------------------------------------------------------------ assembly
-
-@dataclass
-class _Work:
-    """One assembled frame on its way to the worker."""
-
-    stamp: int
-    arrival: float
-    frame_id: str
-    K: np.ndarray                   # (3, 3)
-    height: int
-    width: int
-    ids: np.ndarray                 # (N,) uint32
-    uv: np.ndarray                  # (N, 2) float32
-    vis: np.ndarray                 # (N,) bool
-    support: ma.TrackArrays | None  # (M,) ...
-    gray: np.ndarray | None         # (H, W) uint8
-    depth: np.ndarray | None        # (H, W) float32, NaN invalid
-
-
-def valid_uv(uv: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(N,) bool: finite u, v inside the image [-0.5, w-0.5] x [-0.5, h-0.5]."""
-    return inside_image(uv, height, width)
-
-
-class _Throttle:
-    """Log each reason at once, then at most every `period` seconds with the count in between."""
-
-    def __init__(self, log: Callable[[str, str], None], period: float) -> None:
-        self._log, self._period = log, period
-        self._last: dict[str, float] = {}
-        self._held: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def __call__(self, level: str, reason: str, text: str) -> None:
-        now = time.monotonic()
-        with self._lock:
-            last = self._last.get(reason)
-            if last is not None and now - last < self._period:
-                self._held[reason] = self._held.get(reason, 0) + 1
-                return
-            held = self._held.pop(reason, 0)
-            self._last[reason] = now
-        self._log(level, text + (f" ({held} more since the last report)" if held else ""))
-
-
-def _stderr_log(level: str, text: str) -> None:
-    import sys
-
-    print(f"[{level}] {text}", file=sys.stderr)
-
-
-def _safe_log(log: Callable[[str, str], None]) -> Callable[[str, str], None]:
-    """`log` that never raises: a failing logger must not take the worker or a callback down with it."""
-    def call(level: str, text: str) -> None:
-        try:
-            log(level, text)
-        except Exception as exc:  # noqa: BLE001
-            try:
-                _stderr_log(level, f"{text} (logger failed: {type(exc).__name__}: {exc})")
-            except Exception:  # noqa: BLE001
-                pass
-    return call
 
 
 class LifterPipeline:
@@ -171,7 +105,7 @@ class LifterPipeline:
 
     def __init__(self, lifter: Lifter, config: PipelineConfig,
                  on_output: Callable[[Any, str], None],
-                 log: Callable[[str, str], None] = _stderr_log,
+                 log: Callable[[str, str], None] = stderr_log,
                  lifter_factory: Callable[[], Lifter] | None = None,
                  expected_topics: Callable[[], Any] | None = None) -> None:
         config.validate()
@@ -179,15 +113,15 @@ class LifterPipeline:
         self.lifter = lifter
         self.lifter_factory = lifter_factory
         self.on_output = on_output
-        self._log = _safe_log(log)
-        self._warn = _Throttle(self._log, config.log_period_s)
+        self._log = safe_log(log)
+        self._warn = Throttle(self._log, config.log_period_s)
         self.counters = dg.PipelineCounters()
         self._sync = self._new_sync(expected_topics)
         self._sync_lock = threading.Lock()
         self._resolution: tuple[int, int] | None = None      # (height, width) fixed by the first frame
         self._res_candidate: tuple[int, int] | None = None
         self._res_streak = 0
-        self._queue: deque[_Work] = deque()
+        self._queue: deque[Work] = deque()
         self._cond = threading.Condition()
         self._closing = False
         self._closed = False
@@ -195,7 +129,7 @@ class LifterPipeline:
         self._busy = False
         self._stream_open = False                              # frames given to the lifter since its last flush
         self._lk = LKSupportTracker(config.support_grid, config.window, config.stride)
-        self._meta: dict[int, tuple[float, str]] = {}          # stamp -> (arrival, frame_id), frames inside the lifter
+        self._inside = 0                                       # frames given to the lifter and not output yet
         self._last_out: int | None = None
         self._support_source = "none"
         self._warned_fallback = False
@@ -308,10 +242,10 @@ class LifterPipeline:
                 return (intr, frame_id)
             if topic == "image":
                 if not self.config.use_image_support:
-                    return _Unused()
-                return _Framed(ma.image_to_gray(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
+                    return Unused()
+                return Framed(ma.image_to_gray(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
             if topic == "depth":
-                return _Framed(ma.depth_image_to_metres(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
+                return Framed(ma.depth_image_to_metres(msg, max_pixels=MAX_IMAGE_PIXELS), frame_id)
         except Exception as exc:  # noqa: BLE001 - every conversion error (cv2, numpy, ...) is a counted skip
             self._bad(topic, f"{topic}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}")
         return None
@@ -341,10 +275,10 @@ class LifterPipeline:
     def _confirmed_by_images(slot: Slot, hw: tuple[int, int]) -> bool:
         """The frame's depth or image has size `hw` (and none has another size)."""
         sizes = [a.data.shape[:2] for a in (slot.parts.get("depth"), slot.parts.get("image"))
-                 if isinstance(a, _Framed)]
+                 if isinstance(a, Framed)]
         return bool(sizes) and all(tuple(sz) == hw for sz in sizes)
 
-    def _assemble(self, slot: Slot) -> _Work | None:
+    def _assemble(self, slot: Slot) -> Work | None:
         intr, frame_id = slot.parts["camera_info"]
         self._camera.intrinsics(intr)
         h, w = int(intr.height), int(intr.width)
@@ -394,7 +328,7 @@ class LifterPipeline:
                        f"camera_info {w}x{h}, ignored")
             gray = None
         depth = self._registered(slot, "depth", frame_id)
-        if depth is not None and depth.shape != (h, w):
+        if depth is not None and depth_use(depth, h, w, other_size=False) is None:
             self.counters.skip(dg.SKIP_DEPTH_SIZE)
             self._warn("warn", dg.SKIP_DEPTH_SIZE, f"depth: {depth.shape[1]}x{depth.shape[0]} differs from "
                        f"camera_info {w}x{h}, ignored")
@@ -402,12 +336,12 @@ class LifterPipeline:
         for topic, used in (("support_tracks", support), ("image", gray), ("depth", depth)):
             if used is not None:
                 self.counters.used(topic)
-        return _Work(slot.stamp, slot.arrival, frame_id, intr.K, h, w, ids, uv, vis, support, gray, depth)
+        return Work(slot.stamp, slot.arrival, frame_id, intr.K, h, w, ids, uv, vis, support, gray, depth)
 
     def _registered(self, slot: Slot, topic: str, camera_frame: str) -> np.ndarray | None:
         """The image / depth array of a frame, None where absent or (strict_frame_id) in another frame (counted)."""
         part = slot.parts.get(topic)
-        if not isinstance(part, _Framed):
+        if not isinstance(part, Framed):
             return None
         if not same_frame(camera_frame, part.frame_id):
             reason = SKIP_FRAME_ID.format(topic=topic)
@@ -491,7 +425,7 @@ class LifterPipeline:
                 self.lifter = self.lifter_factory()
             self._lk.reset()
             self._last_out = None
-            self._meta.clear()
+            self._inside = 0
 
     def _reset_chain(self) -> None:
         self.lifter.reset_chain()
@@ -504,7 +438,9 @@ class LifterPipeline:
         except Exception as exc:  # noqa: BLE001
             self._log("error", f"reset_chain failed: {type(exc).__name__}: {exc}")
 
-    def _support_of(self, work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _support_of(self, work: Work) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """The frame's supporting tracks: support_tracks, else LK on the image (`use_image_support`),
+        else none: the lifter's query fallback (`seurat_ros.model.lifting.support.queries_as_support`)."""
         if work.support is not None:
             self._set_source("support_tracks")
             return work.support.ids, work.support.uv, work.support.vis
@@ -516,24 +452,22 @@ class LifterPipeline:
             self._warned_fallback = True
             self._log("warn", "neither support_tracks nor image: the query tracks serve as supporting tracks")
         self._set_source("query")
-        return work.ids, work.uv, work.vis
+        return None, None, None
 
     def _set_source(self, src: str) -> None:
         if src != self._support_source:
             self._support_source = src
             self.counters.set("support_source", src)
 
-    def _frame_input(self, work: _Work) -> Any:
-        from seurat_ros.model.lifting.streaming import FrameInput
-
+    def _frame_input(self, work: Work) -> Any:
         s_ids, s_uv, s_vis = self._support_of(work)
         return FrameInput(stamp_ns=work.stamp, K=work.K, height=work.height, width=work.width,
                           ids=work.ids, uv=work.uv, vis=work.vis, support_ids=s_ids, support_uv=s_uv,
-                          support_vis=s_vis, depth=work.depth)
+                          support_vis=s_vis, depth=work.depth, meta=FrameMeta(work.arrival, work.frame_id))
 
-    def _process(self, work: _Work) -> None:
+    def _process(self, work: Work) -> None:
         fi = self._frame_input(work)
-        self._meta[work.stamp] = (work.arrival, work.frame_id)
+        self._inside += 1
         t0 = time.perf_counter()
         outs = self.lifter.push(fi)
         if outs:
@@ -543,7 +477,9 @@ class LifterPipeline:
     def _emit(self, outs: list) -> None:
         for out in outs:
             stamp = int(out.stamp_ns)
-            arrival, frame_id = self._meta.pop(stamp, (None, ""))
+            self._inside = max(0, self._inside - 1)
+            meta = out.meta if isinstance(out.meta, FrameMeta) else FrameMeta(None, "")
+            arrival, frame_id = meta.arrival, meta.frame_id
             if self._last_out is not None and stamp <= self._last_out:
                 self.counters.skip("output_out_of_order")
                 continue
@@ -557,10 +493,6 @@ class LifterPipeline:
             self.counters.add("frames_out")
             if arrival is not None:
                 self.counters.io_latency((time.monotonic() - arrival) * 1e3)
-        # frames the lifter will never output (dropped inside a reset chain) must not pile up
-        if len(self._meta) > 4 * (self.config.window + self.config.queue_size):
-            for s in sorted(self._meta)[: len(self._meta) - 2 * self.config.window]:
-                self._meta.pop(s, None)
 
     # ------------------------------------------------------------------------------ lifecycle
     def reconfigure(self, **changes: Any) -> None:
@@ -630,16 +562,12 @@ class LifterPipeline:
             before = self.counters.snapshot().frames_out
             self._emit(outs)
             report.flushed = self.counters.snapshot().frames_out - before
-        report.pending_dropped += len(self._meta)
-        self._meta.clear()
+        report.pending_dropped += self._inside
+        self._inside = 0
         with self._cond:
             self._closed = True
             self._cond.notify_all()
         return report
-
-
-class _Unused:
-    """Marker payload: the topic arrived but is not used (image with use_image_support off)."""
 
 
 class _Marker:
@@ -651,10 +579,3 @@ class _Marker:
 
 _RESTART = _Marker("a stream restart")     # stamps went back (a looping bag, a restarted camera)
 _END = _Marker("an end of stream")         # no input for flush_after seconds
-
-
-class _Framed(NamedTuple):
-    """Payload of `image` / `depth`: the array and the message's frame_id (checked against camera_info's)."""
-
-    data: np.ndarray
-    frame_id: str

@@ -11,7 +11,8 @@ import pytest
 import seurat_ros.msg_adapters as ma
 from seurat_ros import diagnostics as dg
 from seurat_ros.lk_support import LKSupportTracker, grid_seeds, lk_forward_backward
-from seurat_ros.pipeline import FrameSync, PipelineConfig
+from seurat_ros.pipeline import PipelineConfig
+from seurat_ros.sync import FrameSync
 
 try:
     import torch
@@ -57,7 +58,7 @@ def test_sync_out_of_order_and_duplicates_are_reported():
 
 
 def test_sync_repeated_old_stamp_is_not_a_restart_but_an_advancing_one_is():
-    from seurat_ros.pipeline import RESTART_AFTER
+    from seurat_ros.sync import RESTART_AFTER
 
     s = FrameSync(max_pending=4)
     for t in range(10, 30):

@@ -8,7 +8,8 @@ Topics are relative (camera_info, tracks, support_tracks, image, depth -> depth_
 debug_image): `namespace` places the node beside the camera, and each topic argument remaps one
 of them (relative names resolve inside the namespace, absolute ones do not). Parameters come from
 `params_file` (default: the package's config/lifter.yaml, the node's defaults), then from the
-parameter arguments that are given (not empty), which win. `fastdds_profile` is the Fast DDS profile the node runs with (default:
+parameter arguments that are given (not empty), which win; their descriptions and types are the
+node's own (`seurat_ros.config`, the one specification of the parameters). `fastdds_profile` is the Fast DDS profile the node runs with (default:
 the package's config/fastdds_large_data.xml for image-sized messages; empty: the environment's);
 the camera driver needs it too (README, "Large images over DDS").
 """
@@ -18,23 +19,12 @@ from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
-#: node parameters settable from the command line: name -> description. Empty (the default): the
-#: value of `params_file` (whose defaults are the node's)
-ARGS = {
-    "window": "frames per sliding window (8)",
-    "stride": "frames between window starts (4)",
-    "support_grid": "supporting grid size (16: 16 x 16 tracks; the paper uses 24)",
-    "iterations": "refinement iterations at inference (1; 0: the checkpoint's own)",
-    "device": "cpu or cuda",
-    "precision": "auto, fp32, bf16 or bf16_weights",
-    "symmetric": "average each window with its time-reversed run (2x model time): true or false",
-    "checkpoint": "model checkpoint (the shipped weights where the params file has none)",
-    "metric": "causal or none",
-    "qos_reliability": "best_effort or reliable",
-    "points_filter": "tracks in `points`: all (with a depth estimate) or visible",
-    "intrinsics": "fx, fy, cx, cy from camera_info's p (rectified) or k",
-    "depth_source": "kind of the depth topic: mono (monocular network) or camera (depth camera)",
-}
+from seurat_ros.config import PARAMS
+
+#: node parameters settable from the command line (their descriptions, defaults and types are the
+#: node's: seurat_ros.config). Empty (the default): the value of `params_file` (whose defaults are the node's)
+ARGS = ("window", "stride", "support_grid", "iterations", "device", "precision", "symmetric", "checkpoint", "metric",
+        "qos_reliability", "points_filter", "intrinsics", "depth_source")
 #: the node's topics, each a launch argument that remaps it (default: the name itself)
 TOPICS = ("camera_info", "tracks", "support_tracks", "image", "depth", "depth_ratios", "points", "debug_image")
 #: other launch arguments: name -> (default, description)
@@ -46,12 +36,19 @@ OTHER = {
                                    "config/fastdds_large_data.xml; empty: leave the environment as it is)"),
     "log_level": ("info", "debug, info, warn or error"),
 }
-TYPES = {"window": int, "stride": int, "support_grid": int, "iterations": int, "symmetric": bool, "use_sim_time": bool}
+
+
+def _description(name: str) -> str:
+    """The node's description of parameter `name`, with its choices or range and its default."""
+    p = PARAMS[name]
+    default = str(p.default).lower() if p.type is bool else p.default
+    bounds = p.bounds_text()
+    return f"{p.text}" + (f" {bounds}" if bounds else "") + (f" (node default: {default})" if default != "" else "")
 
 
 def _value(name: str, text: str):
     """A launch argument's text as the parameter's type (bool from true/false, as ros2 param does)."""
-    kind = TYPES.get(name, str)
+    kind = PARAMS[name].type if name in PARAMS else (bool if name == "use_sim_time" else str)
     if kind is bool:
         if text.lower() not in ("true", "false"):
             raise ValueError(f"launch argument {name}:={text} must be true or false")
@@ -85,7 +82,7 @@ def _lifter(context, *_args, **_kwargs):
 
 
 def generate_launch_description() -> LaunchDescription:
-    declared = [DeclareLaunchArgument(name, default_value="", description=text) for name, text in ARGS.items()]
+    declared = [DeclareLaunchArgument(name, default_value="", description=_description(name)) for name in ARGS]
     declared += [DeclareLaunchArgument(name, default_value=value, description=text)
                  for name, (value, text) in OTHER.items()]
     declared += [DeclareLaunchArgument(topic, default_value=topic, description=f"remap of the node's `{topic}` topic")

@@ -12,6 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS
 from seurat_ros.model.lifting.fusion import FusionParams
 from seurat_ros.model.scene import Scene, Tracks
 from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
@@ -151,8 +152,8 @@ def make_method(checkpoint: str | Path | None = None, window: int = 8, stride: i
     return method
 
 
-#: the node's defaults (seurat_ros.node DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID)
-NODE_ITERATIONS, NODE_GRID = 1, 16
+#: the node's defaults (seurat_ros.config)
+NODE_ITERATIONS, NODE_GRID = DEFAULTS.iterations, DEFAULTS.support_grid
 #: bench rows of the node's configuration: {name: metric}. "seurat_node" is what the node
 #: publishes on /points (the causal fusion); "_offline" the paper's piecewise median over whole
 #: visible runs (Eq. 10); "_median" the median scale of the run so far (the earlier node's)

@@ -6,179 +6,77 @@ In (relative names): camera_info, tracks, support_tracks, image, depth.
 Out: depth_ratios, points (only while depth is received), debug_image (only while subscribed),
 /diagnostics at ~1 Hz (levels from a sliding window, `seurat_ros.diagnostics.DiagnosticsTask`).
 The model runs on the pipeline's worker thread; subscription callbacks only convert and queue.
-The parameters in DYNAMIC can be set while the node runs (validated).
+The parameters are those of `seurat_ros.config.LifterConfig` (declared from it, with its
+descriptions and ranges); its dynamic ones can be set while the node runs (validated).
 `flush_after` seconds without input: the frames still waiting are published (end of stream).
 SIGINT / SIGTERM: pending frames are flushed (or reported), then the node exits 0.
 Unknown parameters and malformed --ros-args stop it at start with a one-line error (exit 2).
 """
 from __future__ import annotations
 
-import dataclasses
 import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any, Sequence
+
+from seurat_ros.config import PARAMS, LifterConfig, Param, check_choice, check_value
+from seurat_ros.lifter_factory import LifterBuildError, LifterFactory
+from seurat_ros.lifter_factory import build_lifter as _build
 
 NODE_NAME = "lifter"
 EXIT_BAD_PARAMETER = 2
-#: refinement iterations at inference by default: the shipped model was trained with 4, and its
-#: first iteration alone is the most accurate on the bench (APD 45.9, against 44.9 / 43.9 / 42.9
-#: with 2 / 3 / 4; later iterations add small spurious depth changes on static and shaking
-#: cameras) at about a third of the model time (docs/perf.md, docs/bench.txt)
-DEFAULT_ITERATIONS = 1
-#: supporting grid side by default (grid x grid tracks). The paper uses 24 x 24; the shipped model
-#: was trained on grids drawn from 16..24, and 16 x 16 is as accurate on the bench (APD 46.5
-#: against 45.9 at 24 x 24, 1 iteration) at about two thirds of the model time and under half of
-#: the Lucas-Kanade time when the node tracks its own grid (docs/perf.md, docs/bench.txt)
-DEFAULT_SUPPORT_GRID = 16
-#: values of the `precision` parameter ("auto" and seurat_ros.model.lifting.predictor.WindowPredictor.PRECISIONS)
-PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
-#: values of `points_filter`: which tracks of a frame `points` carries
-POINTS_FILTERS = ("all", "visible")
+#: the node's parameters (seurat_ros.config.LifterConfig)
+NodeParams = LifterConfig
+#: parameters every node has, or that rclpy's QoS overrides use
+ALWAYS_ALLOWED = ("use_sim_time", "start_type_description_service")
+ALLOWED_PREFIXES = ("qos_overrides.",)
 
 
 class StartupError(Exception):
     """A one-line reason why the node cannot start (printed as `lifter: error: ...`)."""
 
 
-@dataclass(frozen=True)
-class NodeParams:
-    window: int
-    stride: int
-    support_grid: int
-    iterations: int
-    device: str
-    precision: str
-    symmetric: bool
-    threads: int
-    checkpoint: str
-    metric: str
-    depth_source: str
-    depth_noise: float
-    ratio_noise: float
-    qos_reliability: str
-    qos_depth: int
-    max_tracks: int
-    max_pending: int
-    queue_size: int
-    use_image_support: bool
-    diagnostics_period: float
-    sync_slop: float
-    flush_after: float
-    diagnostics_window: float
-    stale_after: float
-    intrinsics: str
-    strict_frame_id: bool
-    points_filter: str
-
-
-# name -> (default, description, (lo, hi) | choices | None)
-PARAMETERS: dict[str, tuple[Any, str, Any]] = {
-    "window": (8, "frames per sliding window (W)", (2, 64)),
-    "stride": (4, "frames between window starts (S), 1..window", (1, 64)),
-    "support_grid": (DEFAULT_SUPPORT_GRID, "supporting grid size (grid x grid tracks; the paper uses 24, 16 is as "
-                     "accurate with the shipped model and faster)", (1, 128)),
-    "iterations": (DEFAULT_ITERATIONS, "refinement iterations of the model at inference; 0: the checkpoint's own "
-                   "(the shipped model was trained with 4; 1 is the most accurate on the bench and ~3x faster)",
-                   (0, 16)),
-    "device": ("cpu", "torch device for the model", ("cpu", "cuda")),
-    "precision": ("auto", "model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else "
-                          "float32), fp32, bf16 (autocast) or bf16_weights", PRECISION_CHOICES),
-    "symmetric": (False, "also run every window time-reversed and average (more accurate on near-static "
-                         "cameras, twice the model time)", None),
-    "threads": (0, "torch CPU threads; 0: torch's default", (0, 256)),
-    "checkpoint": ("", "model checkpoint path; empty: the weights shipped in the package", None),
-    "metric": ("causal", "metric depth from `depth`: causal (the ratios fused frame by frame with the depth source), "
-                         "or none", ("causal", "none")),
-    "depth_source": ("mono", "kind of `depth`, picks the fusion's fitted noise levels: mono (a monocular depth "
-                             "network: scale flicker, smooth errors) or camera (a depth camera)", ("mono", "camera")),
-    "depth_noise": (0.0, "variance of a depth sample's log error after the frame's global scale; 0: the "
-                         "depth_source preset's", (0.0, 10.0)),
-    "ratio_noise": (0.0, "variance of one frame's log depth-ratio increment error; 0: the preset's", (0.0, 10.0)),
-    "qos_reliability": ("best_effort", "reliability of the input subscriptions (sensor-data QoS by default)",
-                        ("best_effort", "reliable")),
-    "qos_depth": (10, "history depth of the input subscriptions", (1, 1000)),
-    "max_tracks": (4096, "query tracks per frame; larger clouds are skipped", (1, 1 << 20)),
-    "max_pending": (8, "incomplete frames held while waiting for their messages", (1, 1024)),
-    "queue_size": (16, "frames queued for the model; beyond, the oldest are dropped", (1, 4096)),
-    "use_image_support": (True, "track a supporting grid on `image` when `support_tracks` is not published", None),
-    "diagnostics_period": (1.0, "seconds between /diagnostics messages", (0.05, 60.0)),
-    "sync_slop": (0.0, "seconds within which `depth` and `image` are matched to a frame's stamp (0: exact)",
-                  (0.0, 1.0)),
-    "flush_after": (1.0, "seconds without input after which the frames still waiting are published (the "
-                         "stream ends there; the next frame starts a new chain); 0: never", (0.0, 3600.0)),
-    "diagnostics_window": (5.0, "seconds of the sliding window that /diagnostics levels and rates come from",
-                           (0.5, 600.0)),
-    "stale_after": (3.0, "/diagnostics is ERROR when input stops for this many seconds once it has started",
-                    (0.1, 3600.0)),
-    "intrinsics": ("p", "fx, fy, cx, cy from camera_info's p (rectified images, the ROS convention; k where p is "
-                        "all zero) or k", ("p", "k")),
-    "strict_frame_id": (True, "ignore a depth or image whose frame_id differs from camera_info's (counted); false: "
-                              "count and warn but use it", None),
-    "points_filter": ("all", "tracks in `points`: all (every track with a metric depth estimate) or visible (those "
-                             "that are also visible at the frame)", POINTS_FILTERS),
-}
-#: parameters every node has, or that rclpy's QoS overrides use
-ALWAYS_ALLOWED = ("use_sim_time", "start_type_description_service")
-ALLOWED_PREFIXES = ("qos_overrides.",)
-#: parameters that can be changed while the node runs (validated like at start-up); the others
-#: fix the model, the windows, the QoS or the synchroniser and are read-only
-DYNAMIC = ("max_tracks", "queue_size", "symmetric", "diagnostics_period", "strict_frame_id", "points_filter")
-
-
-def _descriptor(name: str, default: Any, text: str, spec: Any) -> Any:
+def _descriptor(p: Param) -> Any:
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 
-    d = ParameterDescriptor(name=name, description=text, read_only=name not in DYNAMIC)
-    if isinstance(default, bool):
-        return d
-    if isinstance(default, int) and spec is not None:
-        d.integer_range = [IntegerRange(from_value=int(spec[0]), to_value=int(spec[1]), step=1)]
-    elif isinstance(default, float) and spec is not None:
-        d.floating_point_range = [FloatingPointRange(from_value=float(spec[0]), to_value=float(spec[1]), step=0.0)]
-    elif isinstance(default, str) and spec is not None:
-        d.additional_constraints = "one of: " + ", ".join(spec)
+    d = ParameterDescriptor(name=p.name, description=p.text, read_only=not p.dynamic)
+    if p.type is int and p.range is not None:
+        d.integer_range = [IntegerRange(from_value=int(p.range[0]), to_value=int(p.range[1]), step=1)]
+    elif p.type is float and p.range is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(p.range[0]), to_value=float(p.range[1]),
+                                                     step=0.0)]
+    elif p.type is str and p.choices is not None:
+        d.additional_constraints = "one of: " + ", ".join(p.choices)
     return d
-
-
-def check_choice(name: str, value: Any) -> str | None:
-    """A one-line reason why `value` is not one of the choices of string parameter `name`, or None."""
-    default, _text, spec = PARAMETERS[name]
-    if isinstance(default, str) and isinstance(spec, tuple) and value not in spec:
-        return f"parameter '{name}'='{value}' must be one of: {', '.join(spec)}"
-    return None
 
 
 def declare_parameters(node: Any) -> NodeParams:
     """Declare every parameter (descriptions, ranges) and read them; StartupError on a bad value."""
-    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-
     import difflib
 
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
     from rclpy.parameter import Parameter
 
     overrides = getattr(node, "_parameter_overrides", {})
     for name in sorted(overrides):
-        if name in PARAMETERS or name in ALWAYS_ALLOWED or name.startswith(ALLOWED_PREFIXES):
+        if name in PARAMS or name in ALWAYS_ALLOWED or name.startswith(ALLOWED_PREFIXES):
             continue
-        near = difflib.get_close_matches(name, list(PARAMETERS), n=1)
+        near = difflib.get_close_matches(name, list(PARAMS), n=1)
         raise StartupError(f"unknown parameter '{name}'" + (f" (did you mean '{near[0]}'?)" if near else
-                                                            f" (known: {', '.join(PARAMETERS)})"))
+                                                            f" (known: {', '.join(PARAMS)})"))
     values: dict[str, Any] = {}
-    for name, (default, text, spec) in PARAMETERS.items():
+    for name, p in PARAMS.items():
         given = overrides.get(name)
-        if isinstance(default, float) and given is not None and type(given.value) is int:
+        if p.type is float and given is not None and type(given.value) is int:
             overrides[name] = Parameter(name, value=float(given.value))  # `:=2` for a float parameter
         try:
-            p = node.declare_parameter(name, default, _descriptor(name, default, text, spec))
+            v = node.declare_parameter(name, p.default, _descriptor(p)).value
         except InvalidParameterTypeException as exc:
-            raise StartupError(f"parameter '{name}' must be of type {type(default).__name__} ({exc})") from None
+            raise StartupError(f"parameter '{name}' must be of type {p.type.__name__} ({exc})") from None
         except InvalidParameterValueException:
-            raise StartupError(f"parameter '{name}' is out of range {spec[0]}..{spec[1]}") from None
-        v = p.value
-        if isinstance(default, float) and isinstance(v, int):
+            raise StartupError(f"parameter '{name}' is out of range {p.range[0]}..{p.range[1]}") from None
+        if p.type is float and isinstance(v, int):
             v = float(v)
         why = check_choice(name, v)
         if why:
@@ -199,63 +97,19 @@ def _qos(params: NodeParams) -> Any:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=params.qos_depth, reliability=ReliabilityPolicy.RELIABLE)
 
 
-def fusion_params(depth_source: str, depth_noise: float = 0.0, ratio_noise: float = 0.0) -> Any:
-    """The causal fusion's noise levels: the fitted preset of `depth_source` with the overrides
-    that are > 0 (shared by the node and `seurat replay`)."""
-    from seurat_ros.model.lifting.fusion import FusionParams
-
-    return FusionParams.preset(depth_source, depth_noise=depth_noise, ratio_noise=ratio_noise)
-
-
-class LifterFactory:
-    """Makes StreamingLifters (a fresh one when the stream restarts) around one shared WindowPredictor."""
-
-    def __init__(self, predictor: Any, params: NodeParams, checkpoint: str, fusion: Any = None) -> None:
-        self.predictor = predictor
-        self.params = params
-        self.checkpoint = checkpoint  # the file the weights came from
-        self.fusion = fusion          # the causal fusion's noise levels (seurat_ros.model.lifting.fusion.FusionParams)
-
-    def __call__(self) -> Any:
-        from seurat_ros.model.lifting.streaming import StreamingLifter
-
-        p = self.params
-        return StreamingLifter(self.predictor, window=p.window, stride=p.stride, grid=p.support_grid, metric=p.metric,
-                               fusion=self.fusion)
-
-
 def build_lifter(params: NodeParams) -> LifterFactory:
     """A factory of StreamingLifters sharing the checkpoint's WindowPredictor (a fresh one when the
-    stream restarts); StartupError with a one-line reason."""
+    stream restarts; `seurat_ros.lifter_factory`); StartupError with a one-line reason."""
     try:
-        from seurat_ros.model.shipped import default_weights
-        from seurat_ros.model.lifting.predictor import WindowPredictor, resolve_precision
-    except ImportError as exc:
-        raise StartupError(f"the model is not available in this build ({exc})") from None
-    import torch
-
-    if params.threads > 0:
-        torch.set_num_threads(params.threads)
-    if params.device == "cuda":
-        if not torch.cuda.is_available():
-            raise StartupError("device 'cuda' requested but torch sees no CUDA device")
-    checkpoint = params.checkpoint or str(default_weights())
-    try:
-        predictor = WindowPredictor.from_checkpoint(checkpoint, device=params.device,
-                                                    precision=resolve_precision(params.precision, params.device),
-                                                    symmetric=params.symmetric, iters=params.iterations or None)
-    except FileNotFoundError as exc:
-        where = exc.filename or (str(exc).split(": ", 1)[-1] if str(exc) else params.checkpoint)
-        raise StartupError(f"checkpoint not found: {where}") from None
-    except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
-        raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
-    try:
-        fusion = fusion_params(params.depth_source, params.depth_noise, params.ratio_noise)
-    except (ValueError, OSError) as exc:
-        raise StartupError(f"fusion parameters: {exc}") from None
-    make = LifterFactory(predictor, params, checkpoint, fusion)
-    make()  # parameters the lifter rejects fail here, at start-up
-    return make
+        return _build(params)
+    except LifterBuildError as exc:
+        if exc.kind == "no_cuda":
+            raise StartupError("device 'cuda' requested but torch sees no CUDA device") from None
+        if exc.kind == "checkpoint_missing":
+            raise StartupError(f"checkpoint not found: {exc.path}") from None
+        if exc.kind == "checkpoint_bad":
+            raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {exc}") from None
+        raise StartupError(str(exc)) from None
 
 
 class LifterNode:
@@ -280,11 +134,7 @@ class LifterNode:
         self._images = ImageCache(params.window + params.queue_size + params.max_pending)
         from seurat_ros.diagnostics import DiagnosticsTask
 
-        cfg = PipelineConfig(window=params.window, stride=params.stride, support_grid=params.support_grid,
-                             max_tracks=params.max_tracks, max_pending=params.max_pending,
-                             queue_size=params.queue_size, use_image_support=params.use_image_support,
-                             blocking=False, sync_slop=params.sync_slop, intrinsics=params.intrinsics,
-                             strict_frame_id=params.strict_frame_id)
+        cfg = PipelineConfig.from_config(params, blocking=False)
         self.pipeline = LifterPipeline(make_lifter(), cfg, self._on_output, self._log, lifter_factory=make_lifter,
                                        expected_topics=self._published_topics)
         self.health = DiagnosticsTask(params.diagnostics_window, params.stale_after)
@@ -388,18 +238,18 @@ class LifterNode:
 
         changes: dict[str, Any] = {}
         for p in parameters:
-            if p.name not in PARAMETERS:
+            spec = PARAMS.get(p.name)
+            if spec is None:
                 continue
-            if p.name not in DYNAMIC:
+            if not spec.dynamic:
                 return SetParametersResult(successful=False, reason=f"parameter '{p.name}' is read-only")
             v = p.value
-            default = PARAMETERS[p.name][0]
-            if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+            if spec.type is float and isinstance(v, int) and not isinstance(v, bool):
                 v = float(v)
-            if type(v) is not type(default):
+            if type(v) is not spec.type:
                 return SetParametersResult(successful=False,
-                                           reason=f"parameter '{p.name}' must be of type {type(default).__name__}")
-            why = check_choice(p.name, v)
+                                           reason=f"parameter '{p.name}' must be of type {spec.type.__name__}")
+            why = check_choice(p.name, v) or check_value(p.name, v)
             if why:
                 return SetParametersResult(successful=False, reason=why)
             changes[p.name] = v
@@ -419,7 +269,7 @@ class LifterNode:
             self._make_lifter.predictor.symmetric = bool(changes["symmetric"])
         if "diagnostics_period" in changes:
             self.timer.timer_period_ns = int(round(changes["diagnostics_period"] * 1e9))
-        self.params = dataclasses.replace(self.params, **changes)
+        self.params = self.params.replace(**changes)
         self._log("info", "parameters set: " + ", ".join(f"{k}={v}" for k, v in changes.items()))
 
     def publish_diagnostics(self) -> None:

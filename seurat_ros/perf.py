@@ -32,8 +32,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS, PARAMS
 from seurat_ros.errors import SeuratError
-from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
 SECTIONS: tuple[str, ...] = ("latency", "flops", "speedups", "replay", "node", "memory")
 DTYPES: tuple[str, ...] = ("float32", "bfloat16")
@@ -51,8 +51,8 @@ class PerfOptions:
     dtypes: tuple[str, ...] = DTYPES
     predictors: tuple[str, ...] = PREDICTORS
     sections: tuple[str, ...] = SECTIONS
-    window: int = 8
-    grid: int = DEFAULT_SUPPORT_GRID  # the node's default
+    window: int = DEFAULTS.window
+    grid: int = DEFAULTS.support_grid  # the node's default
     paper_grid: int | None = 24       # the node's default configuration is also swept at this grid (None: not)
     iters: int | None = None          # None: the checkpoint's own
     repeats: int = 20                 # timed windows per configuration (after warm-up)
@@ -92,10 +92,12 @@ class PerfOptions:
             (all(s in SECTIONS for s in self.sections) and self.sections,
              f"--sections must be from {', '.join(SECTIONS)}"),
             (bool(variants(self)), "fast_pure needs --dtypes bfloat16"),
-            (2 <= self.window <= 64, "--window must be in 2..64"),
-            (1 <= self.grid <= 128 and (self.paper_grid is None or 1 <= self.paper_grid <= 128),
-             "--grid and --paper-grid must be in 1..128"),
-            (self.iters is None or 1 <= self.iters <= 16, "--iters must be in 1..16"),
+            (_within("window", self.window), "--window must be in {}..{}".format(*PARAMS["window"].range)),
+            (_within("support_grid", self.grid)
+             and (self.paper_grid is None or _within("support_grid", self.paper_grid)),
+             "--grid and --paper-grid must be in {}..{}".format(*PARAMS["support_grid"].range)),
+            (self.iters is None or _within("iterations", self.iters, 1), "--iters must be in 1..{}".format(
+                PARAMS["iterations"].range[1])),
             (1 <= self.repeats <= 10000 and 0 <= self.warmup <= 1000, "--repeats >= 1 and --warmup >= 0"),
             (1 <= self.threads <= 256, "--threads must be in 1..256"),
             (1 <= self.chunk <= MAX_QUERIES, f"--chunk must be in 1..{MAX_QUERIES}"),
@@ -111,6 +113,12 @@ class PerfOptions:
         for ok, why in checks:
             if not ok:
                 raise SeuratError(why)
+
+
+def _within(name: str, value: int, lo: int | None = None) -> bool:
+    """`value` is in the range of the node's parameter `name` (from `lo` when given)."""
+    low, high = PARAMS[name].range
+    return (low if lo is None else lo) <= value <= high
 
 
 def variants(opt: "PerfOptions") -> list[tuple[str, str]]:
@@ -656,8 +664,13 @@ def replay_once(bag: Path, out: Path, make_lifter: Callable[[], Any], use_suppor
             "support_source": s["support_source"], "skipped": s["skipped"]}
 
 
+def _lifter_config(opt: PerfOptions, metric: str) -> Any:
+    """The node's configuration with perf's window (stride: half of it), grid and `metric`."""
+    return DEFAULTS.replace(window=opt.window, stride=max(1, opt.window // 2), support_grid=opt.grid, metric=metric)
+
+
 def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: Any = None) -> dict[str, Any]:
-    from seurat_ros.model.lifting.streaming import StreamingLifter
+    from seurat_ros.lifter_factory import LifterFactory
 
     bag = make_synth_bag(workdir / "replay_in", opt.replay_frames, opt.replay_queries, opt.image_size, images=True)
     rows = []
@@ -666,11 +679,7 @@ def replay_section(mut: ModelUnderTest, opt: PerfOptions, workdir: Path, bar: An
     lk = node if node in variants(opt) else runs[-1][2:]
     runs.append(("image (LK)", False, *lk))                      # LK with the node's default precision
     for i, (source, use_support, kind, dtype) in enumerate(runs):
-        pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
-
-        def make(pred: Any = pred) -> Any:
-            return StreamingLifter(pred, window=opt.window, stride=max(1, opt.window // 2), grid=opt.grid,
-                                   metric="causal")
+        make = LifterFactory(make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk), _lifter_config(opt, "causal"))
         r = replay_once(bag, workdir / f"replay_out_{i}", make, use_support, opt.window, opt.grid)
         rows.append({"input": source, "predictor": kind, "dtype": dtype, "queries": opt.replay_queries, **r})
         if bar is not None:
@@ -832,16 +841,15 @@ def memory_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> di
     """Feed a `LifterPipeline` (blocking, support from support_tracks, fast bfloat16 predictor)
     a looped synthetic stream of `mem_frames` frames; RSS at frame `mem_first` and at the end."""
     from seurat_ros.model.synth import SceneConfig, make_scene
-    from seurat_ros.model.lifting.streaming import StreamingLifter
-
     import seurat_ros.msg_adapters as ma
+    from seurat_ros.lifter_factory import LifterFactory
     from seurat_ros.pipeline import LifterPipeline, PipelineConfig
 
     scene = make_scene(9, SceneConfig(num_frames=120, num_queries=opt.mem_queries, height=opt.image_size,
                                       width=opt.image_size, render=False))
     kind, dtype = variants(opt)[-1]
     pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
-    lifter = StreamingLifter(pred, window=opt.window, stride=max(1, opt.window // 2), grid=opt.grid, metric="none")
+    lifter = LifterFactory(pred, _lifter_config(opt, "none"))()
     outputs = [0]
 
     def on_output(_out: Any, _fid: str) -> None:

@@ -176,10 +176,10 @@ def _launch_tables() -> dict[str, object]:
 def test_launch_arguments_match_the_node():
     """The launch file cannot run here (no launch / launch_ros wheels on PyPI); what it passes is checked
     against the node (its parameters and topics) and, in test_node_params.py, given to the real node."""
-    from seurat_ros.node import PARAMETERS
+    from seurat_ros.config import PARAMS
 
     t = _launch_tables()
-    assert set(t["ARGS"]) <= set(PARAMETERS)                       # every parameter argument is a node parameter
+    assert set(t["ARGS"]) <= set(PARAMS)                          # every parameter argument is a node parameter
     assert {"window", "stride", "device", "checkpoint", "points_filter"} <= set(t["ARGS"])
     assert set(t["TOPICS"]) == {"camera_info", "tracks", "support_tracks", "image", "depth", "depth_ratios",
                                 "points", "debug_image"}
@@ -191,10 +191,10 @@ def test_launch_arguments_match_the_node():
 def test_params_file_holds_every_parameter_at_its_default():
     import yaml
 
-    from seurat_ros.node import PARAMETERS
+    from seurat_ros.config import PARAMS
 
     doc = yaml.safe_load((ROOT / "config" / "lifter.yaml").read_text())
     values = doc["/**"]["ros__parameters"]
-    assert set(values) == set(PARAMETERS)
+    assert set(values) == set(PARAMS)
     for name, v in values.items():
-        assert v == PARAMETERS[name][0] and type(v) is type(PARAMETERS[name][0]), name
+        assert v == PARAMS[name].default and type(v) is PARAMS[name].type, name

@@ -96,13 +96,14 @@ def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
     assert rc == 0, err
     got = rh.read_output_bag(out)["/depth_ratios"]
     scene = data["scene"]
-    # replay's defaults are the node's: precision "auto", DEFAULT_ITERATIONS refinement iterations,
-    # a DEFAULT_SUPPORT_GRID supporting grid
-    from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
+    # replay's defaults are the node's (seurat_ros.config): precision "auto", 1 refinement iteration,
+    # a 16 x 16 supporting grid
+    from seurat_ros.config import DEFAULTS
 
+    assert (DEFAULTS.precision, DEFAULTS.iterations, DEFAULTS.support_grid) == ("auto", 1, 16)
     predictor = WindowPredictor.from_checkpoint(str(data["ckpt"]), precision=resolve_precision("auto"),
-                                                iters=DEFAULT_ITERATIONS)
-    lifter = StreamingLifter(predictor, 8, 4, DEFAULT_SUPPORT_GRID, "causal")
+                                                iters=DEFAULTS.iterations)
+    lifter = StreamingLifter(predictor, 8, 4, DEFAULTS.support_grid, "causal")
     direct = []
     for t in range(scene.num_frames):
         msgs = dict(rh.scene_frame_messages(ma.ROSBAGS, scene, t))

@@ -18,10 +18,12 @@ import time
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS
 from seurat_ros.model.lifting.fusion import FUSION_FILE, FitSample, fit_fusion_params, tune_fusion_params, write_presets
 
-#: the node's configuration (seurat_ros.node defaults)
-NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = 1, 16, 8, 4
+#: the node's configuration (seurat_ros.config defaults)
+NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = (DEFAULTS.iterations, DEFAULTS.support_grid, DEFAULTS.window,
+                                                        DEFAULTS.stride)
 
 
 def scene_fit_samples(scene, ratio: np.ndarray, kinds) -> dict[str, FitSample]:

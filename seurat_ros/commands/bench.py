@@ -318,13 +318,13 @@ def static_drift_rows(args: argparse.Namespace) -> dict:
     from seurat_ros.model.shipped import default_weights
     from seurat_ros.model.lifting.predictor import WindowPredictor
     from seurat_ros.drift import synthetic_static_drift
-    from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
+    from seurat_ros.config import DEFAULTS
 
     ck = args.checkpoint or str(default_weights())
     rows = {}
     for sym in (False, True):
-        p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULT_ITERATIONS, symmetric=sym)
-        fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULT_SUPPORT_GRID)["ratio"]  # noqa: E731
+        p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations, symmetric=sym)
+        fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULTS.support_grid)["ratio"]  # noqa: E731
         rows["seurat_node" + ("_symmetric" if sym else "")] = synthetic_static_drift(fn, args.static_drift,
                                                                                    progress=not args.no_progress)
     return rows

@@ -11,7 +11,12 @@ import os
 from pathlib import Path
 
 from seurat_ros.errors import SeuratError
-from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID
+from seurat_ros import config as C
+
+
+#: perf's names of the node's parameters: option and attribute
+PERF_FLAGS = {"support_grid": "--grid", "iterations": "--iters"}
+PERF_DESTS = {"support_grid": "grid", "iterations": "iters"}
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -44,15 +49,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--repeats", type=int, default=None, help="timed windows per configuration (default 20; quick 3)")
     p.add_argument("--warmup", type=int, default=None, help="untimed windows first (default 3; quick 1)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
-    p.add_argument("--window", type=int, default=8, help="window length W (default 8)")
-    p.add_argument("--grid", type=int, default=DEFAULT_SUPPORT_GRID,
-                   help=f"supporting grid size (default {DEFAULT_SUPPORT_GRID}, the node's default)")
+    # the lifter's options, from the node's parameters (seurat_ros.config): --window, --grid
+    # (support_grid), --iters (iterations, every one measured; 0: the checkpoint's own)
+    C.add_arguments(p, ("window", "support_grid", "iterations"), flags=PERF_FLAGS, dests=PERF_DESTS)
     p.add_argument("--paper-grid", type=int, default=24,
                    help="the latency sweep of the node's default configuration runs again at this grid (default 24, "
                         "the paper's; 0: not)")
-    p.add_argument("--iters", type=int, default=DEFAULT_ITERATIONS,
-                   help=f"refinement iterations, every one measured (default {DEFAULT_ITERATIONS}, the node's default; "
-                        "0: the checkpoint's own)")
     p.add_argument("--chunk", type=int, default=4096, help="query chunk of the fast predictor (default 4096)")
     p.add_argument("--matmul-size", type=int, default=None, help="side of the ceiling matmul (default 4096; quick 2048)")
     p.add_argument("--replay-frames", type=int, default=None, help="frames of the replay bag (default 120; quick 32)")

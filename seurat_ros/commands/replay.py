@@ -15,8 +15,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+from seurat_ros import config as C
 from seurat_ros.errors import SeuratError
-from seurat_ros.node import DEFAULT_ITERATIONS, DEFAULT_SUPPORT_GRID, PRECISION_CHOICES
+
+#: the lifter's parameters (seurat_ros.config.LifterConfig) that are options of `seurat replay`
+#: (each `--<name>`, a boolean that is true by default `--no-<name>`; see `seurat_ros.config.add_arguments`)
+LIFTER_OPTIONS = ("window", "stride", "checkpoint", "device", "precision", "iterations", "symmetric", "support_grid",
+                  "metric", "depth_source", "depth_noise", "ratio_noise", "max_tracks", "sync_slop",
+                  "use_image_support", "intrinsics", "strict_frame_id", "threads")
+#: replay's `metric`: the node's and the lifter's others, for comparison
+REPLAY_METRICS = ("causal", "causal_median", "offline", "none")
 
 #: pipeline input -> (option, default bag topic, required)
 INPUTS: dict[str, tuple[str, str, bool]] = {
@@ -37,58 +45,35 @@ INPUT_TYPES: dict[str, str] = {"tracks": CLOUD, "camera_info": "sensor_msgs/msg/
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", metavar="IN", help="input bag (rosbag2 directory or .mcap file)")
     p.add_argument("output", metavar="OUT", help="output bag (OUT.mcap: single file; otherwise a rosbag2 directory)")
-    p.add_argument("--window", type=int, default=8, help="frames per sliding window (default 8)")
-    p.add_argument("--stride", type=int, default=4, help="frames between window starts (default 4)")
-    p.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped weights)")
-    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device (default cpu)")
-    p.add_argument("--precision", default="auto", choices=PRECISION_CHOICES,
-                   help="model arithmetic, as the node's `precision` parameter: auto (bfloat16 weights on a CPU "
-                        "with AMX/AVX512-BF16, else float32), fp32, bf16 (autocast), bf16_weights (default auto)")
-    p.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS,
-                   help="refinement iterations at inference, as the node's `iterations` parameter; 0: the "
-                        f"checkpoint's own (default {DEFAULT_ITERATIONS})")
-    p.add_argument("--symmetric", action="store_true",
-                   help="as the node's `symmetric` parameter: also run every window time-reversed and average "
-                        "(more accurate on near-static cameras, twice the model time)")
-    p.add_argument("--support-grid", type=int, default=DEFAULT_SUPPORT_GRID,
-                   help=f"supporting grid size, as the node's `support_grid` parameter (default {DEFAULT_SUPPORT_GRID})")
-    p.add_argument("--metric", default="causal", choices=("causal", "causal_median", "offline", "none"),
-                   help="metric depth from /depth: causal (the node's: ratios fused frame by frame with the depth "
-                        "source; default), causal_median (median scale of the run so far), offline (the paper's "
-                        "piecewise median over whole visible runs; holds every frame to the end) or none")
-    p.add_argument("--depth-source", default="mono", choices=("mono", "camera"),
-                   help="kind of /depth, as the node's `depth_source` parameter (default mono)")
-    p.add_argument("--depth-noise", type=float, default=0.0,
-                   help="as the node's `depth_noise` parameter (0: the --depth-source preset's)")
-    p.add_argument("--ratio-noise", type=float, default=0.0,
-                   help="as the node's `ratio_noise` parameter (0: the preset's)")
-    p.add_argument("--max-tracks", type=int, default=4096, help="query tracks per frame (default 4096)")
-    p.add_argument("--sync-slop", type=float, default=0.0, metavar="SECONDS",
-                   help="as the node's `sync_slop` parameter: depth and image are matched to a frame within "
-                        "this many seconds (default 0: exact stamps)")
-    p.add_argument("--no-image-support", action="store_true",
-                   help="do not track a supporting grid on the image when support tracks are absent")
-    p.add_argument("--intrinsics", default="p", choices=("p", "k"),
-                   help="fx, fy, cx, cy from camera_info's p (default; k where p is all zero) or k, "
-                        "as the node's `intrinsics` parameter")
-    p.add_argument("--no-strict-frame-id", action="store_true",
-                   help="use a depth / image whose frame_id differs from camera_info's (counted) instead of "
-                        "ignoring it, as the node's strict_frame_id:=false")
+    C.add_arguments(p, LIFTER_OPTIONS, choices={"metric": REPLAY_METRICS}, helps={
+        "checkpoint": "model checkpoint (default: the shipped weights)",
+        "metric": "metric depth from /depth: causal (the node's: ratios fused frame by frame with the depth source; "
+                  "default), causal_median (median scale of the run so far), offline (the paper's piecewise median "
+                  "over whole visible runs; holds every frame to the end) or none",
+        "threads": "torch CPU threads (default 0: torch's default; 1 is best on a busy machine)",
+    })
     for name, (opt, default, required) in INPUTS.items():
         p.add_argument(opt, default=default, metavar="NAME",
                        help=f"{'required' if required else 'optional'} input topic of `{name}` (default {default})")
-    p.add_argument("--threads", type=int, default=0,
-                   help="torch CPU threads (default 0: torch's default; 1 is best on a busy machine)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def lifter_config(args: argparse.Namespace) -> C.LifterConfig:
+    """The lifter's configuration of the options; SeuratError with a one-line reason when unusable."""
+    cfg = C.from_args(args, LIFTER_OPTIONS)
+    try:
+        cfg.validate([n for n in LIFTER_OPTIONS if n != "metric"])  # metric: argparse's REPLAY_METRICS
+    except ValueError as exc:
+        text = str(exc)
+        name = text.split("=")[0].split(" ")[0]
+        raise SeuratError(text.replace(f"{name}=", f"{C.flag_of(name)} ", 1) if name in C.PARAMS else text) from None
+    return cfg
 
 
 def _pipeline_config(args: argparse.Namespace) -> Any:
     from seurat_ros.pipeline import PipelineConfig
 
-    cfg = PipelineConfig(window=args.window, stride=args.stride, support_grid=args.support_grid,
-                         max_tracks=args.max_tracks, use_image_support=not args.no_image_support, blocking=True,
-                         inline=True, sync_slop=float(getattr(args, "sync_slop", 0.0)), intrinsics=args.intrinsics,
-                         strict_frame_id=not args.no_strict_frame_id)
+    cfg = PipelineConfig.from_config(lifter_config(args), blocking=True, inline=True)
     try:
         cfg.validate()
     except ValueError as exc:
@@ -96,60 +81,23 @@ def _pipeline_config(args: argparse.Namespace) -> Any:
     return cfg
 
 
-def set_threads(n: int) -> None:
-    """torch intra-op CPU threads (0: leave torch's default)."""
-    if n < 0:
-        raise SeuratError(f"--threads {n} must be >= 0")
-    if n:
-        import torch
-
-        torch.set_num_threads(int(n))
-
-
 def build_lifter(args: argparse.Namespace) -> Any:
-    """A factory of StreamingLifters for the options (sharing one predictor); SeuratError with a
-    one-line reason when unusable."""
-    from seurat_ros.model.lifting.predictor import WindowPredictor, resolve_precision
-    from seurat_ros.model.lifting.streaming import StreamingLifter
+    """A factory of StreamingLifters for the options (sharing one predictor; `seurat_ros.lifter_factory`);
+    SeuratError with a one-line reason when unusable."""
+    from seurat_ros.lifter_factory import LifterBuildError
+    from seurat_ros.lifter_factory import build_lifter as build
 
-    set_threads(getattr(args, "threads", 0))
-    if args.device == "cuda":
-        import torch
-
-        if not torch.cuda.is_available():
-            raise SeuratError("--device cuda: torch sees no CUDA device")
-    iterations = int(getattr(args, "iterations", DEFAULT_ITERATIONS))
-    if not 0 <= iterations <= 16:
-        raise SeuratError(f"--iterations {iterations} must be in 0..16")
-    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
-        raise SeuratError(f"checkpoint {args.checkpoint}: no such file")
+    cfg = lifter_config(args)
     try:
-        predictor = WindowPredictor.from_checkpoint(args.checkpoint, device=args.device,
-                                                    precision=resolve_precision(getattr(args, "precision", "auto"),
-                                                                                args.device),
-                                                    symmetric=bool(getattr(args, "symmetric", False)),
-                                                    iters=iterations or None)
-    except SeuratError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - an unusable checkpoint is a one-line error
-        raise SeuratError(f"cannot load checkpoint {args.checkpoint or '(shipped)'}: {type(exc).__name__}: {exc}") from None
-    from seurat_ros.node import fusion_params
-
-    try:
-        fusion = fusion_params(getattr(args, "depth_source", "mono"), getattr(args, "depth_noise", 0.0),
-                               getattr(args, "ratio_noise", 0.0))
-    except (ValueError, OSError) as exc:
-        raise SeuratError(f"fusion parameters: {exc}") from None
-
-    def make() -> Any:
-        return StreamingLifter(predictor, window=args.window, stride=args.stride, grid=args.support_grid,
-                               metric=args.metric, fusion=fusion)
-
-    try:
-        make()
-    except ValueError as exc:
+        return build(cfg)
+    except LifterBuildError as exc:
+        if exc.kind == "no_cuda":
+            raise SeuratError("--device cuda: torch sees no CUDA device") from None
+        if exc.kind == "checkpoint_missing":
+            raise SeuratError(f"checkpoint {exc.path}: no such file") from None
+        if exc.kind == "checkpoint_bad":
+            raise SeuratError(f"cannot load checkpoint {cfg.checkpoint or '(shipped)'}: {exc}") from None
         raise SeuratError(str(exc)) from None
-    return make
 
 
 def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[str, str], progress: bool = True,
@@ -279,7 +227,7 @@ def check_usable(summary: dict[str, Any], reader: Any, src: Path, topics: dict[s
         bag = topics.get(name)
         if bag is None or reader.topics[bag].count == 0:
             continue
-        if name == "image" and getattr(args, "no_image_support", False):
+        if name == "image" and not getattr(args, "use_image_support", True):
             continue
         if st.frames_with.get(name, 0) == 0:
             hint = " (stamps differ from the tracks'? see --sync-slop)" if f"unmatched_{name}" in st.skipped else ""

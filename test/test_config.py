@@ -286,3 +286,36 @@ def test_queries_serve_as_support_by_one_rule():
     uv = rng.uniform(5, 40, (12, 30, 2)).astype(np.float32)
     window_log_ratios(Spy(), uv, np.ones((12, 30), bool), np.ones((12, 30), bool), 48, 64, 8, 4, None, 4)
     assert seen and all(0 < m <= 16 for m in seen)
+
+
+def test_pipeline_hands_the_lifter_no_support_for_the_query_fallback_and_meta_for_the_output():
+    import ros_helpers as rh
+
+    import seurat_ros.msg_adapters as ma
+    from seurat_ros.frame_parts import FrameMeta
+    from seurat_ros.pipeline import LifterPipeline, PipelineConfig
+
+    class Spy:
+        def __init__(self):
+            self.frames = []
+
+        def push(self, frame):
+            self.frames.append(frame)
+            return []
+
+        def flush(self):
+            return []
+
+        def reset_chain(self):
+            pass
+
+    spy = Spy()
+    pipe = LifterPipeline(spy, PipelineConfig(blocking=True, inline=True), lambda *a: None, lambda *a: None)
+    scene = rh.small_scene(frames=4, render=False)
+    for t in range(4):
+        for topic, msg in rh.scene_frame_messages(ma.ROSBAGS, scene, t, support=False, depth=False):
+            pipe.on_message(topic, msg)
+    pipe.close()
+    assert len(spy.frames) == 4 and pipe.stats().support_source == "query"
+    assert all(f.support_ids is None and f.support_uv is None and f.support_vis is None for f in spy.frames)
+    assert all(isinstance(f.meta, FrameMeta) and f.meta.frame_id for f in spy.frames)

@@ -26,6 +26,7 @@ from typing import Callable
 
 import numpy as np
 
+from seurat_ros.model.geometry import sample_depth, unproject
 from seurat_ros.model.scene import Scene
 
 Method = Callable[[Scene], np.ndarray]
@@ -47,45 +48,13 @@ def register_method(name: str, fn: Method, *, replace: bool = True) -> Method:
 
 
 def lift(uv: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(T, N, 3) optical-frame points from pixels uv (T, N, 2) and depth z (T, N); NaN propagates."""
+    """(T, N, 3) optical-frame points from pixels uv (T, N, 2) and depth z (T, N); NaN propagates
+    (`seurat_ros.model.geometry.unproject` of matching shapes)."""
     uv = np.asarray(uv, dtype=np.float64)
     z = np.asarray(depth, dtype=np.float64)
-    K = np.asarray(K, dtype=np.float64)
     if uv.shape[:-1] != z.shape or uv.shape[-1] != 2:
         raise ValueError(f"uv {uv.shape} and depth {z.shape} do not match")
-    x = (uv[..., 0] - K[0, 2]) / K[0, 0] * z
-    y = (uv[..., 1] - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], axis=-1)
-
-
-def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear samples of `image` (H, W) at uv (N, 2) (OpenCV pixel centres).
-
-    Returns (values (N,) float64, valid (N,) bool). Positions inside the image span
-    [-0.5, W-0.5] x [-0.5, H-0.5] are clamped to the outermost pixel centres; outside, NaN, or
-    where a contributing pixel is not a finite positive depth, valid is False and the value NaN.
-    """
-    image = np.asarray(image)
-    H, W = image.shape
-    uv = np.asarray(uv, dtype=np.float64)
-    u, v = uv[:, 0], uv[:, 1]
-    with np.errstate(invalid="ignore"):
-        inside = np.isfinite(u) & np.isfinite(v) & (u >= -0.5) & (u <= W - 0.5) & (v >= -0.5) & (v <= H - 0.5)
-    uc = np.clip(np.where(inside, u, 0.0), 0.0, W - 1.0)
-    vc = np.clip(np.where(inside, v, 0.0), 0.0, H - 1.0)
-    u0 = np.minimum(np.floor(uc).astype(np.int64), max(W - 2, 0))
-    v0 = np.minimum(np.floor(vc).astype(np.int64), max(H - 2, 0))
-    u1 = np.minimum(u0 + 1, W - 1)
-    v1 = np.minimum(v0 + 1, H - 1)
-    a, b = uc - u0, vc - v0
-    img = image.astype(np.float64)
-    c00, c01, c10, c11 = img[v0, u0], img[v0, u1], img[v1, u0], img[v1, u1]
-    val = (1 - b) * ((1 - a) * c00 + a * c01) + b * ((1 - a) * c10 + a * c11)
-    with np.errstate(invalid="ignore"):
-        good = np.isfinite(c00) & np.isfinite(c01) & np.isfinite(c10) & np.isfinite(c11)
-        good &= (c00 > 0) & (c01 > 0) & (c10 > 0) & (c11 > 0)
-    valid = inside & good
-    return np.where(valid, val, np.nan), valid
+    return unproject(uv, z, K)
 
 
 def track_start(scene: Scene) -> np.ndarray:
@@ -117,7 +86,7 @@ def sample_mono_tracks(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     d = np.full((T, N), np.nan)
     ok = np.zeros((T, N), bool)
     for t in range(T):
-        vals, valid = sample_bilinear(md[t], scene.query.uv[t])
+        vals, valid = sample_depth(md[t], scene.query.uv[t], holes="strict")
         d[t], ok[t] = vals, valid & scene.query.vis[t] & scene.query.alive[t]
     return d, ok
 

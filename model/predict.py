@@ -12,25 +12,15 @@ from typing import Iterator
 
 import numpy as np
 
+from seurat_ros.model.geometry import frame_tracks
 from seurat_ros.model.lifting.fusion import FusionParams
-from seurat_ros.model.scene import Scene, Tracks
+from seurat_ros.model.scene import Scene
 from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
 from seurat_ros.model.lifting.predictor import Predictor, WindowPredictor, resolve_precision
 from seurat_ros.model.lifting.streaming import FrameInput, StreamingLifter
 
 #: the shipped weights (of a source checkout; `seurat_ros.model.shipped.default_weights()` also finds an install's)
 SEURAT_WEIGHTS = SOURCE_WEIGHTS
-
-
-def frame_tracks(tracks: Tracks, t: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(ids (n,), uv (n, 2) float32, vis (n,)) of the tracks alive at frame t with a finite
-    position inside [-0.5, W-0.5) x [-0.5, H-0.5) - the rule of the contract bag's /tracks."""
-    uv = tracks.uv[t]  # (N, 2)
-    with np.errstate(invalid="ignore"):
-        inside = (np.isfinite(uv).all(axis=1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5)
-                  & (uv[:, 1] >= -0.5) & (uv[:, 1] < height - 0.5))
-    keep = np.asarray(tracks.alive[t], dtype=bool) & inside
-    return tracks.ids[keep], uv[keep].astype(np.float32), np.asarray(tracks.vis[t], dtype=bool)[keep]
 
 
 def scene_frames(scene: Scene, with_depth: bool = True, with_support: bool = True) -> Iterator[FrameInput]:

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from seurat_ros.model import synth_world as world_parts
+from seurat_ros.model.geometry import inside_image, project_points
 from seurat_ros.model.scene import Scene, Tracks
 from seurat_ros.model.synth_geometry import (ROOM, World, first_hit, object_normals, object_points, occluded,
                                   occluded_frame_major, pixel_rays, project)
@@ -214,10 +215,6 @@ class TrueTracks:
     vis: np.ndarray      # (T, M) bool
 
 
-def _in_image(uv: np.ndarray, H: int, W: int) -> np.ndarray:
-    return ((uv[..., 0] >= -0.5) & (uv[..., 0] < W - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] < H - 0.5))
-
-
 def _true_tracks(world: World, obj: np.ndarray, q: np.ndarray, seed_frame: np.ndarray,
                  first_visible: bool) -> TrueTracks:
     """Project and depth-test points attached to surfaces, and decide where each track exists.
@@ -234,7 +231,7 @@ def _true_tracks(world: World, obj: np.ndarray, q: np.ndarray, seed_frame: np.nd
     t = np.arange(T)[:, None]
     from_frame = np.zeros(M, dtype=np.int64) if first_visible else seed_frame
     check = (xyz[..., 2] > NEAR_Z) & (t >= from_frame[None])
-    check &= _in_image(np.where(check[..., None], uv, -1e9), world.height, world.width)
+    check &= inside_image(np.where(check[..., None], uv, -1e9), world.height, world.width, far_edge=False)
     vis = check & ~occluded(world, X, check, own=obj, q=q)
     idx = np.arange(M)
     vis[seed_frame, idx] = xyz[seed_frame, idx, 2] > NEAR_Z             # the seed pixel itself
@@ -285,7 +282,7 @@ def _support_tracks(world: World, cfg: SceneConfig, rng: np.random.Generator) ->
         X, uv, xyz = X_all[t:], uv_all[t:], xyz_all[t:]                 # from the spawn on
         dead = np.cumsum(xyz[..., 2] <= NEAR_Z, axis=0) > 0
         alive = ~dead
-        check = alive & _in_image(np.where(alive[..., None], uv, -1e9), H, W)
+        check = alive & inside_image(np.where(alive[..., None], uv, -1e9), H, W, far_edge=False)
         check[0] = False
         vis = check & ~occluded_frame_major(world, np.arange(t, T), X, check, own=b_obj, q=b_q)
         vis[0] = alive[0]                                               # the seed pixel itself
@@ -321,10 +318,7 @@ def _project_from(world: World, X: np.ndarray, t0: int) -> tuple[np.ndarray, np.
     """project() for frames t0..t0+F-1 of X (F, M, 3)."""
     F = X.shape[0]
     xyz = (X - world.cam_c[t0:t0 + F, None, :]) @ world.cam_R[t0:t0 + F]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = xyz @ world.K.T
-        uv = uvw[..., :2] / xyz[..., 2:3]
-    return uv, xyz
+    return project_points(xyz, world.K), xyz
 
 
 def _frontfacing_from(world: World, X: np.ndarray, obj: np.ndarray, q: np.ndarray, t0: int) -> np.ndarray:

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from seurat_ros.model.geometry import project_points
+
 KIND_ELLIPSOID = 0   # spheres (constant axes) and non-rigid deforming ellipsoids
 KIND_BOX = 1
 KIND_CYLINDER = 2
@@ -140,11 +142,7 @@ def project(world: World, X: np.ndarray, t_idx: np.ndarray | None = None) -> tup
         xyz = (X - world.cam_c[:, None, :]) @ world.cam_R                 # (T, M, 3)
     else:
         xyz = np.einsum("rj,rji->ri", X - world.cam_c[t_idx], world.cam_R[t_idx])
-    z = xyz[..., 2:3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = xyz @ world.K.T
-        uv = uvw[..., :2] / z
-    return uv, xyz
+    return project_points(xyz, world.K), xyz
 
 
 def pixel_rays(world: World, uv: np.ndarray, t_idx: np.ndarray | None = None, frame: int | None = None

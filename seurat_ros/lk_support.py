@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from seurat_ros.model.geometry import inside_image
+
 
 @dataclass(frozen=True)
 class SupportFrame:
@@ -51,15 +53,6 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     if img.ndim == 3 and img.shape[2] == 3:
         return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
     raise ValueError(f"image must be (H, W), (H, W, 1) or (H, W, 3), got {img.shape}")
-
-
-def inside_image(uv: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(M,) bool: finite and within [-0.5, width - 0.5] x [-0.5, height - 0.5]."""
-    u, v = uv[:, 0], uv[:, 1]
-    ok = np.isfinite(u) & np.isfinite(v)
-    with np.errstate(invalid="ignore"):
-        ok &= (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
-    return ok
 
 
 def lk_forward_backward(

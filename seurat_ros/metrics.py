@@ -37,6 +37,8 @@ from typing import Mapping
 
 import numpy as np
 
+from seurat_ros.model.geometry import unproject  # noqa: F401 - (..., 3) points from uv, z, K; part of this API
+
 #: pixel thresholds of TAPVid-3D, back-projected with the true depth
 THRESHOLDS: tuple[int, ...] = (1, 2, 4, 8, 16)
 SCALINGS: tuple[str, ...] = ("per_trajectory", "median", "scale_and_shift", "none")
@@ -284,16 +286,6 @@ def evaluate_all(
 ) -> dict[str, dict[str, float]]:
     """`evaluate` under each scaling mode: {scaling: metrics}."""
     return {s: evaluate(pred_xyz, pred_vis, gt_xyz, gt_vis, query_frame, K, s) for s in scalings}
-
-
-def unproject(uv: np.ndarray, depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """(..., 3) optical-frame points at pixel uv (..., 2) with depth z (...); OpenCV pixel centres."""
-    uv = np.asarray(uv, dtype=np.float64)
-    z = np.asarray(depth, dtype=np.float64)
-    K = np.asarray(K, dtype=np.float64)
-    x = (uv[..., 0] - K[0, 2]) / K[0, 0] * z
-    y = (uv[..., 1] - K[1, 2]) / K[1, 1] * z
-    return np.stack([x, y, z], axis=-1)
 
 
 def ratios_to_xyz(uv: np.ndarray, ratio: np.ndarray, K: np.ndarray) -> np.ndarray:

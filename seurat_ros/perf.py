@@ -817,11 +817,12 @@ def _latency_floor_ms(window: int, stride: int, rate: float) -> dict[str, float]
 
 def _frame_msgs(fac: Any, ma: Any, scene: Any, t: int, header: Any, loop: int = 0) -> list[tuple[str, Any]]:
     """camera_info, tracks, support_tracks of frame t (ids offset per loop so a looped scene starts new tracks)."""
+    from seurat_ros.model.geometry import inside_image
+
     out = [("camera_info", ma.make_camera_info(fac, header, scene.K, scene.width, scene.height))]
     for topic, tr, off in (("tracks", scene.query, 0), ("support_tracks", scene.support, 0)):
         uv = tr.uv[t]
-        keep = tr.alive[t] & np.isfinite(uv).all(axis=1)
-        keep &= (uv[:, 0] >= -0.5) & (uv[:, 0] <= scene.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= scene.height - 0.5)
+        keep = tr.alive[t] & inside_image(uv, scene.height, scene.width)
         ids = (tr.ids[keep].astype(np.int64) + loop * (int(tr.ids.max()) + 1 if tr.ids.size else 0)) % (1 << 32)
         out.append((topic, ma.make_tracks_cloud(fac, header, ids.astype(np.uint32), uv[keep], tr.vis[t][keep])))
     return out

@@ -22,7 +22,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 import seurat_ros.msg_adapters as ma
-from seurat_ros.model.scene import Scene, Tracks
+from seurat_ros.model.geometry import frame_tracks
+from seurat_ros.model.scene import Scene
 from seurat_ros.errors import SeuratError
 
 PC2 = "sensor_msgs/msg/PointCloud2"
@@ -44,19 +45,6 @@ MAX_DENSE = 200_000_000
 
 
 # ------------------------------------------------------------------------------------- writing
-
-def frame_tracks(tracks: Tracks, t: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(ids (n,), uv (n, 2), vis (n,)) of the tracks alive at frame t with a finite position inside the image.
-
-    Inside means within the pixel area [-0.5, W - 0.5) x [-0.5, H - 0.5) (OpenCV pixel centres).
-    """
-    uv = tracks.uv[t]  # (N, 2)
-    with np.errstate(invalid="ignore"):
-        inside = (np.isfinite(uv).all(axis=1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < width - 0.5)
-                  & (uv[:, 1] >= -0.5) & (uv[:, 1] < height - 0.5))
-    keep = tracks.alive[t] & inside
-    return tracks.ids[keep], uv[keep].astype(np.float32), tracks.vis[t][keep]
-
 
 def gt_frame(scene: Scene, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ids (n,), xyz (n, 3), vis (n,)) of every query track with t >= its first frame (truth)."""

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from seurat_ros.model import baselines as B
+from seurat_ros.model.geometry import sample_depth
 from seurat_ros.model.scene import Scene, Tracks
 
 F, W, H = 80.0, 64, 48
@@ -50,16 +51,16 @@ def test_registry_has_the_baselines_and_accepts_new_methods():
         del B.METHODS["test_twice_oracle"]
 
 
-def test_sample_bilinear_is_exact_on_a_linear_ramp_and_flags_outside():
+def test_strict_sampling_is_exact_on_a_linear_ramp_and_flags_outside():
     img = (np.arange(W)[None, :] * 0.5 + np.arange(H)[:, None] * 0.25 + 1.0).astype(np.float32)
     uv = np.array([[3.25, 7.5], [0.0, 0.0], [W - 1, H - 1], [-0.4, 2.0], [W + 1.0, 2.0], [np.nan, 1.0]])
-    val, ok = B.sample_bilinear(img, uv)
+    val, ok = sample_depth(img, uv, holes="strict")
     assert ok.tolist() == [True, True, True, True, False, False]
     np.testing.assert_allclose(val[:3], [1 + 3.25 * 0.5 + 7.5 * 0.25, 1.0, 1 + (W - 1) * 0.5 + (H - 1) * 0.25])
     assert val[3] == pytest.approx(1.0 + 0.5)  # clamped to the first pixel column
     bad = img.copy()
     bad[7, 3] = np.nan
-    assert not B.sample_bilinear(bad, uv[:1])[1][0]
+    assert not sample_depth(bad, uv[:1], holes="strict")[1][0]
 
 
 def test_hold_last_valid_by_hand():

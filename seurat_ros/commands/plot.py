@@ -132,7 +132,7 @@ def stream_input(path: str, preds: Any, out_dir: Path, with_video: bool, max_rat
     from tqdm import tqdm
 
     import seurat_ros.msg_adapters as ma
-    from seurat_ros.model.baselines import sample_bilinear
+    from seurat_ros.model.geometry import sample_depth
     from seurat_ros.bagio import open_bag
     from seurat_ros.plotting import RatioVideoWriter, save_image
 
@@ -174,7 +174,7 @@ def stream_input(path: str, preds: Any, out_dir: Path, with_video: bool, max_rat
                         raise SeuratError(f"{path} /depth at {stamp}: {exc}") from None
                     if lift is None:
                         lift = np.full((T, N), np.nan, np.float32)
-                    lift[t] = sample_bilinear(d, preds.uv[t])[0]
+                    lift[t] = sample_depth(d, preds.uv[t], holes="strict")[0]
                 elif topic == "/image" and with_video:
                     try:
                         rgb = ma.image_to_rgb(msg, max_pixels=8192 * 8192)

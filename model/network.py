@@ -35,6 +35,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from seurat_ros.errors import CheckpointError
 from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
 
 #: the checkpoint shipped with the package, in a source checkout (`default_weights()` also finds an install's)
@@ -407,6 +408,8 @@ def load_model(path: str | Path | None = None, device: str = "cpu") -> tuple[Seu
 
     The file holds only tensors and plain python types: {"model": state_dict, "config": dict, ...};
     it is read with `torch.load(weights_only=True)`. The model is returned in eval mode.
+    FileNotFoundError when the file is missing; `CheckpointError` (a SeuratError and a ValueError)
+    when it cannot be loaded.
     """
     p = Path(path) if path is not None else default_weights()
     if not p.is_file():
@@ -414,13 +417,16 @@ def load_model(path: str | Path | None = None, device: str = "cpu") -> tuple[Seu
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - corrupt / foreign file
-        raise ValueError(f"cannot read checkpoint {p}: {exc}") from exc
+        raise CheckpointError(f"cannot read checkpoint {p}: {exc}") from exc
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        raise ValueError(f"{p} is not a seurat checkpoint (needs 'model' and 'config')")
-    cfg = ModelConfig.from_dict(dict(ckpt["config"]))
-    net = SeuratNet(cfg)
-    state = ckpt["model"]
-    state = {k.removeprefix("module."): v for k, v in state.items()}
-    net.load_state_dict(state)
+        raise CheckpointError(f"{p} is not a seurat checkpoint (needs 'model' and 'config')")
+    try:
+        cfg = ModelConfig.from_dict(dict(ckpt["config"]))
+        net = SeuratNet(cfg)
+        state = ckpt["model"]
+        state = {k.removeprefix("module."): v for k, v in state.items()}
+        net.load_state_dict(state)
+    except (ValueError, TypeError, KeyError, AttributeError, RuntimeError) as exc:  # config or weights do not fit
+        raise CheckpointError(f"checkpoint {p} does not fit the model: {type(exc).__name__}: {exc}") from exc
     net.to(device).eval()
     return net, cfg

@@ -1,6 +1,8 @@
-"""The one error type for malformed ROS messages."""
+"""The one error type for malformed ROS messages: `seurat_ros.errors.MessageError` (a `SeuratError`
+and a `ValueError`), re-exported here; `seurat_ros.errors` imports nothing, so this package stays
+free of ROS and torch."""
 from __future__ import annotations
 
+from seurat_ros.errors import MessageError
 
-class MessageError(ValueError):
-    """A message is malformed or unsupported; the text names the message type and the problem."""
+__all__ = ["MessageError"]

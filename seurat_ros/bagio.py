@@ -5,7 +5,7 @@ Reading: `open_bag(path)` gives a `BagReader` whose `.messages()` yields rosbags
 if that yields no message while metadata.yaml lists some (rosbags skips MCAP chunks without message
 indexes, as written by some older rosbag2 versions), the directory's `.mcap` files are read with the
 independent `mcap` reader instead, decoded by the same rosbags CDR deserialiser. A single `.mcap`
-file is read with `mcap` directly. Any unreadable, truncated or corrupt input raises `SeuratError`.
+file is read with `mcap` directly. Any unreadable, truncated or corrupt input raises `BagError` (a `SeuratError`).
 
 Writing: `BagWriter(out)` writes to a temporary sibling and renames it to OUT only on success.
 OUT convention: a path ending in `.mcap` becomes a single MCAP file; any other path becomes a
@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
 
 from seurat_ros.msg_adapters import ROSBAGS
-from seurat_ros.errors import SeuratError
+from seurat_ros.errors import BagError, SeuratError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -54,7 +54,7 @@ def _register(typestore: Any, msgtype: str, msgdef: str, encoding: str) -> None:
         types = get_types_from_idl(msgdef) if "idl" in encoding else get_types_from_msg(msgdef, msgtype)
         typestore.register(types)
     except Exception as exc:  # noqa: BLE001 - a broken definition in an untrusted bag
-        raise SeuratError(f"cannot parse the message definition of {msgtype}: {exc}") from None
+        raise BagError(f"cannot parse the message definition of {msgtype}: {exc}") from None
 
 
 class _Source:
@@ -106,17 +106,17 @@ class _McapSource(_Source):
         for reader in self.readers:
             summary = reader.get_summary()
             if summary is None or summary.statistics is None:
-                raise SeuratError("MCAP file has no summary section (truncated or unfinished recording)")
+                raise BagError("MCAP file has no summary section (truncated or unfinished recording)")
             header = reader.get_header()
             if header.profile not in ("ros2", ""):
-                raise SeuratError(f"MCAP profile is '{header.profile}', expected 'ros2'")
+                raise BagError(f"MCAP profile is '{header.profile}', expected 'ros2'")
             per_channel = summary.statistics.channel_message_counts
             for cid, ch in summary.channels.items():
                 schema = summary.schemas.get(ch.schema_id)
                 if schema is None:
-                    raise SeuratError(f"topic {ch.topic} has no schema")
+                    raise BagError(f"topic {ch.topic} has no schema")
                 if ch.message_encoding != "cdr":
-                    raise SeuratError(f"topic {ch.topic} has message encoding '{ch.message_encoding}', expected cdr")
+                    raise BagError(f"topic {ch.topic} has message encoding '{ch.message_encoding}', expected cdr")
                 _register(typestore, schema.name, schema.data.decode("utf-8", "replace"), schema.encoding)
                 entry = counts.setdefault(ch.topic, [schema.name, 0])
                 entry[1] += int(per_channel.get(cid, 0))
@@ -154,30 +154,30 @@ class BagReader:
     def _open(self) -> _Source:
         p = self.path
         if not p.exists():
-            raise SeuratError(f"bag {p}: no such file or directory")
+            raise BagError(f"bag {p}: no such file or directory")
         if p.is_file() and p.name == "metadata.yaml":
             p = self.path = p.parent
         try:
             if p.is_dir():
                 if not (p / "metadata.yaml").is_file():
-                    raise SeuratError(f"bag {p}: not a rosbag2 directory (no metadata.yaml)")
+                    raise BagError(f"bag {p}: not a rosbag2 directory (no metadata.yaml)")
                 return _RosbagsSource(p, self.typestore)
             with open(p, "rb") as fh:
                 magic = fh.read(len(MCAP_MAGIC))
             if magic != MCAP_MAGIC:
-                raise SeuratError(f"bag {p}: not an MCAP file or rosbag2 directory")
+                raise BagError(f"bag {p}: not an MCAP file or rosbag2 directory")
             return _McapSource([p], self.typestore)
         except SeuratError as exc:
             if str(exc).startswith(f"bag {p}:"):
                 raise
-            raise SeuratError(f"bag {p}: {exc}") from None
+            raise BagError(f"bag {p}: {exc}") from None
         except Exception as exc:  # noqa: BLE001 - library errors on untrusted files become one line
-            raise SeuratError(f"bag {p}: unreadable, truncated or corrupt ({_describe(exc)})") from None
+            raise BagError(f"bag {p}: unreadable, truncated or corrupt ({_describe(exc)})") from None
 
     def _mcap_files(self) -> list[Path]:
         files = sorted(self.path.glob("*.mcap"))
         if not files:
-            raise SeuratError(f"bag {self.path}: metadata.yaml lists messages but the directory has no .mcap file")
+            raise BagError(f"bag {self.path}: metadata.yaml lists messages but the directory has no .mcap file")
         return files
 
     # -- API
@@ -187,12 +187,12 @@ class BagReader:
         return dict(self._source.topics)
 
     def require(self, topics: Iterable[str]) -> None:
-        """Raise SeuratError naming the first topic that the bag lacks."""
+        """Raise BagError naming the first topic that the bag lacks."""
         have = self._source.topics
         for t in topics:
             if t not in have:
                 listed = ", ".join(sorted(have)) or "none"
-                raise SeuratError(f"bag {self.path}: missing topic {t} (has: {listed})")
+                raise BagError(f"bag {self.path}: missing topic {t} (has: {listed})")
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
         """(topic, log_time_ns, message) in recorded (log time) order; messages are rosbags objects."""
@@ -207,15 +207,15 @@ class BagReader:
             try:
                 self._fallback = self._fallback or _McapSource(self._mcap_files(), self.typestore)
             except SeuratError as exc:
-                raise SeuratError(f"bag {self.path}: {exc}") from None
+                raise BagError(f"bag {self.path}: {exc}") from None
             except Exception as exc:  # noqa: BLE001
-                raise SeuratError(f"bag {self.path}: unreadable, truncated or corrupt ({_describe(exc)})") from None
+                raise BagError(f"bag {self.path}: unreadable, truncated or corrupt ({_describe(exc)})") from None
             self.used_fallback = True
             for item in self._iter(self._fallback, sel):
                 n += 1
                 yield item
         if n != expected:
-            raise SeuratError(f"bag {self.path}: read {n} messages but the bag's index lists {expected} "
+            raise BagError(f"bag {self.path}: read {n} messages but the bag's index lists {expected} "
                               "(truncated or corrupt bag)")
 
     def _iter(self, source: _Source, sel: set[str] | None) -> Iterator[tuple[str, int, Any]]:
@@ -228,11 +228,11 @@ class BagReader:
             except SeuratError:
                 raise
             except Exception as exc:  # noqa: BLE001
-                raise SeuratError(f"bag {self.path}: unreadable, truncated or corrupt ({_describe(exc)})") from None
+                raise BagError(f"bag {self.path}: unreadable, truncated or corrupt ({_describe(exc)})") from None
             try:
                 msg = self.typestore.deserialize_cdr(data, msgtype)
             except Exception as exc:  # noqa: BLE001
-                raise SeuratError(f"bag {self.path}: cannot decode a {msgtype} message on {topic} "
+                raise BagError(f"bag {self.path}: cannot decode a {msgtype} message on {topic} "
                                   f"({_describe(exc)})") from None
             yield topic, t, msg
 
@@ -258,7 +258,7 @@ def fill_chunk_crcs(path: str | os.PathLike) -> int:
     filled = 0
     with open(path, "r+b") as fh:
         if fh.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
-            raise SeuratError(f"{path}: not an MCAP file")
+            raise BagError(f"{path}: not an MCAP file")
         pos = len(MCAP_MAGIC)
         while True:
             fh.seek(pos)
@@ -324,52 +324,52 @@ class BagWriter:
 
         parent = self.out.parent if str(self.out.parent) else Path(".")
         if self.out.exists() and not self.overwrite:
-            raise SeuratError(f"output {self.out} already exists")
+            raise BagError(f"output {self.out} already exists")
         if self.out.exists() and not _is_bag(self.out, self.single_file):
-            raise SeuratError(f"output {self.out} exists and is not a {'.mcap file' if self.single_file else 'bag directory'}"
+            raise BagError(f"output {self.out} exists and is not a {'.mcap file' if self.single_file else 'bag directory'}"
                               "; refusing to replace it")
         if parent.exists() and not parent.is_dir():
-            raise SeuratError(f"cannot write {self.out}: {parent} is not a directory")
+            raise BagError(f"cannot write {self.out}: {parent} is not a directory")
         try:
             parent.mkdir(parents=True, exist_ok=True)
             self._tmpdir = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".tmp", dir=parent))
         except OSError as exc:
-            raise SeuratError(f"cannot write {self.out}: {exc.strerror or exc}") from None
+            raise BagError(f"cannot write {self.out}: {exc.strerror or exc}") from None
         bagdir = self._tmpdir / self.out.stem
         try:
             self._writer = Writer(bagdir, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
             self._writer.open()
         except Exception as exc:  # noqa: BLE001
             self._cleanup()
-            raise SeuratError(f"cannot write {self.out}: {_describe(exc)}") from None
+            raise BagError(f"cannot write {self.out}: {_describe(exc)}") from None
         return self
 
     def add_topic(self, name: str, msgtype: str) -> None:
         """Declare a topic (e.g. "/tracks", "sensor_msgs/msg/PointCloud2") before writing to it."""
         if name in self._conns:
             if self._conns[name][1] != msgtype:
-                raise SeuratError(f"topic {name} already added with type {self._conns[name][1]}")
+                raise BagError(f"topic {name} already added with type {self._conns[name][1]}")
             return
         if self._writer is None:
-            raise SeuratError("BagWriter.add_topic outside its with-block")
+            raise BagError("BagWriter.add_topic outside its with-block")
         if msgtype not in self.typestore.types:
-            raise SeuratError(f"unknown message type {msgtype} for {name}")
+            raise BagError(f"unknown message type {msgtype} for {name}")
         conn = self._writer.add_connection(name, msgtype, typestore=self.typestore)
         self._conns[name] = (conn, msgtype)
 
     def write(self, topic: str, msg: Any, log_time_ns: int) -> None:
         """Serialise a rosbags message (seurat_ros.msg_adapters.ROSBAGS factory) on `topic` at `log_time_ns`."""
         if self._writer is None:
-            raise SeuratError("BagWriter.write outside its with-block")
+            raise BagError("BagWriter.write outside its with-block")
         if topic not in self._conns:
             self.add_topic(topic, msg.__msgtype__)
         conn, msgtype = self._conns[topic]
         if not 0 <= int(log_time_ns) < 2**63:
-            raise SeuratError(f"log time {log_time_ns} ns on {topic} is out of range")
+            raise BagError(f"log time {log_time_ns} ns on {topic} is out of range")
         try:
             data = self.typestore.serialize_cdr(msg, msgtype)
         except Exception as exc:  # noqa: BLE001
-            raise SeuratError(f"cannot serialise a {msgtype} message for {topic}: {_describe(exc)}") from None
+            raise BagError(f"cannot serialise a {msgtype} message for {topic}: {_describe(exc)}") from None
         self._writer.write(conn, int(log_time_ns), data)
         self.count += 1
 
@@ -393,7 +393,7 @@ class BagWriter:
             os.replace(src, self.out)
         except Exception as exc:  # noqa: BLE001
             self._cleanup()
-            raise SeuratError(f"cannot write {self.out}: {_describe(exc)}") from None
+            raise BagError(f"cannot write {self.out}: {_describe(exc)}") from None
         self._cleanup()
 
     def _cleanup(self) -> None:

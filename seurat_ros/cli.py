@@ -10,7 +10,7 @@ import argparse
 import importlib
 import signal
 import sys
-from typing import Sequence
+from typing import Callable, Sequence
 
 from seurat_ros.errors import SeuratError
 
@@ -56,17 +56,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "_missing", False):
         print(f"seurat {args.command}: error: not available in this build", file=sys.stderr)
         return 2
+    return run_guarded(f"seurat {args.command}", lambda: _load(args.command).run(args))
+
+
+def run_guarded(prog: str, fn: Callable[[], int | None]) -> int:
+    """`fn()`'s exit code (None is 0); the one place the command line turns errors into a line on stderr:
+    a `SeuratError` (any of `seurat_ros.errors`) -> `PROG: error: <message>`, exit 1; Ctrl-C ->
+    `PROG: interrupted`, 130; SIGTERM (raised as `Terminated` so `with` blocks clean up) ->
+    `PROG: terminated`, 143. Anything else is a bug and keeps its traceback."""
     old = _terminate_as_exception()
     try:
-        return int(_load(args.command).run(args) or 0)
+        return int(fn() or 0)
     except SeuratError as exc:
-        print(f"seurat {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(f"seurat {args.command}: interrupted", file=sys.stderr)
+        print(f"{prog}: interrupted", file=sys.stderr)
         return 130
     except Terminated:
-        print(f"seurat {args.command}: terminated", file=sys.stderr)
+        print(f"{prog}: terminated", file=sys.stderr)
         return 128 + signal.SIGTERM
     finally:
         if old is not None:

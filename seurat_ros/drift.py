@@ -18,7 +18,6 @@ accumulates every window's error, so |log ratio| after many frames measures drif
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -100,15 +99,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-frames", type=int, default=100, help="frames a static track lasts at least (default 100)")
     ap.add_argument("--max-motion", type=float, default=1.5, help="pixels it moves at most (default 1.5)")
     args = ap.parse_args(argv)
-    from seurat_ros.errors import SeuratError
+    from seurat_ros.cli import run_guarded
 
-    try:
-        d = bag_static_drift(args.bag, args.min_frames, args.max_motion)
-    except SeuratError as exc:
-        print(f"seurat_ros.drift: error: {exc}", file=sys.stderr)
-        return 1
-    print(d.row())
-    return 0
+    def report() -> int:
+        print(bag_static_drift(args.bag, args.min_frames, args.max_motion).row())
+        return 0
+
+    return run_guarded("seurat_ros.drift", report)
 
 
 if __name__ == "__main__":

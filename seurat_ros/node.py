@@ -21,6 +21,8 @@ import time
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+from seurat_ros.errors import CheckpointError, StartupError
+
 NODE_NAME = "lifter"
 EXIT_BAD_PARAMETER = 2
 #: refinement iterations at inference by default: the shipped model was trained with 4, and its
@@ -37,10 +39,6 @@ DEFAULT_SUPPORT_GRID = 16
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 #: values of `points_filter`: which tracks of a frame `points` carries
 POINTS_FILTERS = ("all", "visible")
-
-
-class StartupError(Exception):
-    """A one-line reason why the node cannot start (printed as `lifter: error: ...`)."""
 
 
 @dataclass(frozen=True)
@@ -247,6 +245,8 @@ def build_lifter(params: NodeParams) -> LifterFactory:
     except FileNotFoundError as exc:
         where = exc.filename or (str(exc).split(": ", 1)[-1] if str(exc) else params.checkpoint)
         raise StartupError(f"checkpoint not found: {where}") from None
+    except CheckpointError as exc:
+        raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {exc}") from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line start-up error
         raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {type(exc).__name__}: {exc}") from None
     try:
@@ -466,24 +466,31 @@ def _first_line(exc: BaseException) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv if argv is None else argv)
+    """The `lifter` node: 0 after a clean stop; a `StartupError` is the one place start-up errors
+    become a line `lifter: error: <reason>` on stderr and the exit code (2 bad parameter or argument,
+    1 no rclpy)."""
+    try:
+        return _run(list(sys.argv if argv is None else argv))
+    except StartupError as exc:
+        print(f"lifter: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+def _run(argv: list[str]) -> int:
     try:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
         from rclpy.utilities import remove_ros_args
     except ImportError as exc:
-        print(f"lifter: error: rclpy is not available ({exc})", file=sys.stderr)
-        return 1
+        raise StartupError(f"rclpy is not available ({exc})", exit_code=1) from None
     try:
         extra = remove_ros_args(argv)[1:]
     except Exception as exc:  # noqa: BLE001 - malformed --ros-args (a -p without value, a bad params file)
-        print(f"lifter: error: bad --ros-args: {_first_line(exc)}", file=sys.stderr)
-        return EXIT_BAD_PARAMETER
+        raise StartupError(f"bad --ros-args: {_first_line(exc)}", EXIT_BAD_PARAMETER) from None
     if extra:
-        print(f"lifter: error: unexpected argument '{extra[0]}' (parameters go after --ros-args -p NAME:=VALUE)",
-              file=sys.stderr)
-        return EXIT_BAD_PARAMETER
+        raise StartupError(f"unexpected argument '{extra[0]}' (parameters go after --ros-args -p NAME:=VALUE)",
+                           EXIT_BAD_PARAMETER)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -493,8 +500,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
-        print(f"lifter: error: cannot start ROS: {_first_line(exc)}", file=sys.stderr)
-        return EXIT_BAD_PARAMETER
+        raise StartupError(f"cannot start ROS: {_first_line(exc)}", EXIT_BAD_PARAMETER) from None
     node = None
     shell = None
     try:
@@ -517,9 +523,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.get_logger().info(f"lifter stopped: {summary}")
         executor.shutdown()  # before the context goes: a collected executor would touch a dead context
         return 0
-    except StartupError as exc:
-        print(f"lifter: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_PARAMETER
     except KeyboardInterrupt:
         if shell is not None:
             shell.shutdown()

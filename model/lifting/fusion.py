@@ -47,6 +47,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from seurat_ros.errors import ConfigError
+
 #: fitted presets (written by `python -m seurat_ros.model.lifting.fusion_fit`)
 FUSION_FILE = Path(__file__).resolve().parent.parent / "weights" / "fusion.json"
 #: kinds of depth source with a fitted preset
@@ -78,17 +80,17 @@ class FusionParams:
             if isinstance(v, bool):
                 continue
             if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"fusion parameter {f.name}={v} must be finite and >= 0")
+                raise ConfigError(f"fusion parameter {f.name}={v} must be finite and >= 0")
         if self.depth_noise <= 0:
-            raise ValueError(f"depth_noise={self.depth_noise} must be > 0")
+            raise ConfigError(f"depth_noise={self.depth_noise} must be > 0")
         if self.depth_bias_corr > 1:
-            raise ValueError(f"depth_bias_corr={self.depth_bias_corr} must be in [0, 1]")
+            raise ConfigError(f"depth_bias_corr={self.depth_bias_corr} must be in [0, 1]")
         if not 0 < self.smoothing <= 1:
-            raise ValueError(f"smoothing={self.smoothing} must be in (0, 1]")
+            raise ConfigError(f"smoothing={self.smoothing} must be in (0, 1]")
         if self.huber <= 0:
-            raise ValueError(f"huber={self.huber} must be > 0")
+            raise ConfigError(f"huber={self.huber} must be > 0")
         if int(self.min_tracks) < 1:
-            raise ValueError(f"min_tracks={self.min_tracks} must be >= 1")
+            raise ConfigError(f"min_tracks={self.min_tracks} must be >= 1")
 
     @classmethod
     def preset(cls, kind: str = "mono", path: str | Path | None = None, **overrides) -> "FusionParams":
@@ -96,7 +98,7 @@ class FusionParams:
         `path` (default: the shipped `model/weights/fusion.json`), with `overrides` (a value of
         None or <= 0 keeps the preset's)."""
         if kind not in DEPTH_KINDS:
-            raise ValueError(f"depth source kind {kind!r} is not one of {', '.join(DEPTH_KINDS)}")
+            raise ConfigError(f"depth source kind {kind!r} is not one of {', '.join(DEPTH_KINDS)}")
         presets = load_presets(path)
         base = cls(**presets[kind]) if kind in presets else cls()
         kw = {k: v for k, v in overrides.items() if v is not None and v > 0}

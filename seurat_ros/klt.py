@@ -26,7 +26,8 @@ import cv2
 import numpy as np
 
 from seurat_ros.model.scene import Tracks
-from seurat_ros.lk_support import inside_image, lk_forward_backward, to_gray
+from seurat_ros.lk_support import lk_forward_backward, to_gray
+from seurat_ros.model.geometry import inside_image
 
 __all__ = ["to_gray", "track_step", "KLTTracker", "FrameTracks", "LKParams", "frames_to_tracks", "good_features",
            "grid_points", "SUPPORT_ID_BASE"]

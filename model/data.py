@@ -76,13 +76,11 @@ class DataConfig:
 
 
 def in_frame(uv: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(...,) bool: finite positions inside the image, [-0.5, W-0.5) x [-0.5, H-0.5) (pixel centres
-    at integers): the frames a track is in the contract's /tracks (`seurat_ros.model.predict.frame_tracks`).
-    uv (..., 2)."""
-    uv = np.asarray(uv)
-    with np.errstate(invalid="ignore"):
-        return (np.isfinite(uv).all(-1) & (uv[..., 0] >= -0.5) & (uv[..., 0] < width - 0.5)
-                & (uv[..., 1] >= -0.5) & (uv[..., 1] < height - 0.5))
+    """(...,) bool: where a position is in the contract's /tracks (finite, inside the image, the
+    far edge excluded: `seurat_ros.model.geometry.frame_tracks`). uv (..., 2)."""
+    from seurat_ros.model.geometry import inside_image
+
+    return inside_image(uv, height, width, far_edge=False)
 
 
 def framed(tracks: Tracks, height: int, width: int) -> np.ndarray:

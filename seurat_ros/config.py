@@ -18,6 +18,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Mapping
 
+from seurat_ros.errors import ConfigError
+
 #: values of `precision` ("auto" and seurat_ros.model.lifting.predictor.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 #: values of `points_filter`: which tracks of a frame `points` carries
@@ -93,13 +95,13 @@ class LifterConfig:
                                 dynamic=True)
 
     def validate(self, names: Iterable[str] | None = None) -> None:
-        """ValueError with a one-line reason for the first unusable value (of `names`, default all)."""
+        """ConfigError (a ValueError) with a one-line reason for the first unusable value (of `names`, default all)."""
         for name in PARAMS if names is None else names:
             why = check_value(name, getattr(self, name))
             if why:
-                raise ValueError(why)
+                raise ConfigError(why)
         if (names is None or "stride" in names) and self.stride > self.window:
-            raise ValueError(f"stride={self.stride} must be in 1..window ({self.window})")
+            raise ConfigError(f"stride={self.stride} must be in 1..window ({self.window})")
 
     def replace(self, **changes: Any) -> "LifterConfig":
         return dataclasses.replace(self, **changes)

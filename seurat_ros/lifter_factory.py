@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Any
 
 from seurat_ros.config import DEFAULTS, LifterConfig
+from seurat_ros.errors import CheckpointError, ConfigError
 
 
-class LifterBuildError(ValueError):
+class LifterBuildError(ConfigError):
     """Why a configuration gives no lifter: `kind` is one of "no_model" (the model is not in this
     build), "no_cuda", "checkpoint_missing" (`path` is no file), "checkpoint_bad" (`path` could not
     be loaded), "fusion" (the fusion's parameters), "config" (a value the lifter rejects);
@@ -70,6 +71,8 @@ def build_lifter(config: LifterConfig) -> LifterFactory:
         predictor = WindowPredictor.from_checkpoint(checkpoint, device=config.device,
                                                     precision=resolve_precision(config.precision, config.device),
                                                     symmetric=config.symmetric, iters=config.iterations or None)
+    except CheckpointError as exc:
+        raise LifterBuildError("checkpoint_bad", str(exc), checkpoint) from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line error
         raise LifterBuildError("checkpoint_bad", f"{type(exc).__name__}: {exc}", checkpoint) from None
     try:

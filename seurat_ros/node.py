@@ -23,6 +23,7 @@ from typing import Any, Sequence
 from seurat_ros.config import PARAMS, LifterConfig, Param, check_choice, check_value
 from seurat_ros.lifter_factory import LifterBuildError, LifterFactory
 from seurat_ros.lifter_factory import build_lifter as _build
+from seurat_ros.errors import StartupError
 
 NODE_NAME = "lifter"
 EXIT_BAD_PARAMETER = 2
@@ -31,10 +32,6 @@ NodeParams = LifterConfig
 #: parameters every node has, or that rclpy's QoS overrides use
 ALWAYS_ALLOWED = ("use_sim_time", "start_type_description_service")
 ALLOWED_PREFIXES = ("qos_overrides.",)
-
-
-class StartupError(Exception):
-    """A one-line reason why the node cannot start (printed as `lifter: error: ...`)."""
 
 
 def _descriptor(p: Param) -> Any:
@@ -316,24 +313,31 @@ def _first_line(exc: BaseException) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv if argv is None else argv)
+    """The `lifter` node: 0 after a clean stop; a `StartupError` is the one place start-up errors
+    become a line `lifter: error: <reason>` on stderr and the exit code (2 bad parameter or argument,
+    1 no rclpy)."""
+    try:
+        return _run(list(sys.argv if argv is None else argv))
+    except StartupError as exc:
+        print(f"lifter: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+
+
+def _run(argv: list[str]) -> int:
     try:
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
         from rclpy.utilities import remove_ros_args
     except ImportError as exc:
-        print(f"lifter: error: rclpy is not available ({exc})", file=sys.stderr)
-        return 1
+        raise StartupError(f"rclpy is not available ({exc})", exit_code=1) from None
     try:
         extra = remove_ros_args(argv)[1:]
     except Exception as exc:  # noqa: BLE001 - malformed --ros-args (a -p without value, a bad params file)
-        print(f"lifter: error: bad --ros-args: {_first_line(exc)}", file=sys.stderr)
-        return EXIT_BAD_PARAMETER
+        raise StartupError(f"bad --ros-args: {_first_line(exc)}", EXIT_BAD_PARAMETER) from None
     if extra:
-        print(f"lifter: error: unexpected argument '{extra[0]}' (parameters go after --ros-args -p NAME:=VALUE)",
-              file=sys.stderr)
-        return EXIT_BAD_PARAMETER
+        raise StartupError(f"unexpected argument '{extra[0]}' (parameters go after --ros-args -p NAME:=VALUE)",
+                           EXIT_BAD_PARAMETER)
     stop = threading.Event()
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -343,8 +347,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
-        print(f"lifter: error: cannot start ROS: {_first_line(exc)}", file=sys.stderr)
-        return EXIT_BAD_PARAMETER
+        raise StartupError(f"cannot start ROS: {_first_line(exc)}", EXIT_BAD_PARAMETER) from None
     node = None
     shell = None
     try:
@@ -367,9 +370,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         node.get_logger().info(f"lifter stopped: {summary}")
         executor.shutdown()  # before the context goes: a collected executor would touch a dead context
         return 0
-    except StartupError as exc:
-        print(f"lifter: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_PARAMETER
     except KeyboardInterrupt:
         if shell is not None:
             shell.shutdown()

@@ -40,6 +40,7 @@ def _check_demo_dir(out: Path, stdout: str) -> dict:
     return rows
 
 
+@pytest.mark.slow
 def test_demo_end_to_end_small_scene_tiny_checkpoint(tmp_path, capsys):
     ckpt = rh.tiny_checkpoint(tmp_path / "tiny.pt")
     out = tmp_path / "demo"
@@ -49,6 +50,7 @@ def test_demo_end_to_end_small_scene_tiny_checkpoint(tmp_path, capsys):
     _check_demo_dir(out, stdout)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not WEIGHTS.is_file(), reason="the shipped weights model/weights/seurat.pt are not there yet")
 def test_demo_with_shipped_weights(tmp_path, capsys):
     out = tmp_path / "demo"

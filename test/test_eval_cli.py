@@ -147,6 +147,7 @@ def _run_cli(*args):
     return subprocess.run([sys.executable, "-m", "seurat_ros.cli", *args], capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_bad_input_gives_a_one_line_reason(tmp_path, gt_bag):
     gt_path, (xyz, vis, first) = gt_bag
     junk = tmp_path / "junk.mcap"
@@ -254,6 +255,7 @@ def _points_bag_from_gt(gt_path, out):
             bw.write("/points", msg, t)
 
 
+@pytest.mark.slow
 def test_synth_bag_truth_against_itself_and_oracle_prediction(tmp_path, capsys):
     gt = tmp_path / "gt"
     seed = 2_000_003
@@ -281,6 +283,7 @@ def test_synth_bag_truth_against_itself_and_oracle_prediction(tmp_path, capsys):
     assert "do not match" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_bench_cli_writes_tables_json_and_png(tmp_path, capsys):
     js, png = tmp_path / "b.json", tmp_path / "b.png"
     rc = main(["bench", "--scenes", "1", "--family", "static", "--frames", "5", "--method", "constant",
@@ -308,6 +311,7 @@ def test_bench_cli_rejects_bad_arguments(capsys):
     assert main(["bench", "--family", "sideways"]) == 1
 
 
+@pytest.mark.slow
 def test_bench_extra_model_rows(tmp_path, capsys):
     """`--extra NAME=CKPT,...` adds model rows (ablations) beside the baselines."""
     from ros_helpers import tiny_checkpoint

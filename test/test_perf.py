@@ -182,6 +182,7 @@ def test_options_are_checked() -> None:
         perf.PerfOptions(mem_frames=10, mem_first=10).validate()
 
 
+@pytest.mark.slow
 def test_cli_tiny_run_writes_json(tmp_path, capsys) -> None:
     ckpt = tmp_path / "tiny.pt"
     cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2)

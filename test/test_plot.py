@@ -47,6 +47,7 @@ def test_lookup_positions():
     assert np.isnan(lookup_positions(np.array([1], np.uint32), known[:0], uv[:0])).all()
 
 
+@pytest.mark.slow
 def test_pngs_are_written(tmp_path):
     t = np.arange(20)
     curves = {i: {"ours": (t, 1 + 0.02 * i * t), "truth": (t, 1 + 0.021 * i * t),
@@ -149,6 +150,7 @@ def replays(tmp_path_factory):
     return dict(dir=d, tracked=tracked, rep=rep, syn=syn, syn_rep=syn_rep)
 
 
+@pytest.mark.slow
 def test_plot_video_bag_with_depth(replays, capsys):
     from seurat_ros.cli import main
     from seurat_ros.commands.plot import make_plots

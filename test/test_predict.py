@@ -227,6 +227,7 @@ print(json.dumps(faults))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not __import__("sys").platform.startswith("linux"), reason="glibc malloc, Linux rusage")
 def test_keep_freed_memory_stops_page_faults_per_window():
     import json

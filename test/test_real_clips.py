@@ -24,6 +24,7 @@ pytestmark = [
 ]
 
 
+@pytest.mark.slow
 def test_real_clip_track_replay_plot(tmp_path, capsys):
     from seurat_ros.scene_bag import read_contract_bag, read_predictions
 

@@ -343,6 +343,7 @@ def test_replay_detects_corrupt_payloads(data, capsys, tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_replay_sigterm_leaves_nothing_behind(data, tmp_path):
     import signal
     import time

@@ -130,6 +130,7 @@ def test_dolly_gives_large_depth_ratios():
     assert max(best) > 3.0
 
 
+@pytest.mark.slow
 def test_support_covers_image_at_any_window_start(fast_scenes):
     g = 24
     for fam, sc in fast_scenes.items():
@@ -233,6 +234,7 @@ def rendered() -> Scene:
     return make_scene(21, RENDER)
 
 
+@pytest.mark.slow
 def test_render_shapes_and_same_tracks_as_fast_path(rendered):
     sc = rendered
     T, H, W = 8, 256, 256

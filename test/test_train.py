@@ -70,6 +70,7 @@ def test_late_starting_query_is_scored_from_its_first_frame():
     torch.testing.assert_close(w["q_uv"][:, 0], w["q_uv"][:, 3], atol=3.0, rtol=0)
 
 
+@pytest.mark.slow
 def test_loss_decreases_on_a_fixed_batch():
     torch.manual_seed(0)
     sc = toy_scene(5)
@@ -89,6 +90,7 @@ def _toy_make(seed: int):
     return toy_scene(int(seed), num_frames=16, num_queries=32, num_support=300)
 
 
+@pytest.mark.slow
 def test_train_resume_checkpoints(tmp_path):
     tc = TrainConfig(steps=6, batch=2, warmup=2, log_every=2, ckpt_every=3, val_every=3, val_scenes=2,
                      val_per_scene=1, keep_steps=[3], threads=1, bf16=True)
@@ -150,6 +152,7 @@ DDP_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_gloo(tmp_path):
     script = tmp_path / "ddp.py"
     out = tmp_path / "ddp_run"
@@ -219,6 +222,7 @@ def test_reverse_scene_plays_backwards_and_keeps_windows_valid():
     assert ok.any() and np.isfinite(lr).all()
 
 
+@pytest.mark.slow
 def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
     """--init: the weights of another run (other iteration count allowed), a fresh schedule from
     step 0; another architecture is a clear error."""

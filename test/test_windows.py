@@ -478,6 +478,7 @@ def test_streaming_metric_depth_matches_truth_and_the_pure_functions(metric):
 # ----------------------------------------------------------------------------------------
 # Streaming: memory, reset, validation
 # ----------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_memory_bounded_over_a_long_stream_with_churn():
     rng = np.random.default_rng(8)
     lifter = StreamingLifter(OraclePredictor(), 8, 4, grid=4, metric="causal", max_missing=20, max_run=16)

@@ -17,7 +17,9 @@ from _toy_scenes import toy_scene  # noqa: E402
 
 from seurat_ros.model.data import DataConfig, collate, fill_occluded, make_window  # noqa: E402
 from seurat_ros.model.network import ModelConfig, SeuratNet, load_model  # noqa: E402
-from seurat_ros.model.train import TrainConfig, load_checkpoint, make_optim, train, train_step, window_loss  # noqa: E402
+from seurat_ros.model.losses import window_loss  # noqa: E402
+from seurat_ros.model.run_files import load_checkpoint  # noqa: E402
+from seurat_ros.model.train import TrainConfig, make_optim, train, train_step  # noqa: E402
 
 torch.set_num_threads(1)
 TINY = ModelConfig(hidden=32, layers=1, heads=2, iters=2, window=8)
@@ -120,7 +122,7 @@ def test_train_resume_checkpoints(tmp_path):
     best = load_checkpoint(out / "best.pt")
     k = "s_heads.ratio.weight"
     assert not torch.equal(best["model"][k], ck6["model"][k]) or best["step"] != 6
-    from seurat_ros.model.train import export_weights
+    from seurat_ros.model.run_files import export_weights
 
     cfg_exp = export_weights(out, tmp_path / "weights")
     assert (tmp_path / "weights" / "MODEL_CARD.md").read_text().count("| ") > 5
@@ -136,7 +138,8 @@ DDP_SCRIPT = textwrap.dedent("""
     from _toy_scenes import toy_scene
     from seurat_ros.model.data import DataConfig
     from seurat_ros.model.network import ModelConfig
-    from seurat_ros.model.train import TrainConfig, train, load_checkpoint
+    from seurat_ros.model.run_files import load_checkpoint
+    from seurat_ros.model.train import TrainConfig, train
     def make(seed):
         return toy_scene(int(seed), num_frames=16, num_queries=32, num_support=300)
     cfg = ModelConfig(hidden=32, layers=1, heads=2, iters=2, window=8)

@@ -11,7 +11,7 @@ from seurat_ros.model.data import DataConfig, make_chain, make_window, reverse_s
 from seurat_ros.model.synth import (CAMERA_FAMILIES, FAMILY_GROUPS, FAMILY_WEIGHTS, IMAGE_SIZES, SceneConfig, TrackerNoise,
                          draw_family, make_scene)
 from seurat_ros.model.synth_noise import apply_tracker_noise, stick_to_neighbours
-from seurat_ros.model.train import chain_log_ratios
+from seurat_ros.model.losses import chain_log_ratios
 from seurat_ros.model.lifting.chaining import chain_windows
 
 FRAMES = 24

@@ -111,7 +111,7 @@ def run(args) -> int:
     import torch
 
     if args.export:
-        from seurat_ros.model.train import export_weights
+        from seurat_ros.model.run_files import export_weights
 
         try:
             cfg = export_weights(Path(args.out), Path(args.export), which=args.export_which)

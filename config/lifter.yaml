@@ -11,7 +11,7 @@
     stride: 4
     # supporting grid size (grid x grid tracks; the paper uses 24, 16 is as accurate with the shipped model and faster) [1..128]
     support_grid: 16
-    # refinement iterations of the model at inference; 0: the checkpoint's own (the shipped model was trained with 4; 1 is the most accurate on the bench and ~3x faster) [0..16]
+    # refinement iterations of the model at inference; 0: the checkpoint's own (the shipped model is trained with 4; 1 is ~3x faster) [0..16]
     iterations: 1
     # torch device for the model [cpu | cuda]
     device: "cpu"

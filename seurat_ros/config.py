@@ -39,18 +39,15 @@ class LifterConfig:
 
     window: int = _param(8, "frames per sliding window (W)", (2, 64))
     stride: int = _param(4, "frames between window starts (S), 1..window", (1, 64))
-    #: the paper uses 24 x 24; the shipped model was trained on grids drawn from 16..24, and 16 x 16
-    #: is as accurate on the bench (APD 46.5 against 45.9 at 24 x 24, 1 iteration) at about two
-    #: thirds of the model time and under half of the Lucas-Kanade time when the node tracks its
-    #: own grid (docs/perf.md, docs/bench.txt)
+    #: the paper uses 24 x 24; the shipped model is trained on grids drawn from 16..24, and 16 x 16
+    #: costs about two thirds of the model time and under half of the Lucas-Kanade time of 24 x 24
+    #: (docs/perf.md; `seurat bench --extra NAME=CKPT,grid=24` compares the accuracy)
     support_grid: int = _param(16, "supporting grid size (grid x grid tracks; the paper uses 24, 16 is as accurate "
                                    "with the shipped model and faster)", (1, 128))
-    #: the shipped model was trained with 4, and its first iteration alone is the most accurate on
-    #: the bench (APD 45.9, against 44.9 / 43.9 / 42.9 with 2 / 3 / 4; later iterations add small
-    #: spurious depth changes on static and shaking cameras) at about a third of the model time
+    #: the shipped model is trained with 4 (a loss on every iteration); the first alone costs about a
+    #: third of the model time of 4 (docs/perf.md; `seurat bench --extra NAME=CKPT,iters=4` compares)
     iterations: int = _param(1, "refinement iterations of the model at inference; 0: the checkpoint's own (the "
-                                "shipped model was trained with 4; 1 is the most accurate on the bench and ~3x "
-                                "faster)", (0, 16))
+                                "shipped model is trained with 4; 1 is ~3x faster)", (0, 16))
     device: str = _param("cpu", "torch device for the model", choices=("cpu", "cuda"))
     precision: str = _param("auto", "model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else "
                                     "float32), fp32, bf16 (autocast) or bf16_weights", choices=PRECISION_CHOICES)

@@ -14,6 +14,16 @@ window, C hidden channels, H heads.
 * Iterative refinement: the current log-ratio estimate is embedded with the tracks and the
   network predicts a correction; `iters` iterations (paper: 4).
 
+One computation for training and inference: the supporting branch does not depend on the
+queries (they read it, never the reverse), so `SeuratNet.forward` is the composition
+`decode_queries(encode_support(supports), queries)`. `SupportEncoder` runs every iteration of the
+supporting branch once per window and `encode_support` turns its tokens h_s^{l-1} into the
+cross-attention keys/values of every layer and iteration (`SupportCache`); `QueryDecoder` runs
+the query branch against them, in as many query chunks as the caller likes. Inference
+(`outputs=False`, `positions=False`) skips what nobody reads: the supporting branch's last layer
+and heads in the last iteration, the position heads. `fused=True` (CPU inference) fuses
+linears with their residual add / GELU (`seurat_ros.model.network_blocks`).
+
 Embedding (invariant to the image size and to where the window sits in the video):
   positions are normalised by the longer image side S = max(h, w) with pixel-edge coordinates,
   p = ((uv + 0.5) - (w, h) / 2) / S; per frame t of a track we embed
@@ -26,15 +36,17 @@ Embedding (invariant to the image size and to where the window sits in the video
 """
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
+from seurat_ros.model.network_blocks import Block, Heads, cross, frame_context, spatial, temporal
+from seurat_ros.model.network_features import (  # noqa: F401 - re-exported: the network's public names
+    DISP0_BASE, DISPPREV_BASE, POS_BASE, EmbeddingBase, TrackEmbedding, denormalise_positions, feature_order,
+    fourier, fourier_freqs, grouped_features, normalise_positions, time_encoding, track_features)
 from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
 
 #: the checkpoint shipped with the package, in a source checkout (`default_weights()` also finds an install's)
@@ -92,175 +104,116 @@ PRESETS: dict[str, ModelConfig] = {
 
 
 # --------------------------------------------------------------------------------------------
-# embedding
+# the two branches
 
 
-#: base frequencies of the Fourier features: displacement to frame 0, to the previous frame, position
-DISP0_BASE, DISPPREV_BASE, POS_BASE = 4.0, 16.0, 1.0
+@dataclass
+class SupportCache:
+    """What the query branch reads from the supporting branch of one window (`encode_support`)."""
+
+    kv: list[list[tuple[torch.Tensor, torch.Tensor]]]   # [iter][layer] (k, v) of h_s^{l-1}, each (B*W, H, M, D)
+    image_hw: torch.Tensor                               # (B, 2) float32 (h, w)
+    window: int                                          # W
+    iters: int
+    fused: bool = False                                  # CPU kernel fusion in the query branch too
+    log_ratio_iters: list[torch.Tensor] = field(default_factory=list)  # [iter] (B, M, W) (outputs=True)
+    pos_iters: list[torch.Tensor] = field(default_factory=list)        # [iter] (B, M, W, 2) normalised (outputs=True)
 
 
-def fourier_freqs(octaves: int, base: float, device, dtype) -> torch.Tensor:
-    """(octaves,) frequencies base * 2^k * pi of `fourier`."""
-    return base * math.pi * (2.0 ** torch.arange(octaves, device=device, dtype=dtype))
+def _not_first(w: int, device) -> torch.Tensor:
+    """(W,) 0 for frame 0 (its log ratio to itself stays exactly 0), 1 elsewhere."""
+    nf = torch.ones(w, device=device, dtype=torch.float32)
+    nf[0] = 0.0
+    return nf
 
 
-def fourier(x: torch.Tensor, octaves: int, base: float = 1.0) -> torch.Tensor:
-    """x (..., D) -> (..., 2*D*octaves): sin/cos of x * base * 2^k * pi, k < octaves."""
-    freqs = fourier_freqs(octaves, base, x.device, x.dtype)       # (F,)
-    xf = x.unsqueeze(-1) * freqs                                   # (..., D, F)
-    return torch.cat([xf.sin(), xf.cos()], dim=-1).flatten(-2)     # (..., D*2F)
+class SupportEncoder(nn.Module):
+    """The supporting branch: embedding -> L x [temporal attention -> spatial attention] -> heads,
+    `iters` refinement iterations. Also the joint encoder of the one-branch ablation."""
 
-
-def time_encoding(w: int, channels: int, pairs: int, device, dtype) -> torch.Tensor:
-    """Sinusoidal encoding of the in-window frame index: (W, channels), zero-padded."""
-    t = torch.arange(w, device=device, dtype=torch.float32)[:, None]          # (W, 1)
-    div = torch.exp(torch.arange(pairs, device=device, dtype=torch.float32) * (-math.log(100.0) / pairs))
-    enc = torch.cat([torch.sin(t * div), torch.cos(t * div)], dim=-1)         # (W, 2P)
-    out = torch.zeros(w, channels, device=device, dtype=torch.float32)
-    out[:, : enc.shape[1]] = enc
-    return out.to(dtype)
-
-
-def normalise_positions(uv: torch.Tensor, image_hw: torch.Tensor) -> torch.Tensor:
-    """uv (B, K, W, 2) pixels, image_hw (B, 2) (h, w) -> (B, K, W, 2), longer side spans [-0.5, 0.5]."""
-    hw = image_hw.to(uv.dtype)
-    wh = hw.flip(-1)[:, None, None, :]                             # (B, 1, 1, 2) (w, h)
-    s = hw.max(dim=-1).values[:, None, None, None]                 # (B, 1, 1, 1)
-    return ((uv + 0.5) - wh / 2) / s
-
-
-def track_features(p: torch.Tensor, vis: torch.Tensor, log_ratio: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
-    """Per-frame input features of tracks.
-
-    p (B, K, W, 2) normalised positions, vis (B, K, W), log_ratio (B, K, W) -> (B, K, W, in_features)
-    """
-    d0 = p - p[:, :, :1]                                           # (B, K, W, 2) to first frame
-    dprev = torch.cat([torch.zeros_like(p[:, :, :1]), p[:, :, 1:] - p[:, :, :-1]], dim=2)
-    feats = [
-        fourier(d0, cfg.disp_freqs, base=DISP0_BASE),
-        fourier(dprev, cfg.disp_freqs, base=DISPPREV_BASE),
-        d0 * 8.0,
-        p * 2.0,
-        fourier(p, cfg.pos_freqs, base=POS_BASE),
-        vis.to(p.dtype).unsqueeze(-1) * 2.0 - 1.0,
-        log_ratio.to(p.dtype).unsqueeze(-1) * 4.0,
-    ]
-    return torch.cat(feats, dim=-1)
-
-
-# --------------------------------------------------------------------------------------------
-# transformer blocks
-
-
-class Mlp(nn.Module):
-    def __init__(self, dim: int, ratio: float, dropout: float = 0.0):
+    def __init__(self, cfg: ModelConfig):
         super().__init__()
-        hid = int(dim * ratio)
-        self.fc1 = nn.Linear(dim, hid)
-        self.fc2 = nn.Linear(hid, dim)
-        self.drop = nn.Dropout(dropout)
+        c = cfg.hidden
+        self.layers = cfg.layers
+        self.embed = TrackEmbedding(cfg)
+        self.time = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, False, cfg.dropout) for _ in range(cfg.layers)])
+        self.space = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, False, cfg.dropout) for _ in range(cfg.layers)])
+        self.heads = Heads(c)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.drop(self.fc2(F.gelu(self.fc1(x))))
+    def forward(self, p: torch.Tensor, vis: torch.Tensor, iters: int, outputs: bool = True,
+                tokens: bool = True, extra: torch.Tensor | None = None, fused: bool = False,
+                ) -> tuple[list[list[torch.Tensor]], list[torch.Tensor], list[torch.Tensor]]:
+        """p (B, M, W, 2) normalised positions, vis (B, M, W) float32; extra: added to the
+        embedding (broadcast to (B, M, W, C)).
+
+        Returns ([iter][layer] the tokens h^{l-1} each layer reads (B, M, W, C), when `tokens`;
+        [iter] log ratios (B, M, W) and [iter] positions (B, M, W, 2), when `outputs`). Without
+        `outputs` the last iteration stops after the last layer's input, which is all the queries read.
+        """
+        nf = _not_first(p.shape[2], p.device)
+        pre = self.embed.prepare(p, vis)
+        lr: torch.Tensor | None = None                                           # (B, M, W) float32
+        layer_in: list[list[torch.Tensor]] = []
+        lrs: list[torch.Tensor] = []
+        pos: list[torch.Tensor] = []
+        for it in range(iters):
+            tail = outputs or it < iters - 1                                     # anyone reads the heads
+            h = self.embed(pre, None if lr is None else lr.detach())             # (B, M, W, C)
+            if extra is not None:
+                h = h + extra.to(h.dtype)
+            seen = []
+            for l in range(self.layers):
+                if tokens:
+                    seen.append(h)                                               # h^{l-1}
+                if not tail and l == self.layers - 1:
+                    break
+                h = spatial(self.space[l], temporal(self.time[l], h, fused), fused)
+            layer_in.append(seen)
+            if tail:
+                dr, dp = self.heads(h, positions=outputs)
+                lr = dr.float() * nf if lr is None else lr.detach() + dr.float() * nf
+                if outputs:
+                    lrs.append(lr)
+                    pos.append(p + dp.float())
+        return layer_in, lrs, pos
 
 
-class Attention(nn.Module):
-    """Multi-head (self or cross) attention over the second-to-last axis with fused SDPA."""
+class QueryDecoder(nn.Module):
+    """The query branch: embedding -> L x [temporal attention -> cross-attention from the query
+    token of frame t to the supporting tokens h_s^{l-1} of frame t] -> heads, every iteration."""
 
-    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+    def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.heads = heads
-        self.q = nn.Linear(dim, dim)
-        self.kv = nn.Linear(dim, 2 * dim)
-        self.proj = nn.Linear(dim, dim)
-        self.dropout = dropout
+        c = cfg.hidden
+        self.layers = cfg.layers
+        self.embed = TrackEmbedding(cfg)
+        self.time = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, False, cfg.dropout) for _ in range(cfg.layers)])
+        self.cross = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, True, cfg.dropout) for _ in range(cfg.layers)])
+        self.heads = Heads(c)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
-        """x (S, Lq, C), ctx (S, Lk, C) or None (self-attention) -> (S, Lq, C)."""
-        return self.proj(self.core(x, ctx))
+    def context(self, layer_in: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """[layer] supporting tokens h_s^{l-1} (B, M, W, C) -> [layer] cross keys/values (B*W, H, M, D)."""
+        return [frame_context(self.cross[l], hs) for l, hs in enumerate(layer_in)]
 
-    def core(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
-        """The attention before the output projection: x (S, Lq, C), ctx (S, Lk, C) or None -> (S, Lq, C)."""
-        ctx = x if ctx is None else ctx
-        s, lq, c = x.shape
-        lk = ctx.shape[1]
-        h = self.heads
-        q = self.q(x).view(s, lq, h, c // h).transpose(1, 2)                       # (S, H, Lq, C/H)
-        k, v = self.kv(ctx).view(s, lk, 2, h, c // h).permute(2, 0, 3, 1, 4)      # (S, H, Lk, C/H) each
-        if lk <= 16 and lq <= 16 and not (self.training and self.dropout > 0):
-            # short sequences (temporal attention over W frames): a plain batched matmul beats the
-            # fused kernel on CPU by ~2x; numerically the same softmax attention, written out
-            # because torch's softmax over rows of 8 is 2-6x slower than these elementwise ops
-            a = (q @ k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)                  # (S, H, Lq, Lk)
-            e = (a - a.amax(dim=-1, keepdim=True)).exp()
-            o = (e / e.sum(dim=-1, keepdim=True)) @ v                              # (S, H, Lq, C/H)
-        else:
-            o = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
-        return o.transpose(1, 2).reshape(s, lq, c)
-
-
-class Block(nn.Module):
-    """Pre-norm transformer block: attention (self, or cross to a context) + MLP."""
-
-    def __init__(self, dim: int, heads: int, mlp_ratio: float, cross: bool = False, dropout: float = 0.0):
-        super().__init__()
-        self.norm1 = nn.LayerNorm(dim)
-        self.norm_ctx = nn.LayerNorm(dim) if cross else None
-        self.attn = Attention(dim, heads, dropout)
-        self.norm2 = nn.LayerNorm(dim)
-        self.mlp = Mlp(dim, mlp_ratio, dropout)
-
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
-        """x (S, L, C), ctx (S, Lk, C) -> (S, L, C)."""
-        if self.norm_ctx is not None:
-            assert ctx is not None
-            x = x + self.attn(self.norm1(x), self.norm_ctx(ctx))
-        else:
-            x = x + self.attn(self.norm1(x))
-        return x + self.mlp(self.norm2(x))
-
-
-def temporal(block: Block, h: torch.Tensor) -> torch.Tensor:
-    """Attention over the W frames of each track: h (B, K, W, C) -> (B, K, W, C)."""
-    b, k, w, c = h.shape
-    return block(h.reshape(b * k, w, c)).view(b, k, w, c)
-
-
-def spatial(block: Block, h: torch.Tensor) -> torch.Tensor:
-    """Attention over the K points of each frame: h (B, K, W, C) -> (B, K, W, C)."""
-    b, k, w, c = h.shape
-    x = h.transpose(1, 2).reshape(b * w, k, c)                      # (B*W, K, C)
-    return block(x).view(b, w, k, c).transpose(1, 2)
-
-
-def cross(block: Block, hq: torch.Tensor, hs: torch.Tensor) -> torch.Tensor:
-    """Each query token of frame t attends to the supporting tokens of frame t.
-
-    hq (B, N, W, C), hs (B, M, W, C) -> (B, N, W, C)
-    """
-    b, n, w, c = hq.shape
-    m = hs.shape[1]
-    xq = hq.transpose(1, 2).reshape(b * w, n, c)                    # (B*W, N, C)
-    xs = hs.transpose(1, 2).reshape(b * w, m, c)                    # (B*W, M, C)
-    return block(xq, xs).view(b, w, n, c).transpose(1, 2)
-
-
-class Heads(nn.Module):
-    """Log-ratio correction (B, K, W) and normalised position correction (B, K, W, 2)."""
-
-    def __init__(self, dim: int):
-        super().__init__()
-        self.norm = nn.LayerNorm(dim)
-        self.ratio = nn.Linear(dim, 1)
-        self.pos = nn.Linear(dim, 2)
-        nn.init.zeros_(self.ratio.weight)
-        nn.init.zeros_(self.ratio.bias)
-        nn.init.zeros_(self.pos.weight)
-        nn.init.zeros_(self.pos.bias)
-
-    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = self.norm(h)
-        return self.ratio(x).squeeze(-1), self.pos(x)
+    def forward(self, p: torch.Tensor, vis: torch.Tensor, cache: SupportCache, positions: bool = False,
+                ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """p (B, N, W, 2) normalised positions, vis (B, N, W) float32 -> ([iter] log ratios
+        (B, N, W), [iter] positions (B, N, W, 2) when `positions`)."""
+        nf = _not_first(p.shape[2], p.device)
+        pre = self.embed.prepare(p, vis)
+        lr: torch.Tensor | None = None
+        lrs: list[torch.Tensor] = []
+        pos: list[torch.Tensor] = []
+        for it in range(cache.iters):
+            h = self.embed(pre, None if lr is None else lr.detach())             # (B, N, W, C)
+            for l in range(self.layers):
+                h = cross(self.cross[l], temporal(self.time[l], h, cache.fused), cache.kv[it][l], cache.fused)
+            dr, dp = self.heads(h, positions=positions)
+            lr = dr.float() * nf if lr is None else lr.detach() + dr.float() * nf
+            lrs.append(lr)
+            if positions:
+                pos.append(p + dp.float())
+        return lrs, pos
 
 
 # --------------------------------------------------------------------------------------------
@@ -273,100 +226,102 @@ class SeuratNet(nn.Module):
         cfg = cfg or ModelConfig()
         cfg.validate()
         self.cfg = cfg
-        c = cfg.hidden
-        mk = lambda cross_=False: Block(c, cfg.heads, cfg.mlp_ratio, cross_, cfg.dropout)  # noqa: E731
-        self.embed_s = nn.Sequential(nn.Linear(cfg.in_features, c), nn.GELU(), nn.Linear(c, c))
-        self.s_time = nn.ModuleList([mk() for _ in range(cfg.layers)])
-        self.s_space = nn.ModuleList([mk() for _ in range(cfg.layers)])
-        self.s_heads = Heads(c)
+        self.support = SupportEncoder(cfg)
         if cfg.two_branch:
-            self.embed_q = nn.Sequential(nn.Linear(cfg.in_features, c), nn.GELU(), nn.Linear(c, c))
-            self.q_time = nn.ModuleList([mk() for _ in range(cfg.layers)])
-            self.q_cross = nn.ModuleList([mk(True) for _ in range(cfg.layers)])
-            self.q_heads = Heads(c)
+            self.query = QueryDecoder(cfg)
         else:
             # one encoder over [queries; supports]: a learned type embedding tells them apart
-            self.type_embed = nn.Parameter(torch.zeros(2, c))
+            self.type_embed = nn.Parameter(torch.zeros(2, cfg.hidden))
+        self.register_load_state_dict_pre_hook(_upgrade_keys_hook)
 
-    # -- one pass of the transformer ---------------------------------------------------------
-    def _features(self, p, vis, lr, embed: nn.Module) -> torch.Tensor:
-        x = track_features(p, vis, lr, self.cfg)                                   # (B, K, W, F)
-        te = time_encoding(p.shape[2], self.cfg.hidden, self.cfg.time_freqs, p.device, torch.float32)
-        return embed(x) + te.to(x.dtype)                                            # (B, K, W, C)
-
-    def _pass_two_branch(self, pq, q_vis, q_lr, ps, s_vis, s_lr):
-        hs = self._features(ps, s_vis, s_lr, self.embed_s)                          # (B, M, W, C)
-        hq = self._features(pq, q_vis, q_lr, self.embed_q)                          # (B, N, W, C)
-        for l in range(self.cfg.layers):
-            hs_prev = hs                                                            # h_s^{l-1}
-            hs = spatial(self.s_space[l], temporal(self.s_time[l], hs))
-            if hq.shape[1] > 0:
-                hq = cross(self.q_cross[l], temporal(self.q_time[l], hq), hs_prev)
-        return self.q_heads(hq), self.s_heads(hs)
-
-    def _pass_one_branch(self, pq, q_vis, q_lr, ps, s_vis, s_lr):
-        n = pq.shape[1]
-        p = torch.cat([pq, ps], dim=1)
-        vis = torch.cat([q_vis, s_vis], dim=1)
-        lr = torch.cat([q_lr, s_lr], dim=1)
-        h = self._features(p, vis, lr, self.embed_s)                                # (B, N+M, W, C)
-        types = torch.cat([self.type_embed[0].expand(n, -1), self.type_embed[1].expand(ps.shape[1], -1)])
-        h = h + types[None, :, None, :].to(h.dtype)
-        for l in range(self.cfg.layers):
-            h = spatial(self.s_space[l], temporal(self.s_time[l], h))
-        dr, dp = self.s_heads(h)
-        return (dr[:, :n], dp[:, :n]), (dr[:, n:], dp[:, n:])
-
-    # -- forward ------------------------------------------------------------------------------
-    def forward(self, q_uv, q_vis, s_uv, s_vis, image_hw, iters: int | None = None) -> dict[str, Any]:
-        """q_uv (B, N, W, 2) px, q_vis (B, N, W), s_uv (B, M, W, 2), s_vis (B, M, W), image_hw (B, 2).
-
-        Returns log ratios to frame 0 of the window (frame 0 exactly 0) for every iteration and
-        the auxiliary positions (pixels) of the last iteration; see docs/design.md.
-        """
-        check_inputs(q_uv, q_vis, s_uv, s_vis, image_hw)
+    def _iters(self, iters: int | None) -> int:
         iters = self.cfg.iters if iters is None else int(iters)
         if iters < 1:
             raise ValueError("iters must be >= 1")
-        dtype = torch.float32
-        q_uv, s_uv, image_hw = q_uv.to(dtype), s_uv.to(dtype), image_hw.to(dtype)
-        q_vis, s_vis = q_vis.to(dtype), s_vis.to(dtype)
-        pq = normalise_positions(q_uv, image_hw)                                    # (B, N, W, 2)
-        ps = normalise_positions(s_uv, image_hw)                                    # (B, M, W, 2)
-        b, n, w, _ = q_uv.shape
-        m = s_uv.shape[1]
-        not_first = torch.ones(w, device=q_uv.device, dtype=dtype)
-        not_first[0] = 0.0                                                          # frame 0 stays 0
-        q_lr = q_uv.new_zeros(b, n, w)
-        s_lr = s_uv.new_zeros(b, m, w)
-        q_lrs, s_lrs, q_ps, s_ps = [], [], [], []
-        run = self._pass_two_branch if self.cfg.two_branch else self._pass_one_branch
-        for _ in range(iters):
-            (dq, dpq), (ds, dps) = run(pq, q_vis, q_lr.detach(), ps, s_vis, s_lr.detach())
-            q_lr = q_lr.detach() + dq.float() * not_first                           # (B, N, W)
-            s_lr = s_lr.detach() + ds.float() * not_first                           # (B, M, W)
-            q_lrs.append(q_lr)
-            s_lrs.append(s_lr)
-            q_ps.append(pq + dpq.float())
-            s_ps.append(ps + dps.float())
-        return {
-            "q_log_ratio": q_lr,
-            "s_log_ratio": s_lr,
-            "q_uv": denormalise_positions(q_ps[-1], image_hw),
-            "s_uv": denormalise_positions(s_ps[-1], image_hw),
-            "q_log_ratio_iters": q_lrs,
-            "s_log_ratio_iters": s_lrs,
-            "q_pos_iters": q_ps,          # normalised positions (for the auxiliary loss)
-            "s_pos_iters": s_ps,
-        }
+        return iters
+
+    # -- the cached path (two branches) -------------------------------------------------------
+    def encode_support(self, s_uv: torch.Tensor, s_vis: torch.Tensor, image_hw: torch.Tensor,
+                       iters: int | None = None, outputs: bool = False, fused: bool = False) -> SupportCache:
+        """The supporting branch of every iteration, once per window: s_uv (B, M, W, 2) px,
+        s_vis (B, M, W), image_hw (B, 2) -> `SupportCache`. outputs: also the supporting log
+        ratios and positions of every iteration (training); fused: CPU kernel fusion (inference)."""
+        if not self.cfg.two_branch:
+            raise ValueError("encode_support needs a two-branch model (the one-branch ablation mixes queries and support)")
+        check_inputs(s_uv[:, :1], s_vis[:, :1], s_uv, s_vis, image_hw)          # with a one-query dummy
+        iters = self._iters(iters)
+        s_uv, s_vis, image_hw = s_uv.float(), s_vis.float(), image_hw.float()
+        ps = normalise_positions(s_uv, image_hw)                                 # (B, M, W, 2)
+        layer_in, lrs, pos = self.support(ps, s_vis, iters, outputs=outputs, fused=fused)
+        kv = [self.query.context(seen) for seen in layer_in]
+        return SupportCache(kv, image_hw, s_uv.shape[2], iters, bool(fused), lrs, pos)
+
+    def decode_queries(self, cache: SupportCache, q_uv: torch.Tensor, q_vis: torch.Tensor,
+                       positions: bool = False) -> dict[str, Any]:
+        """The query branch against a window's `SupportCache`: q_uv (B, N, W, 2) px, q_vis (B, N, W).
+
+        Returns {"q_log_ratio": (B, N, W) log ratios to frame 0 of the window, "q_log_ratio_iters":
+        [iter] (B, N, W)} and, with `positions`, "q_pos_iters" ([iter] (B, N, W, 2) normalised)
+        and "q_uv" (B, N, W, 2) pixels of the last iteration."""
+        b, w = cache.image_hw.shape[0], cache.window
+        if q_uv.dim() != 4 or q_uv.shape[-1] != 2 or q_uv.shape[0] != b or q_uv.shape[2] != w:
+            raise ValueError(f"q_uv must be ({b}, N, {w}, 2), got {tuple(q_uv.shape)}")
+        n = q_uv.shape[1]
+        if tuple(q_vis.shape) != (b, n, w):
+            raise ValueError(f"q_vis must be {(b, n, w)}, got {tuple(q_vis.shape)}")
+        if not torch.isfinite(q_uv).all():
+            raise ValueError("track positions must be finite (fill occluded/unstarted frames first)")
+        q_uv, q_vis = q_uv.float(), q_vis.float()
+        pq = normalise_positions(q_uv, cache.image_hw)                           # (B, N, W, 2)
+        if n == 0:
+            lrs, pos = [q_uv.new_zeros(b, 0, w)] * cache.iters, [pq] * cache.iters
+        else:
+            lrs, pos = self.query(pq, q_vis, cache, positions=positions)
+        out: dict[str, Any] = {"q_log_ratio": lrs[-1], "q_log_ratio_iters": lrs}
+        if positions:
+            out.update(q_pos_iters=pos, q_uv=denormalise_positions(pos[-1], cache.image_hw))
+        return out
+
+    # -- forward ------------------------------------------------------------------------------
+    def forward(self, q_uv, q_vis, s_uv, s_vis, image_hw, iters: int | None = None, fused: bool = False) -> dict[str, Any]:
+        """q_uv (B, N, W, 2) px, q_vis (B, N, W), s_uv (B, M, W, 2), s_vis (B, M, W), image_hw (B, 2).
+
+        Returns log ratios to frame 0 of the window (frame 0 exactly 0) for every iteration and
+        the auxiliary positions (pixels) of the last iteration; see docs/design.md. Two branches:
+        `decode_queries(encode_support(...), ...)`, every output evaluated.
+        """
+        check_inputs(q_uv, q_vis, s_uv, s_vis, image_hw)
+        iters = self._iters(iters)
+        if not self.cfg.two_branch:
+            return self._forward_joint(q_uv, q_vis, s_uv, s_vis, image_hw, iters, fused)
+        cache = self.encode_support(s_uv, s_vis, image_hw, iters, outputs=True, fused=fused)
+        q = self.decode_queries(cache, q_uv, q_vis, positions=True)
+        return _outputs(q["q_log_ratio_iters"], cache.log_ratio_iters, q["q_pos_iters"], cache.pos_iters,
+                        cache.image_hw)
+
+    def _forward_joint(self, q_uv, q_vis, s_uv, s_vis, image_hw, iters: int, fused: bool) -> dict[str, Any]:
+        """The one-branch ablation: the supporting encoder over [queries; supports] (B, N+M, W, ...)."""
+        image_hw = image_hw.float()
+        n, m = q_uv.shape[1], s_uv.shape[1]
+        p = normalise_positions(torch.cat([q_uv, s_uv], dim=1).float(), image_hw)    # (B, N+M, W, 2)
+        vis = torch.cat([q_vis, s_vis], dim=1).float()
+        types = torch.cat([self.type_embed[0].expand(n, -1), self.type_embed[1].expand(m, -1)])  # (N+M, C)
+        _, lrs, pos = self.support(p, vis, iters, tokens=False, extra=types[None, :, None, :], fused=fused)
+        return _outputs([x[:, :n] for x in lrs], [x[:, n:] for x in lrs], [x[:, :n] for x in pos],
+                        [x[:, n:] for x in pos], image_hw)
 
 
-def denormalise_positions(p: torch.Tensor, image_hw: torch.Tensor) -> torch.Tensor:
-    """Inverse of `normalise_positions`: (B, K, W, 2) -> pixels."""
-    hw = image_hw.to(p.dtype)
-    wh = hw.flip(-1)[:, None, None, :]
-    s = hw.max(dim=-1).values[:, None, None, None]
-    return p * s + wh / 2 - 0.5
+def _outputs(q_lrs, s_lrs, q_ps, s_ps, image_hw) -> dict[str, Any]:
+    return {
+        "q_log_ratio": q_lrs[-1],
+        "s_log_ratio": s_lrs[-1],
+        "q_uv": denormalise_positions(q_ps[-1], image_hw),
+        "s_uv": denormalise_positions(s_ps[-1], image_hw),
+        "q_log_ratio_iters": q_lrs,
+        "s_log_ratio_iters": s_lrs,
+        "q_pos_iters": q_ps,          # normalised positions (for the auxiliary loss)
+        "s_pos_iters": s_ps,
+    }
 
 
 def check_inputs(q_uv, q_vis, s_uv, s_vis, image_hw) -> None:
@@ -394,6 +349,31 @@ def check_inputs(q_uv, q_vis, s_uv, s_vis, image_hw) -> None:
         raise ValueError("image_hw must be positive")
 
 
+#: state-dict names before the two branches were modules (checkpoints written before; mapped on load)
+OLD_KEY_PREFIXES: tuple[tuple[str, str], ...] = (
+    ("embed_s.0.", "support.embed.fc1."), ("embed_s.2.", "support.embed.fc2."), ("s_time.", "support.time."),
+    ("s_space.", "support.space."), ("s_heads.", "support.heads."),
+    ("embed_q.0.", "query.embed.fc1."), ("embed_q.2.", "query.embed.fc2."), ("q_time.", "query.time."),
+    ("q_cross.", "query.cross."), ("q_heads.", "query.heads."),
+)
+
+
+def upgrade_key(key: str) -> str:
+    """A state-dict key of a checkpoint written before `SupportEncoder` / `QueryDecoder` -> today's."""
+    for old, new in OLD_KEY_PREFIXES:
+        if key.startswith(old):
+            return new + key[len(old):]
+    return key
+
+
+def _upgrade_keys_hook(module, state_dict, prefix, *_args) -> None:  # noqa: ANN001 - torch's hook signature
+    """`load_state_dict` pre-hook: old key names (shipped weights, resumable checkpoints) load too."""
+    for k in [k for k in state_dict if k.startswith(prefix)]:
+        new = prefix + upgrade_key(k[len(prefix):])
+        if new != k:
+            state_dict[new] = state_dict.pop(k)
+
+
 # --------------------------------------------------------------------------------------------
 # checkpoints
 
@@ -406,7 +386,9 @@ def load_model(path: str | Path | None = None, device: str = "cpu") -> tuple[Seu
     """Load a checkpoint written by `seurat train` (or the shipped weights when path is None).
 
     The file holds only tensors and plain python types: {"model": state_dict, "config": dict, ...};
-    it is read with `torch.load(weights_only=True)`. The model is returned in eval mode.
+    it is read with `torch.load(weights_only=True)`. State dicts with the key names of earlier
+    versions (`embed_s.0.weight`, `q_cross.1.attn.kv.bias`, ...) load too (`upgrade_key`). The
+    model is returned in eval mode.
     """
     p = Path(path) if path is not None else default_weights()
     if not p.is_file():

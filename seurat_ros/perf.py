@@ -4,9 +4,9 @@ live-node latency over DDS, memory growth). All numbers come from one run on thi
 Sections (each a pure-ish function returning plain dicts, so the JSON is the table):
   latency   per-window latency of the window predictor for N query tracks (W frames, a
             grid x grid supporting grid, every refinement iteration), float32 and bfloat16
-            autocast, the shipped `WindowPredictor` and its `fast` path (`seurat_ros.model.fast_infer`)
+            autocast, the shipped `WindowPredictor` and its `fast` path (`SeuratNet.encode_support` once)
   flops     matmul FLOPs of one window, analytic (from the config) and counted
-            (`torch.utils.flop_counter.FlopCounterMode`), achieved GFLOP/s, fraction of a
+            (`torch.utils.flop_counter.FlopCounterMode`; both in `seurat_ros.model.flops`), achieved GFLOP/s, fraction of a
             large matmul's GFLOP/s in the same dtype
   replay    frames/s of `seurat replay` on a 30 Hz `seurat synth` bag (support from
             /support_tracks; and LK-tracked from /image)
@@ -33,11 +33,12 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from seurat_ros.errors import SeuratError
+from seurat_ros.model.flops import block_flops, counted_flops, window_flops  # noqa: F401 - block_flops re-exported
 from seurat_ros.node import DEFAULT_SUPPORT_GRID
 
 SECTIONS: tuple[str, ...] = ("latency", "flops", "speedups", "replay", "node", "memory")
 DTYPES: tuple[str, ...] = ("float32", "bfloat16")
-#: shipped: seurat_ros.model.lifting.predictor.WindowPredictor; fast: seurat_ros.model.fast_infer (support once); fast_pure: the
+#: shipped: seurat_ros.model.lifting.predictor.WindowPredictor; fast: its fast path (support once); fast_pure: the
 #: same with bfloat16 weights and activations (its "bfloat16" rows; it has no float32 rows)
 PREDICTORS: tuple[str, ...] = ("shipped", "fast", "fast_pure")
 MAX_QUERIES = 1 << 17          # per window, checked before allocating the synthetic window
@@ -249,7 +250,7 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
     torch.manual_seed(0)
     net = SeuratNet(cfg).eval()
     with torch.no_grad():  # the heads start at zero: give them weights so outputs (and diffs) are non-trivial
-        for head in (net.s_heads, getattr(net, "q_heads", None)):
+        for head in (net.support.heads, getattr(getattr(net, "query", None), "heads", None)):
             if head is not None:
                 for lin in (head.ratio, head.pos):
                     torch.nn.init.normal_(lin.weight, std=0.05)
@@ -334,8 +335,6 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     path, and the fitted fixed + per-query cost."""
     import torch
 
-    from seurat_ros.model.fast_infer import encode_support, supports_fast_path
-
     h = w_img = opt.image_size
     m = opt.grid * opt.grid
     rows: list[dict[str, Any]] = []
@@ -356,14 +355,14 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
             fns[("paper",) + ref_variant + (n,)] = lambda pred=pred, win=ref_windows[n]: pred.predict(*win, h, w_img)
             reps[("paper",) + ref_variant + (n,)] = _repeats(opt, n)
     for dtype in opt.dtypes:
-        if "fast" in opt.predictors and supports_fast_path(mut.net):
+        if "fast" in opt.predictors and mut.cfg.two_branch:
             _q, _qv, s_uv, s_vis = synthetic_window(1, m, opt.window, h, w_img, seed=1)
             s_t, sv_t = torch.from_numpy(s_uv)[None], torch.from_numpy(s_vis)[None]
             hw = torch.tensor([[float(h), float(w_img)]])
 
             def enc(dtype: str = dtype, s_t: Any = s_t, sv_t: Any = sv_t, hw: Any = hw) -> Any:
                 with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=dtype == "bfloat16"):
-                    return encode_support(mut.net, s_t, sv_t, hw, opt.iters)
+                    return mut.net.encode_support(s_t, sv_t, hw, opt.iters, fused=True)
             fns[("support", dtype)], reps[("support", dtype)] = enc, opt.repeats
         for kind in opt.predictors:
             if kind == "fast_pure" and dtype != "bfloat16":
@@ -391,120 +390,8 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
 
 
 # ============================================================================ FLOPs
-def _linear_flops(tokens: int, fan_in: int, fan_out: int) -> int:
-    return 2 * tokens * fan_in * fan_out
-
-
-def block_flops(cfg: Any, seqs: int, lq: int, lk: int | None = None, kv: bool = True) -> dict[str, int]:
-    """Matmul FLOPs of one transformer block on `seqs` sequences of lq tokens (self-attention when
-    lk is None; else cross-attention to lk context tokens; kv=False: context keys/values given)."""
-    c = cfg.hidden
-    hid = int(c * cfg.mlp_ratio)
-    tq = seqs * lq
-    lk_ = lq if lk is None else lk
-    lin = _linear_flops(tq, c, c) * 2                                     # q, proj
-    if kv:
-        lin += _linear_flops(seqs * lk_, c, 2 * c)                        # k, v
-    mlp = _linear_flops(tq, c, hid) + _linear_flops(tq, hid, c)
-    attn = 2 * (2 * seqs * lq * lk_ * c)                                  # QK^T and AV over all heads
-    return {"linear": lin + mlp, "attention": attn}
-
-
-def window_flops(cfg: Any, n: int, m: int, w: int, iters: int | None = None, path: str = "forward") -> dict[str, int]:
-    """Analytic matmul FLOPs of one window (B = 1) by branch and component.
-
-    path "forward": `SeuratNet.forward` on all N queries at once; "fast":
-    `seurat_ros.model.fast_infer` (support once, cached cross keys/values, last support layer and the
-    position heads skipped, the embedding's position part once per window). Elementwise work
-    (norms, GELU, softmax, Fourier features) is not counted, as in `FlopCounterMode`."""
-    it = cfg.iters if iters is None else int(iters)
-    c, L = cfg.hidden, cfg.layers
-    out: dict[str, int] = {}
-
-    def add(key: str, v: int) -> None:
-        out[key] = out.get(key, 0) + int(v)
-
-    emb = lambda tok: _linear_flops(tok, cfg.in_features, c) + _linear_flops(tok, c, c)  # noqa: E731
-    heads = lambda tok, k: _linear_flops(tok, c, k)  # noqa: E731
-    if not cfg.two_branch:
-        k = n + m
-        for _ in range(it):
-            add("joint/embed", emb(k * w))
-            for _l in range(L):
-                for part, v in block_flops(cfg, k, w).items():
-                    add(f"joint/temporal_{part}", v)
-                for part, v in block_flops(cfg, w, k).items():
-                    add(f"joint/spatial_{part}", v)
-            add("joint/heads", heads(k * w, 1) + heads(k * w, 2))
-        return out
-    fast = path == "fast"
-    # fast: the first embedding layer's product with the features other than the log ratio runs
-    # once per window (`fast_infer._Embedding`); the log-ratio column is an elementwise update
-    emb_once = lambda tok: _linear_flops(tok, cfg.in_features - 1, c)  # noqa: E731
-    emb_iter = (lambda tok: _linear_flops(tok, c, c)) if fast else emb  # noqa: E731
-    if fast:
-        add("support/embed", emb_once(m * w))
-        if n > 0:
-            add("query/embed", emb_once(n * w))
-    for i in range(it):
-        last = i == it - 1
-        add("support/embed", emb_iter(m * w))
-        for l in range(L):
-            if fast and last and l == L - 1:
-                break
-            for part, v in block_flops(cfg, m, w).items():
-                add(f"support/temporal_{part}", v)
-            for part, v in block_flops(cfg, w, m).items():
-                add(f"support/spatial_{part}", v)
-        if not (fast and last):
-            add("support/heads", heads(m * w, 1) + (0 if fast else heads(m * w, 2)))
-        for l in range(L):
-            # cross: keys/values of the support tokens; once per window and layer either way (B=1)
-            if n > 0 or fast:
-                add("support/cross_kv", _linear_flops(m * w, c, 2 * c))
-        if n == 0:
-            continue
-        add("query/embed", emb_iter(n * w))
-        for l in range(L):
-            for part, v in block_flops(cfg, n, w).items():
-                add(f"query/temporal_{part}", v)
-            for part, v in block_flops(cfg, w, n, lk=m, kv=False).items():
-                add(f"query/cross_{part}", v)
-        add("query/heads", heads(n * w, 1) + (0 if fast else heads(n * w, 2)))
-    return out
-
-
-def counted_flops(net: Any, n: int, m: int, w: int, iters: int | None, path: str) -> int:
-    """Matmul FLOPs of one window counted by `torch.utils.flop_counter.FlopCounterMode` (the CPU
-    flash-attention kernel registered with the same formula as the CUDA ones, the fast path's
-    fused oneDNN linears with a linear's)."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
-
-    from seurat_ros.model.fast_infer import encode_support, predict_queries
-
-    q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, w, 256, 256, seed=7)
-    qu, qv = torch.from_numpy(q_uv)[None], torch.from_numpy(q_vis)[None]
-    su, sv = torch.from_numpy(s_uv)[None], torch.from_numpy(s_vis)[None]
-    hw = torch.tensor([[256.0, 256.0]])
-
-    def cpu_flash(query_shape, key_shape, value_shape, *_a, out_shape=None, **_kw) -> int:  # noqa: ANN001
-        return sdpa_flop_count(query_shape, key_shape, value_shape)
-
-    def linear_pointwise(input_shape, second, third, *rest, out_shape=None, **_kw) -> int:  # noqa: ANN001
-        # (input, weight, bias, attr, scalars, algorithm), or .binary (input, other, weight, bias, attr)
-        weight = third if rest and not isinstance(rest[0], str) else second
-        return 2 * math.prod(input_shape[:-1]) * weight[0] * weight[1]
-
-    mapping = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: cpu_flash}
-    if hasattr(torch.ops.mkldnn, "_linear_pointwise"):
-        mapping[torch.ops.mkldnn._linear_pointwise] = linear_pointwise
-    with torch.inference_mode(), FlopCounterMode(display=False, custom_mapping=mapping) as fc:
-        if path == "fast":
-            predict_queries(net, qu, qv, encode_support(net, su, sv, hw, iters))
-        else:
-            net(qu, qv, su, sv, hw, iters=iters)
-    return int(fc.get_total_flops())
+# the analytic formula (`window_flops`) and FlopCounterMode's count (`counted_flops`) live beside
+# the network they count, in seurat_ros.model.flops
 
 
 def matmul_call(dtype: str, size: int) -> Callable[[], Any]:

@@ -162,3 +162,83 @@ def test_load_model_roundtrip(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError):
         load_model(tmp_path / "junk.pt")
+
+
+# ----------------------------------------------------------------------------------------
+# one computation for training and inference, checked against the network before it was one
+# (test/data/network_reference.pt: test/data/make_network_reference.py run at commit 76f78c7,
+# when forward, the fast path and its fused kernels were separate implementations)
+
+REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
+REFERENCE = REPO / "test" / "data" / "network_reference.pt"
+
+
+def _reference():
+    return torch.load(REFERENCE, weights_only=True)
+
+
+@pytest.mark.parametrize("name,rel", [("shipped", "model/weights/seurat.pt"),
+                                      ("one_branch", "model/ablations/one_branch/seurat.pt")])
+def test_forward_outputs_equal_the_reference(name, rel):
+    fx = _reference()
+    net, _cfg = load_model(REPO / rel)
+    hw = torch.tensor([[float(fx["height"]), float(fx["width"])]])
+    cases = {"": (fx["q_uv"][None], fx["q_vis"][None], fx["s_uv"][None], fx["s_vis"][None], hw),
+             "tiny/": (fx["t_q_uv"], fx["t_q_vis"], fx["t_s_uv"], fx["t_s_vis"], hw.repeat(2, 1))}  # N, M <= 16
+    for tag, args in cases.items():
+        with torch.no_grad():
+            out = net(*args)
+        for k in ("q_log_ratio", "s_log_ratio", "q_log_ratio_iters", "s_log_ratio_iters", "q_pos_iters", "s_pos_iters"):
+            got = torch.stack(out[k]) if k.endswith("_iters") else out[k]
+            torch.testing.assert_close(got, fx[f"{name}/forward/{tag}{k}"], atol=1e-6, rtol=0, msg=f"{tag}{k}")
+        for k in ("q_uv", "s_uv"):  # pixels: 1e-6 of the normalised positions
+            torch.testing.assert_close(out[k], fx[f"{name}/forward/{tag}{k}"], atol=1e-6 * 128, rtol=0)
+
+
+def test_forward_is_encode_support_then_decode_queries():
+    net = _net()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=7, m=20)
+    with torch.no_grad():
+        out = net(q_uv, q_vis, s_uv, s_vis, hw)
+        cache = net.encode_support(s_uv, s_vis, hw, outputs=True)
+        q = net.decode_queries(cache, q_uv, q_vis, positions=True)
+        part = net.decode_queries(cache, q_uv[:, 2:5], q_vis[:, 2:5])             # a chunk of the queries
+        lean = net.encode_support(s_uv, s_vis, hw)                                # inference: no support outputs
+        q_lean = net.decode_queries(lean, q_uv, q_vis)
+    assert torch.equal(out["q_log_ratio"], q["q_log_ratio"]) and torch.equal(out["q_uv"], q["q_uv"])
+    assert torch.equal(out["s_log_ratio"], cache.log_ratio_iters[-1])
+    assert len(cache.kv) == 3 and len(cache.kv[0]) == 2 and cache.kv[0][0][0].shape == (2 * 8, 4, 20, 8)
+    torch.testing.assert_close(part["q_log_ratio"], out["q_log_ratio"][:, 2:5], atol=1e-6, rtol=0)
+    assert lean.log_ratio_iters == [] and "q_pos_iters" not in q_lean
+    torch.testing.assert_close(q_lean["q_log_ratio"], out["q_log_ratio"], atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="two-branch"):
+        _net(two_branch=False).encode_support(s_uv, s_vis, hw)
+
+
+def test_training_gradients_reach_every_parameter():
+    net = _net().train()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=4, m=18)
+    out = net(q_uv, q_vis, s_uv, s_vis, hw)
+    loss = sum(x.square().mean() for k in ("q_log_ratio_iters", "s_log_ratio_iters", "q_pos_iters", "s_pos_iters")
+               for x in out[k])
+    loss.backward()
+    missing = [n for n, p in net.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert missing == []
+
+
+@pytest.mark.parametrize("rel", ["model/weights/seurat.pt", "model/ablations/room_world/seurat.pt",
+                                 "model/checkpoints/varied/last.pt"])
+def test_checkpoints_with_the_old_key_names_load(rel):
+    from seurat_ros.model.network import upgrade_key
+
+    ck = torch.load(REPO / rel, weights_only=True)
+    assert "embed_s.0.weight" in ck["model"]                                     # written before the modules
+    net, cfg = load_model(REPO / rel)
+    new = net.state_dict()
+    assert sorted(upgrade_key(k) for k in ck["model"]) == sorted(new)
+    assert all(torch.equal(new[upgrade_key(k)], v) for k, v in ck["model"].items())
+    # the parameters keep their order (the optimiser state of a resumed run is matched by position)
+    assert [k for k, _ in net.named_parameters()] == [upgrade_key(k) for k in ck["model"]]
+    fresh = SeuratNet(cfg)
+    fresh.load_state_dict(ck["model"])                                           # the pre-hook, strict
+    fresh.load_state_dict(new)                                                   # and today's names

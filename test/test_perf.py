@@ -1,7 +1,7 @@
 """`seurat perf` smoke tests (no timed assertions) and the fast inference path's equivalence.
 
 - the harness on a tiny model completes and writes valid JSON with every section asked for;
-- the analytic FLOP count equals FlopCounterMode's for both inference paths;
+- the analytic FLOP count (`seurat_ros.model.flops`) equals FlopCounterMode's for both inference paths;
 - `WindowPredictor`'s fast path gives the same log ratios as its plain forward.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from seurat_ros.model.fast_infer import encode_support, predict_queries
+from seurat_ros.model import flops
 from seurat_ros.model.network import ModelConfig, SeuratNet
 from seurat_ros.model.lifting.predictor import WindowPredictor
 from seurat_ros import perf
@@ -50,8 +50,7 @@ def test_fast_predictor_equals_shipped(bf16: bool, layers: int, iters: int) -> N
 
 @pytest.mark.parametrize("disp_freqs,pos_freqs", [(8, 4), (3, 5)])
 def test_grouped_features_are_track_features_reordered(disp_freqs: int, pos_freqs: int) -> None:
-    from seurat_ros.model.fast_infer import feature_order, grouped_features
-    from seurat_ros.model.network import normalise_positions, track_features
+    from seurat_ros.model.network import feature_order, grouped_features, normalise_positions, track_features
 
     cfg = ModelConfig(hidden=32, layers=1, heads=2, disp_freqs=disp_freqs, pos_freqs=pos_freqs)
     q_uv, q_vis, _s, _sv = perf.synthetic_window(13, 4, 8, 96, 128, seed=5)
@@ -65,18 +64,31 @@ def test_grouped_features_are_track_features_reordered(disp_freqs: int, pos_freq
 
 
 def test_fused_linears_change_nothing(monkeypatch) -> None:
-    import seurat_ros.model.fast_infer as fi
+    import seurat_ros.model.network_blocks as nb
 
-    if fi._LINEAR_POINTWISE is None or not torch.backends.mkldnn.is_available():
+    if nb._LINEAR_POINTWISE is None or not torch.backends.mkldnn.is_available():
         pytest.skip("this torch build has no oneDNN linear post-ops")
     net = _net(ModelConfig(hidden=32, layers=2, heads=2, iters=2))
     win = perf.synthetic_window(40, 30, 8, 64, 80, seed=2)
     x = torch.zeros(3, 4)
-    assert fi._fused(x) and not fi._fused(x.double())
-    with torch.autocast("cpu", torch.bfloat16):
-        assert not fi._fused(x)                                       # autocast keeps the plain modules
-    fused = WindowPredictor(net, chunk=1000).predict(*win, 64, 80)
-    monkeypatch.setattr(fi, "_LINEAR_POINTWISE", None)
+    with torch.no_grad():
+        assert nb.fusable(x) and not nb.fusable(x.double())
+        with torch.autocast("cpu", torch.bfloat16):
+            assert not nb.fusable(x)                                  # autocast keeps the plain modules
+    assert not nb.fusable(x)                                          # autograd keeps the plain modules
+    pred = WindowPredictor(net, chunk=1000)
+    assert pred.fused and not WindowPredictor(net, fast=False).fused
+    calls = []
+    real = nb._LINEAR_POINTWISE
+    monkeypatch.setattr(nb, "_LINEAR_POINTWISE", type("Counted", (), {
+        "__call__": lambda self, *a: calls.append("gelu") or real(*a),
+        "binary": lambda self, *a: calls.append("add") or real.binary(*a)})())
+    fused = pred.predict(*win, 64, 80)
+    assert "gelu" in calls and "add" in calls                         # the fused kernels ran
+    n_calls = len(calls)
+    WindowPredictor(net, chunk=1000, fast=False).predict(*win, 64, 80)
+    assert len(calls) == n_calls                                      # the plain forward is not fused
+    monkeypatch.setattr(nb, "_LINEAR_POINTWISE", None)
     plain = WindowPredictor(net, chunk=1000).predict(*win, 64, 80)
     np.testing.assert_allclose(fused, plain, atol=1e-6, rtol=0)
 
@@ -87,10 +99,10 @@ def test_fast_path_matches_forward_tensors() -> None:
     hw = torch.tensor([[64.0, 80.0]])
     with torch.inference_mode():
         ref = net(q_uv, q_vis, s_uv, s_vis, hw)["q_log_ratio"]
-        got = predict_queries(net, q_uv, q_vis, encode_support(net, s_uv, s_vis, hw))
+        got = net.decode_queries(net.encode_support(s_uv, s_vis, hw, fused=True), q_uv, q_vis)["q_log_ratio"]
     torch.testing.assert_close(got, ref, atol=1e-5, rtol=0)
     with pytest.raises(ValueError):
-        predict_queries(net, q_uv[:, :, :5], q_vis[:, :, :5], encode_support(net, s_uv, s_vis, hw))
+        net.decode_queries(net.encode_support(s_uv, s_vis, hw), q_uv[:, :, :5], q_vis[:, :, :5])
 
 
 def test_pure_bf16_close_to_float32() -> None:
@@ -122,15 +134,19 @@ def test_analytic_flops_equal_flop_counter(path: str, two_branch: bool) -> None:
         pytest.skip("the fast path needs two branches")
     net = _net(cfg)
     # M > 16 so the cross/spatial attention goes through SDPA, W = 8 through the batched matmul
-    analytic = sum(perf.window_flops(cfg, 20, 36, 8, path=path).values())
-    assert analytic == perf.counted_flops(net, 20, 36, 8, None, path)
+    analytic = sum(flops.window_flops(cfg, 20, 36, 8, path=path).values())
+    assert analytic == flops.counted_flops(net, 20, 36, 8, None, path)
+    # no queries: the supporting branch (and its cross keys/values) alone
+    assert sum(flops.window_flops(cfg, 0, 36, 8, path=path).values()) == flops.counted_flops(net, 0, 36, 8, None, path)
+    assert sum(flops.window_flops(cfg, 5, 12, 6, 3, path).values()) == flops.counted_flops(net, 5, 12, 6, 3, path)
 
 
 def test_fast_path_does_less_work() -> None:
     cfg = ModelConfig(hidden=64, layers=2, heads=4, iters=3)
-    fwd = sum(perf.window_flops(cfg, 100, 64, 8, path="forward").values())
-    fast = sum(perf.window_flops(cfg, 100, 64, 8, path="fast").values())
+    fwd = sum(flops.window_flops(cfg, 100, 64, 8, path="forward").values())
+    fast = sum(flops.window_flops(cfg, 100, 64, 8, path="fast").values())
     assert 0 < fast < fwd
+    assert perf.window_flops is flops.window_flops                   # perf counts with the network's formula
 
 
 def test_fit_linear_recovers_a_line() -> None:

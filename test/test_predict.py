@@ -162,6 +162,68 @@ def test_window_predictor_precision_names_and_time_symmetric_average():
     np.testing.assert_allclose((got_r - got_r[:, :1])[both], got[both], atol=1e-5)
 
 
+REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name,rel", [("shipped", "model/weights/seurat.pt"),
+                                      ("room_world", "model/ablations/room_world/seurat.pt"),
+                                      ("varied_last", "model/checkpoints/varied/last.pt"),
+                                      ("one_branch", "model/ablations/one_branch/seurat.pt")])
+def test_window_predictor_equals_the_reference(name, rel):
+    """The shipped checkpoints give what they gave when forward, the fast path and its fused
+    kernels were three implementations (test/data/network_reference.pt, commit 76f78c7)."""
+    fx = torch.load(REPO / "test" / "data" / "network_reference.pt", weights_only=True)
+    win = [fx[k].numpy() for k in ("q_uv", "q_vis", "s_uv", "s_vis")]
+    h, w = int(fx["height"]), int(fx["width"])
+    pred = WindowPredictor.from_checkpoint(REPO / rel, chunk=16, fast=False)
+    np.testing.assert_allclose(pred.predict(*win, h, w), fx[f"{name}/plain"].numpy(), atol=1e-6, rtol=0)
+    if name == "one_branch":
+        assert not WindowPredictor(pred.net).fast                     # the fast path needs two branches
+        return
+    fast = WindowPredictor(pred.net, chunk=16)
+    assert fast.fast and fast.fused
+    np.testing.assert_allclose(fast.predict(*win, h, w), fx[f"{name}/fast"].numpy(), atol=1e-6, rtol=0)
+    np.testing.assert_allclose(WindowPredictor(pred.net, iters=2).predict(*win, h, w),
+                               fx[f"{name}/fast_iters2"].numpy(), atol=1e-6, rtol=0)
+
+
+def test_precision_is_one_enum_and_the_predictor_leaves_the_process_alone(monkeypatch):
+    from seurat_ros.model.lifting import predictor as mw
+    from seurat_ros.model.lifting.predictor import Precision, resolve_precision
+
+    assert Precision("bf16_weights") is Precision.BF16_WEIGHTS and Precision.FP32 == "fp32"
+    assert WindowPredictor.PRECISIONS == ("fp32", "bf16", "bf16_weights")
+    assert resolve_precision("fp32") is Precision.FP32 and resolve_precision(Precision.BF16) is Precision.BF16
+    monkeypatch.setattr(mw, "cpu_has_fast_bf16", lambda: True)
+    assert resolve_precision("auto") is Precision.BF16_WEIGHTS and resolve_precision("auto", "cuda") is Precision.FP32
+    with pytest.raises(ValueError, match="precision 'fp16'"):
+        resolve_precision("fp16")
+    net = _tiny_net()
+    assert WindowPredictor(net, precision="auto").precision is Precision.BF16_WEIGHTS
+    assert WindowPredictor(net, bf16=True).precision is Precision.BF16                 # the older spelling
+    assert WindowPredictor(net, pure_bf16=True, fast=False).precision is Precision.FP32  # float32 off the fast path
+    # constructing and running a predictor changes no process-wide state (entry points do)
+    called = []
+    monkeypatch.setattr(mw, "keep_freed_memory", lambda: called.append(1) or True)
+    p = WindowPredictor(net)
+    rng = np.random.default_rng(2)
+    p.predict(*_window_inputs(rng), H, W_IMG)
+    assert called == []
+
+
+def test_entry_points_keep_freed_memory(monkeypatch):
+    import argparse
+
+    from seurat_ros.commands import replay
+    from seurat_ros.model.lifting import predictor as mw
+
+    called = []
+    monkeypatch.setattr(mw, "keep_freed_memory", lambda: called.append(1) or True)
+    with pytest.raises(Exception):  # a missing checkpoint fails after the process is tuned
+        replay.build_lifter(argparse.Namespace(checkpoint="/nonexistent.pt", device="cpu", threads=0))
+    assert called == [1]
+
+
 def _save_ckpt(path, net):
     torch.save({"model": net.state_dict(), "config": net.cfg.to_dict()}, path)
 

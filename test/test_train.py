@@ -116,7 +116,7 @@ def test_train_resume_checkpoints(tmp_path):
     assert ck6["step"] == 6 and ck6["ema"]["updates"] == 6       # the average resumed too
     # what is shipped (best.pt) is the averaged model, not the raw weights
     best = load_checkpoint(out / "best.pt")
-    k = "s_heads.ratio.weight"
+    k = "support.heads.ratio.weight"
     assert not torch.equal(best["model"][k], ck6["model"][k]) or best["step"] != 6
     from seurat_ros.model.train import export_weights
 
@@ -239,7 +239,7 @@ def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
     got = load_checkpoint(out / "last.pt")["model"]
     # one small step away from the source weights, far from a fresh initialisation
     fresh = SeuratNet(more_iters).state_dict()
-    k = "embed_s.0.weight"
+    k = "support.embed.fc1.weight"
     assert (got[k] - src_w[k]).abs().max() < 0.5 * (fresh[k] - src_w[k]).abs().max()
     with pytest.raises(ValueError, match="another architecture"):
         train(tmp_path / "bad", replace(TINY, hidden=TINY.hidden * 2), DCFG, tc, make_scene=_toy_make,
@@ -247,3 +247,30 @@ def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         train(tmp_path / "bad2", TINY, DCFG, tc, make_scene=_toy_make, train_seeds=seeds,
               val_seeds=seeds[:1], progress=False, init=tmp_path / "nope.pt")
+
+
+def test_resume_a_checkpoint_with_the_old_key_names(tmp_path):
+    """model/checkpoints/varied/last.pt was written before the branches were modules: its
+    weights, optimiser state (matched by parameter position) and average resume."""
+    import shutil
+
+    src = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "varied" / "last.pt"
+    ck = load_checkpoint(src)
+    assert "embed_s.0.weight" in ck["model"]
+    out = tmp_path / "run"
+    out.mkdir()
+    shutil.copy(src, out / "last.pt")
+    mcfg = ModelConfig.from_dict(ck["config"])
+    tc = TrainConfig(**{**ck["train"], "steps": ck["step"] + 1, "val_every": 0, "log_every": 1, "ckpt_every": 1,
+                        "threads": 1, "workers": 0, "keep_steps": [], "time_budget_s": 0.0})
+    seeds = np.arange(10, 14)
+    s = train(out, mcfg, DCFG, tc, resume=True, make_scene=_toy_make, train_seeds=seeds, val_seeds=seeds[:1],
+              progress=False)
+    assert s["step"] == ck["step"] + 1
+    new = load_checkpoint(out / "last.pt")
+    assert new["ema"]["updates"] == ck["ema"]["updates"] + 1
+    old = ck["model"]["embed_s.0.weight"]
+    step = (new["model"]["support.embed.fc1.weight"] - old).abs().max()
+    assert 0 < step < 0.01                                        # one small Adam step from the resumed state
+    ema_old, ema_new = ck["ema"]["model"]["q_cross.0.attn.kv.weight"], new["ema"]["model"]["query.cross.0.attn.kv.weight"]
+    assert (ema_new - ema_old).abs().max() < 1e-3

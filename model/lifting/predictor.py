@@ -1,10 +1,12 @@
 """The network behind the lifting core: `Predictor` (the protocol) and `WindowPredictor`
-(torch in, numpy out), precision selection and the process-wide allocator tuning.
+(torch in, numpy out), its `Precision`, and the process-wide allocator tuning that entry points
+(the node, `seurat replay`, `seurat perf`, `seurat bench`) apply with `keep_freed_memory()`.
 
 Shapes: N query tracks, M supporting tracks, W window length.
 """
 from __future__ import annotations
 
+import enum
 from typing import Protocol
 
 import numpy as np
@@ -57,14 +59,31 @@ def cpu_has_fast_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
-def resolve_precision(precision: str, device: str = "cpu") -> str:
-    """"auto" -> bfloat16 weights on a CPU with native bfloat16 (fastest; docs/perf.md), float32
-    otherwise (CUDA included); any other name is checked and returned."""
-    if precision == "auto":
-        return "bf16_weights" if str(device).startswith("cpu") and cpu_has_fast_bf16() else "fp32"
-    if precision not in WindowPredictor.PRECISIONS:
-        raise ValueError(f"precision {precision!r} is not one of auto, {', '.join(WindowPredictor.PRECISIONS)}")
-    return precision
+class Precision(enum.StrEnum):
+    """How `WindowPredictor` runs the network. String-valued: "fp32" == Precision.FP32, so the
+    names of parameters and options work as they are."""
+
+    FP32 = "fp32"                   # float32 weights and activations
+    BF16 = "bf16"                   # float32 weights, bfloat16 autocast
+    BF16_WEIGHTS = "bf16_weights"   # a bfloat16 copy of the weights, no autocast (fastest with AMX); fast path only
+    AUTO = "auto"                   # `resolve_precision`: BF16_WEIGHTS where the CPU multiplies bfloat16 natively, else FP32
+
+    @classmethod
+    def parse(cls, precision: "str | Precision") -> "Precision":
+        """A name ("fp32", "bf16", "bf16_weights", "auto") or member -> the member; ValueError otherwise."""
+        try:
+            return cls(precision)
+        except ValueError:
+            raise ValueError(f"precision {precision!r} is not one of {', '.join(p.value for p in cls)}") from None
+
+
+def resolve_precision(precision: "str | Precision", device: str = "cpu") -> Precision:
+    """AUTO -> bfloat16 weights on a CPU with native bfloat16 (fastest; docs/perf.md), float32
+    otherwise (CUDA included); any other name is checked and returned as its member."""
+    p = Precision.parse(precision)
+    if p is Precision.AUTO:
+        return Precision.BF16_WEIGHTS if str(device).startswith("cpu") and cpu_has_fast_bf16() else Precision.FP32
+    return p
 
 
 class WindowPredictor:
@@ -72,61 +91,72 @@ class WindowPredictor:
 
     Queries are independent in the network, so they are split in chunks of `chunk` that share
     the window's supporting tracks (bounded memory for many queries). With `fast` (default) and
-    a two-branch model, the supporting branch runs once per window and the query chunks read
-    its cached cross-attention keys/values (`seurat_ros.model.fast_infer`; the same numbers as
-    `SeuratNet.forward`); `fast=False` runs the plain forward per chunk. `bf16` autocasts to
-    bfloat16; `pure_bf16` runs a bfloat16 copy of the weights without autocast (fastest on CPUs
-    with AMX). `precision` names these: "fp32", "bf16" (autocast) or "bf16_weights" (pure).
-    `symmetric` also runs the time-reversed window and averages the two estimates for the
-    queries visible at both ends of the window (test-time augmentation; up to twice the cost): a
-    bias towards one direction of depth change cancels.
+    a two-branch model, the supporting branch runs once per window (`SeuratNet.encode_support`,
+    its last layer and the position heads skipped) and the query chunks read its cached
+    cross-attention keys/values (`SeuratNet.decode_queries`; the same numbers as
+    `SeuratNet.forward`), with the CPU kernel fusion of `seurat_ros.model.network_blocks` on the
+    CPU; `fast=False` runs the plain forward per chunk. `precision` (a `Precision` or its name):
+    "fp32", "bf16" (bfloat16 autocast) or "bf16_weights" (a bfloat16 copy of the weights
+    without autocast; the fast path only, else float32); "auto" is resolved here
+    (`resolve_precision`). `bf16=True` / `pure_bf16=True` are the older spellings of "bf16" /
+    "bf16_weights". `symmetric` also runs the time-reversed window and averages the two
+    estimates for the queries visible at both ends of the window (test-time augmentation; up to
+    twice the cost): a bias towards one direction of depth change cancels.
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
-    On the CPU the constructor calls `keep_freed_memory()` (process-wide; see there).
+    The predictor changes no process-wide state: entry points call `keep_freed_memory()`.
     """
 
-    PRECISIONS = ("fp32", "bf16", "bf16_weights")
+    #: the precisions a predictor runs (besides "auto", which resolves to one of them)
+    PRECISIONS = tuple(p.value for p in Precision if p is not Precision.AUTO)
 
     def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None,
                  chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
-                 precision: str | None = None, symmetric: bool = False):
+                 precision: "str | Precision | None" = None, symmetric: bool = False):
         import torch
-
-        from seurat_ros.model.fast_infer import supports_fast_path
 
         if int(chunk) < 1:
             raise ValueError(f"chunk={chunk} must be >= 1")
-        if str(device).startswith("cpu"):
-            keep_freed_memory()  # no fresh pages (page faults) for every window's activations
-        if precision is not None:
-            if precision not in self.PRECISIONS:
-                raise ValueError(f"precision {precision!r} is not one of {', '.join(self.PRECISIONS)}")
-            bf16, pure_bf16 = precision == "bf16", precision == "bf16_weights"
+        if precision is None:
+            precision = Precision.BF16_WEIGHTS if pure_bf16 else (Precision.BF16 if bf16 else Precision.FP32)
+        precision = resolve_precision(precision, device)
         self.symmetric = bool(symmetric)
-        self.fast = bool(fast) and supports_fast_path(net)
-        self.pure_bf16 = bool(pure_bf16) and self.fast
-        if self.pure_bf16:
+        self.fast = bool(fast) and bool(getattr(net.cfg, "two_branch", False))
+        if precision is Precision.BF16_WEIGHTS and not self.fast:
+            precision = Precision.FP32  # the plain forward keeps float32 weights
+        if precision is Precision.BF16_WEIGHTS:
             import copy
 
             net = copy.deepcopy(net).to(torch.bfloat16).eval()
-            bf16 = False
+        self.precision: Precision = precision
         self.net = net
         self.device = torch.device(device)
-        self.bf16 = bool(bf16)
+        #: the fused CPU kernels of the fast path (they apply to float32 only)
+        self.fused = self.fast and self.device.type == "cpu"
         self.iters = iters
         self.chunk = int(chunk)
         self.nonfinite = 0
         self.calls = 0
 
     @property
-    def precision(self) -> str:
-        return "bf16_weights" if self.pure_bf16 else ("bf16" if self.bf16 else "fp32")
+    def bf16(self) -> bool:
+        """bfloat16 autocast (precision "bf16")."""
+        return self.precision is Precision.BF16
+
+    @property
+    def pure_bf16(self) -> bool:
+        """bfloat16 weights (precision "bf16_weights")."""
+        return self.precision is Precision.BF16_WEIGHTS
 
     @classmethod
-    def from_checkpoint(cls, path=None, device: str = "cpu", bf16: bool = False, **kw) -> "WindowPredictor":
+    def from_checkpoint(cls, path=None, device: str = "cpu", precision: "str | Precision" = Precision.FP32,
+                        **kw) -> "WindowPredictor":
+        """The predictor of checkpoint `path` (None: the shipped weights); precision as in the constructor."""
         from seurat_ros.model.network import load_model
 
         net, _cfg = load_model(path, device=device)
-        return cls(net, device=device, bf16=bf16, **kw)
+        if kw.get("bf16") or kw.get("pure_bf16"):  # the older spellings
+            return cls(net, device=device, **kw)
+        return cls(net, device=device, precision=precision, **kw)
 
     def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
                 height: int, width: int) -> np.ndarray:
@@ -163,8 +193,6 @@ class WindowPredictor:
                  height: int, width: int) -> np.ndarray:
         import torch
 
-        from seurat_ros.model.fast_infer import encode_support, predict_queries
-
         n, w, _ = q_uv.shape
         dev = self.device
         s_uv_t = torch.from_numpy(s_uv)[None].to(dev)                       # (1, M, W, 2)
@@ -172,13 +200,14 @@ class WindowPredictor:
         hw = torch.tensor([[float(height), float(width)]], device=dev)       # (1, 2)
         out = np.empty((n, w), np.float32)
         with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.bf16):
-            cache = encode_support(self.net, s_uv_t, s_vis_t, hw, self.iters) if self.fast else None
+            cache = (self.net.encode_support(s_uv_t, s_vis_t, hw, self.iters, fused=self.fused)
+                     if self.fast else None)
             for lo in range(0, n, self.chunk):
                 hi = min(n, lo + self.chunk)
                 qu = torch.from_numpy(q_uv[lo:hi])[None].to(dev)            # (1, n', W, 2)
                 qv = torch.from_numpy(q_vis[lo:hi])[None].to(dev)           # (1, n', W)
                 if cache is not None:
-                    lr = predict_queries(self.net, qu, qv, cache)
+                    lr = self.net.decode_queries(cache, qu, qv)["q_log_ratio"]
                 else:
                     lr = self.net(qu, qv, s_uv_t, s_vis_t, hw, iters=self.iters)["q_log_ratio"]
                 out[lo:hi] = lr[0].float().cpu().numpy()

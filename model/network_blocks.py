@@ -1,0 +1,165 @@
+"""Transformer blocks of the Seurat network (see `seurat_ros.model.network` for the notation):
+S sequences, L tokens, Lk context tokens, C channels, H heads, D = C / H.
+
+CPU kernel fusion: with `fused=True` (set once per window by `SeuratNet.encode_support(...,
+fused=True)`, what `WindowPredictor` does on the CPU), a block's output projection and second
+MLP layer are fused with their residual add and the first MLP layer with its GELU (oneDNN
+linear post-ops, the ones torch.compile's CPU backend emits): one pass over the activations
+instead of two or three. Only where `fusable` holds (float32 CPU tensors, no autograd, no
+autocast); the same numbers up to float rounding.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+#: oneDNN linear with a fused element-wise post-op (absent from builds without oneDNN)
+_LINEAR_POINTWISE = getattr(torch.ops.mkldnn, "_linear_pointwise", None)
+
+
+def fusable(x: torch.Tensor) -> bool:
+    """Whether the fused oneDNN linears apply to x: float32 on the CPU, no gradient, no autocast."""
+    return (_LINEAR_POINTWISE is not None and x.device.type == "cpu" and x.dtype == torch.float32
+            and not torch.is_grad_enabled() and torch.backends.mkldnn.is_available()
+            and not torch.is_autocast_enabled("cpu"))
+
+
+def linear_add(x: torch.Tensor, lin: nn.Linear, res: torch.Tensor, fused: bool = False) -> torch.Tensor:
+    """res + lin(x), the add fused into the linear when `fused` and `fusable(x)`."""
+    if fused and lin.bias is not None and fusable(x):
+        return _LINEAR_POINTWISE.binary(x, res, lin.weight, lin.bias, "add")
+    return res + lin(x)
+
+
+class Mlp(nn.Module):
+    def __init__(self, dim: int, ratio: float, dropout: float = 0.0):
+        super().__init__()
+        hid = int(dim * ratio)
+        self.fc1 = nn.Linear(dim, hid)
+        self.fc2 = nn.Linear(hid, dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.drop(self.fc2(F.gelu(self.fc1(x))))
+
+    def residual(self, y: torch.Tensor, res: torch.Tensor, fused: bool = False) -> torch.Tensor:
+        """res + mlp(y), fused where allowed (inference: dropout is the identity)."""
+        if fused and self.fc1.bias is not None and fusable(y):
+            hid = _LINEAR_POINTWISE(y, self.fc1.weight, self.fc1.bias, "gelu", [], "none")
+            return linear_add(hid, self.fc2, res, fused)
+        return res + self(y)
+
+
+class Attention(nn.Module):
+    """Multi-head (self or cross) attention over the second-to-last axis."""
+
+    def __init__(self, dim: int, heads: int, dropout: float = 0.0):
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.dropout = dropout
+
+    def keys_values(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ctx (S, Lk, C) -> k, v each (S, H, Lk, D)."""
+        s, lk, c = ctx.shape
+        h = self.heads
+        k, v = self.kv(ctx).view(s, lk, 2, h, c // h).permute(2, 0, 3, 1, 4)
+        return k, v
+
+    def core(self, x: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """The attention before the output projection: x (S, Lq, C), k, v (S, H, Lk, D) -> (S, Lq, C)."""
+        s, lq, c = x.shape
+        lk = k.shape[2]
+        q = self.q(x).view(s, lq, self.heads, c // self.heads).transpose(1, 2)     # (S, H, Lq, D)
+        if lk <= 16 and lq <= 16 and not (self.training and self.dropout > 0):
+            # short sequences (temporal attention over W frames): a plain batched matmul beats the
+            # fused kernel on CPU by ~2x; numerically the same softmax attention, written out
+            # because torch's softmax over rows of 8 is 2-6x slower than these elementwise ops
+            a = (q @ k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)                  # (S, H, Lq, Lk)
+            e = (a - a.amax(dim=-1, keepdim=True)).exp()
+            o = (e / e.sum(dim=-1, keepdim=True)) @ v                              # (S, H, Lq, D)
+        else:
+            o = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        return o.transpose(1, 2).reshape(s, lq, c)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+        """x (S, Lq, C), ctx (S, Lk, C) or None (self-attention) -> (S, Lq, C)."""
+        return self.proj(self.core(x, *self.keys_values(x if ctx is None else ctx)))
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: attention (self, or cross to a context) + MLP.
+
+    Cross blocks take the context's keys and values (`context`), computed once per window."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float, cross: bool = False, dropout: float = 0.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim)
+        self.norm_ctx = nn.LayerNorm(dim) if cross else None
+        self.attn = Attention(dim, heads, dropout)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = Mlp(dim, mlp_ratio, dropout)
+
+    def context(self, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values of context tokens ctx (S, Lk, C) -> 2 x (S, H, Lk, D)."""
+        assert self.norm_ctx is not None, "a self-attention block has no context"
+        return self.attn.keys_values(self.norm_ctx(ctx))
+
+    def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor] | None = None,
+                fused: bool = False) -> torch.Tensor:
+        """x (S, L, C), kv: `context(...)` of a cross block (None: self-attention) -> (S, L, C)."""
+        y = self.norm1(x)
+        if kv is None:
+            assert self.norm_ctx is None, "a cross block needs the context's keys and values"
+            kv = self.attn.keys_values(y)
+        x = linear_add(self.attn.core(y, *kv), self.attn.proj, x, fused)
+        return self.mlp.residual(self.norm2(x), x, fused)
+
+
+def temporal(block: Block, h: torch.Tensor, fused: bool = False) -> torch.Tensor:
+    """Attention over the W frames of each track: h (B, K, W, C) -> (B, K, W, C)."""
+    b, k, w, c = h.shape
+    return block(h.reshape(b * k, w, c), fused=fused).view(b, k, w, c)
+
+
+def spatial(block: Block, h: torch.Tensor, fused: bool = False) -> torch.Tensor:
+    """Attention over the K points of each frame: h (B, K, W, C) -> (B, K, W, C)."""
+    b, k, w, c = h.shape
+    x = h.transpose(1, 2).reshape(b * w, k, c)                      # (B*W, K, C)
+    return block(x, fused=fused).view(b, w, k, c).transpose(1, 2)
+
+
+def frame_context(block: Block, hs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cross-attention keys/values of supporting tokens per frame: hs (B, M, W, C) -> 2 x (B*W, H, M, D)."""
+    b, m, w, c = hs.shape
+    return block.context(hs.transpose(1, 2).reshape(b * w, m, c))
+
+
+def cross(block: Block, hq: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], fused: bool = False) -> torch.Tensor:
+    """Each query token of frame t attends to the supporting tokens of frame t (`frame_context`):
+    hq (B, N, W, C) -> (B, N, W, C)."""
+    b, n, w, c = hq.shape
+    xq = hq.transpose(1, 2).reshape(b * w, n, c)                    # (B*W, N, C)
+    return block(xq, kv, fused=fused).view(b, w, n, c).transpose(1, 2)
+
+
+class Heads(nn.Module):
+    """Log-ratio correction (B, K, W) and normalised position correction (B, K, W, 2)."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim)
+        self.ratio = nn.Linear(dim, 1)
+        self.pos = nn.Linear(dim, 2)
+        nn.init.zeros_(self.ratio.weight)
+        nn.init.zeros_(self.ratio.bias)
+        nn.init.zeros_(self.pos.weight)
+        nn.init.zeros_(self.pos.bias)
+
+    def forward(self, h: torch.Tensor, positions: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """h (B, K, W, C) -> ratio (B, K, W), position (B, K, W, 2) or None (not `positions`)."""
+        x = self.norm(h)
+        return self.ratio(x).squeeze(-1), (self.pos(x) if positions else None)

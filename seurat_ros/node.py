@@ -229,10 +229,12 @@ def build_lifter(params: NodeParams) -> LifterFactory:
     stream restarts); StartupError with a one-line reason."""
     try:
         from seurat_ros.model.shipped import default_weights
-        from seurat_ros.model.lifting.predictor import WindowPredictor, resolve_precision
+        from seurat_ros.model.lifting.predictor import WindowPredictor, keep_freed_memory, resolve_precision
     except ImportError as exc:
         raise StartupError(f"the model is not available in this build ({exc})") from None
     import torch
+
+    keep_freed_memory()  # process-wide: every window reuses the last one's pages (docs/perf.md)
 
     if params.threads > 0:
         torch.set_num_threads(params.threads)

@@ -254,8 +254,10 @@ def _check_args(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     from seurat_ros import bench as B
     from seurat_ros.commands.eval import write_json
+    from seurat_ros.model.lifting.predictor import keep_freed_memory
 
     _check_args(args)
+    keep_freed_memory()  # process-wide, as the node and replay run (docs/perf.md)
     methods = select_methods(load_methods(args.checkpoint, args.device, parse_extra(args.extra)), args.method)
     fams = families()
     if args.family:

@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--queries", type=_ints, default=None, help="query counts of the latency sweep (default 1,10,100,1000,10000)")
     p.add_argument("--dtypes", type=_names, default=None, help="float32,bfloat16 (default both)")
     p.add_argument("--predictors", type=_names, default=None,
-                   help="shipped (seurat_ros.model.lifting.predictor.WindowPredictor), fast (seurat_ros.model.fast_infer) (default both)")
+                   help="shipped (seurat_ros.model.lifting.predictor.WindowPredictor), fast (its support-once path) (default both)")
     p.add_argument("--repeats", type=int, default=None, help="timed windows per configuration (default 20; quick 3)")
     p.add_argument("--warmup", type=int, default=None, help="untimed windows first (default 3; quick 1)")
     p.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
@@ -111,8 +111,10 @@ def write_json(path: Path, res: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from seurat_ros.model.lifting.predictor import keep_freed_memory
     from seurat_ros.perf import format_table, run_perf
 
+    keep_freed_memory()  # process-wide, as the node and replay run (docs/perf.md)
     opt = build_options(args)
     out = Path(args.json)
     if out.exists() and out.is_dir():

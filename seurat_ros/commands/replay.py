@@ -109,9 +109,10 @@ def set_threads(n: int) -> None:
 def build_lifter(args: argparse.Namespace) -> Any:
     """A factory of StreamingLifters for the options (sharing one predictor); SeuratError with a
     one-line reason when unusable."""
-    from seurat_ros.model.lifting.predictor import WindowPredictor, resolve_precision
+    from seurat_ros.model.lifting.predictor import WindowPredictor, keep_freed_memory, resolve_precision
     from seurat_ros.model.lifting.streaming import StreamingLifter
 
+    keep_freed_memory()  # process-wide: every window reuses the last one's pages (docs/perf.md)
     set_threads(getattr(args, "threads", 0))
     if args.device == "cuda":
         import torch

@@ -6,8 +6,8 @@ Sections (each a pure-ish function returning plain dicts, so the JSON is the tab
             grid x grid supporting grid, every refinement iteration), float32 and bfloat16
             autocast, the shipped `WindowPredictor` and its `fast` path (`SeuratNet.encode_support` once)
   flops     matmul FLOPs of one window, analytic (from the config) and counted
-            (`torch.utils.flop_counter.FlopCounterMode`; both in `seurat_ros.model.flops`), achieved GFLOP/s, fraction of a
-            large matmul's GFLOP/s in the same dtype
+            (`torch.utils.flop_counter.FlopCounterMode`; both `seurat_ros.model.flops`),
+            achieved GFLOP/s, fraction of a large matmul's GFLOP/s in the same dtype
   replay    frames/s of `seurat replay` on a 30 Hz `seurat synth` bag (support from
             /support_tracks; and LK-tracked from /image)
   node      the `lifter` node's stamp-to-receipt latency over DDS at 30 Hz

@@ -98,7 +98,12 @@ def build_lifter(params: NodeParams) -> LifterFactory:
     """A factory of StreamingLifters sharing the checkpoint's WindowPredictor (a fresh one when the
     stream restarts; `seurat_ros.lifter_factory`); StartupError with a one-line reason."""
     try:
+        from seurat_ros.model.lifting.predictor import keep_freed_memory
+
+        keep_freed_memory()  # process-wide: every window reuses the last one's pages (docs/perf.md)
         return _build(params)
+    except ImportError as exc:
+        raise StartupError(f"the model is not available in this build ({exc})") from None
     except LifterBuildError as exc:
         if exc.kind == "no_cuda":
             raise StartupError("device 'cuda' requested but torch sees no CUDA device") from None

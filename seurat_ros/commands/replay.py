@@ -86,7 +86,9 @@ def build_lifter(args: argparse.Namespace) -> Any:
     SeuratError with a one-line reason when unusable."""
     from seurat_ros.lifter_factory import LifterBuildError
     from seurat_ros.lifter_factory import build_lifter as build
+    from seurat_ros.model.lifting.predictor import keep_freed_memory
 
+    keep_freed_memory()  # process-wide: every window reuses the last one's pages (docs/perf.md)
     cfg = lifter_config(args)
     try:
         return build(cfg)

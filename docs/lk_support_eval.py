@@ -6,7 +6,7 @@ Ten synthetic test bags (`seurat synth --split test --index i`, two per camera f
 256x256, 300 queries) are replayed through the pipeline (fast float32 predictor, 1 iteration,
 causal metric), once with the bag's /support_tracks and once with /support_tracks left out so the
 pipeline tracks its grid on /image; `seurat eval` scores /depth_ratios (APD, per-trajectory
-scaling). Results: docs/lk_support_eval.json; summary in docs/perf.md (session 4).
+scaling). Results: docs/lk_support_eval.json; summary in docs/perf.md (the LK patch row).
 """
 import json
 import shutil

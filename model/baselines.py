@@ -26,6 +26,7 @@ from typing import Callable
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS
 from seurat_ros.model.geometry import sample_depth, unproject
 from seurat_ros.model.scene import Scene
 
@@ -208,8 +209,8 @@ def calibrated_bandwidth2(d2: np.ndarray, iters: int = 40) -> np.ndarray | float
 
 def density_log_depth(
     scene: Scene,
-    window: int = 8,
-    stride: int = 4,
+    window: int = DEFAULTS.window,
+    stride: int = DEFAULTS.stride,
     k: int = 16,
     bandwidth: float = 1.0,
     min_bandwidth_px: float = 1.0,
@@ -305,7 +306,7 @@ def per_frame_smooth_depth(scene: Scene, sigma: float = 2.0, iters: int = 1) -> 
     return gaussian_smooth_tracks(per_frame_depth(scene), track_start(scene), sigma, iters)
 
 
-def density_depth(scene: Scene, window: int = 8, stride: int = 4, k: int = 16) -> np.ndarray:
+def density_depth(scene: Scene, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride, k: int = 16) -> np.ndarray:
     """Hand-crafted Eq. 4 depth ratios, metric scale from the mono depth at the query frame."""
     log_r = density_log_depth(scene, window=window, stride=stride, k=k)
     return mono_at_start(scene)[None, :] * np.exp(log_r)

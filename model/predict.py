@@ -12,7 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
-from seurat_ros.config import DEFAULTS
+from seurat_ros.config import DEFAULTS, PAPER_SUPPORT_GRID
 from seurat_ros.model.geometry import frame_tracks
 from seurat_ros.model.lifting.fusion import FusionParams
 from seurat_ros.model.scene import Scene
@@ -38,8 +38,8 @@ def scene_frames(scene: Scene, with_depth: bool = True, with_support: bool = Tru
                          s[0], s[1], s[2], depth)
 
 
-def predict_scene(scene: Scene, predictor: Predictor, window: int = 8, stride: int = 4,
-                  metric: str = "offline", grid: int = 24, max_missing: int | None = None,
+def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride,
+                  metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, max_missing: int | None = None,
                   with_support: bool = True, fusion: FusionParams | None = None) -> dict[str, np.ndarray]:
     """Run the streaming lifter over `scene`.
 
@@ -117,8 +117,8 @@ class CachedPredictor:
 _PREDICTORS: dict[tuple, Predictor] = {}
 
 
-def make_method(checkpoint: str | Path | None = None, window: int = 8, stride: int = 4, device: str = "cpu",
-                metric: str = "offline", grid: int = 24, predictor: Predictor | None = None,
+def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride, device: str = "cpu",
+                metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 

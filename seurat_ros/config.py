@@ -24,6 +24,9 @@ from seurat_ros.errors import ConfigError
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
 #: values of `points_filter`: which tracks of a frame `points` carries
 POINTS_FILTERS = ("all", "visible")
+#: the paper's supporting grid side (24 x 24): the bench's `seurat` row (the paper's configuration) and
+#: the offline reference; the node's is `LifterConfig.support_grid`
+PAPER_SUPPORT_GRID = 24
 #: the node's values of `metric` (seurat replay also offers the lifter's others, for comparison)
 NODE_METRICS = ("causal", "none")
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from seurat_ros.config import DEFAULTS, PAPER_SUPPORT_GRID
 from seurat_ros.model.geometry import inside_image
 
 
@@ -91,7 +92,7 @@ class LKSupportTracker:
     #: 41.0 against 41.5 over 10 synthetic test bags with the node's own grid (docs/perf.md)
     WIN_SIZE = 11
 
-    def __init__(self, grid: int = 24, window: int = 8, stride: int = 4, win_size: int = WIN_SIZE, max_level: int = 3,
+    def __init__(self, grid: int = PAPER_SUPPORT_GRID, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride, win_size: int = WIN_SIZE, max_level: int = 3,
                  fb_max_px: float = 1.0) -> None:
         if grid < 1 or window < 1 or stride < 1:
             raise ValueError(f"grid, window and stride must be >= 1, got {grid}, {window}, {stride}")

@@ -47,6 +47,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS
 from seurat_ros.errors import ConfigError
 
 #: fitted presets (written by `python -m seurat_ros.model.lifting.fusion_fit`)
@@ -502,7 +503,8 @@ def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
     return within(e_pt), within(e_md), float(np.mean(np.abs(a[m]))) if m.any() else float("nan")
 
 
-def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = 8, stride: int = 4,
+def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = DEFAULTS.window,
+                       stride: int = DEFAULTS.stride,
                        smoothing=(1.0, 0.5, 0.25, 0.1), ratio_scale=(1.0, 2.0, 4.0),
                        lookahead=(True, False), depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
     """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS, PAPER_SUPPORT_GRID
 from seurat_ros.model.lifting.chaining import check_window_stride, num_windows
 from seurat_ros.model.lifting.predictor import Predictor
 from seurat_ros.model.lifting.support import _last_index, prepare_support, prepare_window, queries_as_support
@@ -17,10 +18,10 @@ def window_log_ratios(
     present: np.ndarray,
     height: int,
     width: int,
-    window: int = 8,
-    stride: int = 4,
+    window: int = DEFAULTS.window,
+    stride: int = DEFAULTS.stride,
     support: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-    grid: int = 24,
+    grid: int = PAPER_SUPPORT_GRID,
 ) -> list[np.ndarray]:
     """Run every window of a whole sequence on dense arrays (what `StreamingLifter` runs).
 

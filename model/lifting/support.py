@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from seurat_ros.config import PAPER_SUPPORT_GRID
+
 
 def select_support_grid(
     uv: np.ndarray,
@@ -13,7 +15,7 @@ def select_support_grid(
     alive: np.ndarray,
     height: int,
     width: int,
-    grid: int = 24,
+    grid: int = PAPER_SUPPORT_GRID,
 ) -> np.ndarray:
     """Pick one dense track per cell of a `grid` x `grid` partition of the image.
 
@@ -159,7 +161,7 @@ def prepare_support(
     known: np.ndarray,
     height: int,
     width: int,
-    grid: int = 24,
+    grid: int = PAPER_SUPPORT_GRID,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Supporting tracks of one window: grid selection at the window's first frame, then those
     tracks followed through the window (occluded / missing frames filled as for queries).

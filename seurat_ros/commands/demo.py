@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS
 from seurat_ros.errors import SeuratError
 
 DEFAULT_OUT = "out/demo"
@@ -60,8 +61,8 @@ class DemoConfig:
     family: str | None = None
     oracle_tracker: bool = False
     checkpoint: str | None = None
-    window: int = 8
-    stride: int = 4
+    window: int = DEFAULTS.window
+    stride: int = DEFAULTS.stride
     device: str = "cpu"
     video: bool = True
     baselines: bool = True

@@ -9,7 +9,7 @@
     window: 8
     # frames between window starts (S), 1..window [1..64]
     stride: 4
-    # supporting grid size (grid x grid tracks; the paper uses 24, 16 is as accurate with the shipped model and faster) [1..128]
+    # supporting grid size (grid x grid tracks; the paper uses 24; 16 costs about two thirds of its model time) [1..128]
     support_grid: 16
     # refinement iterations of the model at inference; 0: the checkpoint's own (the shipped model is trained with 4; 1 is ~3x faster) [0..16]
     iterations: 1

@@ -45,8 +45,8 @@ class LifterConfig:
     #: the paper uses 24 x 24; the shipped model is trained on grids drawn from 16..24, and 16 x 16
     #: costs about two thirds of the model time and under half of the Lucas-Kanade time of 24 x 24
     #: (docs/perf.md; `seurat bench --extra NAME=CKPT,grid=24` compares the accuracy)
-    support_grid: int = _param(16, "supporting grid size (grid x grid tracks; the paper uses 24, 16 is as accurate "
-                                   "with the shipped model and faster)", (1, 128))
+    support_grid: int = _param(16, "supporting grid size (grid x grid tracks; the paper uses 24; 16 costs about two "
+                                   "thirds of its model time)", (1, 128))
     #: the shipped model is trained with 4 (a loss on every iteration); the first alone costs about a
     #: third of the model time of 4 (docs/perf.md; `seurat bench --extra NAME=CKPT,iters=4` compares)
     iterations: int = _param(1, "refinement iterations of the model at inference; 0: the checkpoint's own (the "

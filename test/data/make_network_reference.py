@@ -1,4 +1,4 @@
-"""Reference outputs of the network before the 'one network' refactor (commit 76f78c7)."""
+"""Reference outputs of the network for the checkpoints below (first recorded before the "one network" refactor, at commit 76f78c7; recorded again with `python test/data/make_network_reference.py . test/data/network_reference.pt` when a checkpoint they name changes)."""
 import sys
 import numpy as np, torch
 torch.set_num_threads(1)

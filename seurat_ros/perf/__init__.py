@@ -18,11 +18,13 @@ Shapes: N queries, M = grid^2 supporting tracks, W window frames, C hidden, H he
 from __future__ import annotations
 
 from seurat_ros.model.flops import block_flops, counted_flops, window_flops  # noqa: F401 - the FLOP formula
-from seurat_ros.perf.core import (  # noqa: F401
-    DTYPES, MAX_FRAMES, MAX_QUERIES, ModelUnderTest, PREDICTORS, PerfOptions, SECTIONS, _proc_status_mb, _repeats, _sweep_rows, _within, default_variant, fit_linear, load_average, load_model_under_test, machine_info, make_predictor, peak_rss_mb, percentile_stats, rss_mb, synthetic_window, time_calls, time_round_robin, variants)
-from seurat_ros.perf.model_sections import (  # noqa: F401
+from seurat_ros.perf.core import (  # noqa: F401 - the public names of seurat_ros.perf
+    DTYPES, MAX_FRAMES, MAX_QUERIES, ModelUnderTest, PREDICTORS, PerfOptions, SECTIONS, default_variant,
+    fit_linear, load_average, load_model_under_test, machine_info, make_predictor, peak_rss_mb,
+    percentile_stats, rss_mb, synthetic_window, time_calls, time_round_robin, variants)
+from seurat_ros.perf.model_sections import (  # noqa: F401 - the public names of seurat_ros.perf
     flops_section, latency_section, matmul_call, speedups_section)
-from seurat_ros.perf.stream_sections import (  # noqa: F401
-    _drive_node, _frame_msgs, _latency_floor_ms, _lifter_config, _memory_child, make_synth_bag, memory_in_child, memory_section, node_section, replay_once, replay_section)
-from seurat_ros.perf.report import (  # noqa: F401
-    LATENCY_LIMITS_MS, Target, _best, _fmt, format_table, run_perf, targets)
+from seurat_ros.perf.stream_sections import (  # noqa: F401 - the public names of seurat_ros.perf
+    make_synth_bag, memory_in_child, memory_section, node_section, replay_once, replay_section)
+from seurat_ros.perf.report import (  # noqa: F401 - the public names of seurat_ros.perf
+    LATENCY_LIMITS_MS, Target, format_table, run_perf, targets)

@@ -23,6 +23,14 @@ class LifterBuildError(ConfigError):
         self.path = path
 
 
+def explain(exc: LifterBuildError, messages: dict[str, str], checkpoint: str) -> str:
+    """`exc` as one line in a tool's words: `messages[exc.kind]` formatted with the checkpoint's
+    path (`path`), the name the user gave it (`checkpoint`) and the detail (`detail`); the
+    detail alone for kinds without a message."""
+    template = messages.get(exc.kind)
+    return template.format(path=exc.path, checkpoint=checkpoint, detail=exc) if template else str(exc)
+
+
 def fusion_params(depth_source: str = DEFAULTS.depth_source, depth_noise: float = DEFAULTS.depth_noise,
                   ratio_noise: float = DEFAULTS.ratio_noise) -> Any:
     """The causal fusion's noise levels: the fitted preset of `depth_source` with the overrides

@@ -21,11 +21,15 @@ import time
 from typing import Any, Sequence
 
 from seurat_ros.config import PARAMS, LifterConfig, Param, check_choice, check_value
-from seurat_ros.lifter_factory import LifterBuildError, LifterFactory
+from seurat_ros.lifter_factory import LifterBuildError, LifterFactory, explain
 from seurat_ros.lifter_factory import build_lifter as _build
 from seurat_ros.errors import StartupError
 
 NODE_NAME = "lifter"
+#: the node's words for why it has no lifter (`seurat_ros.lifter_factory.explain`)
+BUILD_MESSAGES = {"no_cuda": "device 'cuda' requested but torch sees no CUDA device",
+                  "checkpoint_missing": "checkpoint not found: {path}",
+                  "checkpoint_bad": "cannot load checkpoint '{checkpoint}': {detail}"}
 EXIT_BAD_PARAMETER = 2
 #: the node's parameters (seurat_ros.config.LifterConfig)
 NodeParams = LifterConfig
@@ -105,13 +109,7 @@ def build_lifter(params: NodeParams) -> LifterFactory:
     except ImportError as exc:
         raise StartupError(f"the model is not available in this build ({exc})") from None
     except LifterBuildError as exc:
-        if exc.kind == "no_cuda":
-            raise StartupError("device 'cuda' requested but torch sees no CUDA device") from None
-        if exc.kind == "checkpoint_missing":
-            raise StartupError(f"checkpoint not found: {exc.path}") from None
-        if exc.kind == "checkpoint_bad":
-            raise StartupError(f"cannot load checkpoint '{params.checkpoint or 'shipped'}': {exc}") from None
-        raise StartupError(str(exc)) from None
+        raise StartupError(explain(exc, BUILD_MESSAGES, params.checkpoint or "shipped")) from None
 
 
 class LifterNode:

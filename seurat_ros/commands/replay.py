@@ -81,10 +81,16 @@ def _pipeline_config(args: argparse.Namespace) -> Any:
     return cfg
 
 
+#: replay's words for why it has no lifter (`seurat_ros.lifter_factory.explain`)
+BUILD_MESSAGES = {"no_cuda": "--device cuda: torch sees no CUDA device",
+                  "checkpoint_missing": "checkpoint {path}: no such file",
+                  "checkpoint_bad": "cannot load checkpoint {checkpoint}: {detail}"}
+
+
 def build_lifter(args: argparse.Namespace) -> Any:
     """A factory of StreamingLifters for the options (sharing one predictor; `seurat_ros.lifter_factory`);
     SeuratError with a one-line reason when unusable."""
-    from seurat_ros.lifter_factory import LifterBuildError
+    from seurat_ros.lifter_factory import LifterBuildError, explain
     from seurat_ros.lifter_factory import build_lifter as build
     from seurat_ros.model.lifting.predictor import keep_freed_memory
 
@@ -93,13 +99,7 @@ def build_lifter(args: argparse.Namespace) -> Any:
     try:
         return build(cfg)
     except LifterBuildError as exc:
-        if exc.kind == "no_cuda":
-            raise SeuratError("--device cuda: torch sees no CUDA device") from None
-        if exc.kind == "checkpoint_missing":
-            raise SeuratError(f"checkpoint {exc.path}: no such file") from None
-        if exc.kind == "checkpoint_bad":
-            raise SeuratError(f"cannot load checkpoint {cfg.checkpoint or '(shipped)'}: {exc}") from None
-        raise SeuratError(str(exc)) from None
+        raise SeuratError(explain(exc, BUILD_MESSAGES, cfg.checkpoint or "(shipped)")) from None
 
 
 def replay(reader: Any, writer: Any, make_lifter: Any, cfg: Any, topics: dict[str, str], progress: bool = True,

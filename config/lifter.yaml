@@ -19,6 +19,8 @@
     precision: "auto"
     # also run every window time-reversed and average (more accurate on near-static cameras, twice the model time) (dynamic)
     symmetric: false
+    # subtract the model's answer for the window held still (nothing moves: no depth change): auto (as the checkpoint was trained), on or off; on costs twice the model time [auto | on | off] (dynamic)
+    still_reference: "auto"
     # torch CPU threads; 0: torch's default [0..256]
     threads: 0
     # model checkpoint path; empty: the weights shipped in the package

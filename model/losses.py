@@ -1,7 +1,8 @@
 """Training losses of the Seurat window model (paper Eq. 8; supplement): window-wise L1 on log depth
 ratios of query and supporting points (masked), summed over refinement iterations with weight
 gamma^(iters-1-i) (CoTracker), the L1 loss of the chained ratio of K windows (Eq. 9), and the
-auxiliary L1 loss on the positions of truly occluded points (normalised image units).
+auxiliary L1 loss on the positions of truly occluded points (normalised image units), and the
+held-still loss (`still_loss`: a window in which nothing moves has no depth change).
 
 Shapes: B batch, N queries, M supports, W window, K chained windows.
 """
@@ -58,6 +59,21 @@ def chain_log_ratios(lr: torch.Tensor, ref: torch.Tensor, stride: int) -> torch.
     local = f - kf * stride
     absolute = base.transpose(1, 2)[:, :, kf] + lr.transpose(1, 2)[:, :, kf, local]   # (B, N, F)
     return absolute - torch.gather(absolute, 2, ref.unsqueeze(-1))
+
+
+def still_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], gamma: float) -> torch.Tensor:
+    """L1 of the log ratios the model predicts for a window held still (`network.held_still`):
+    nothing moves, so every ratio is 1. Queries and supports (masked as in Eq. 8), summed over
+    iterations with weight gamma^(iters-1-i)."""
+    n_it = len(out["q_log_ratio_iters"])
+    total = torch.zeros((), device=batch["s_uv"].device)
+    for i in range(n_it):
+        lq = out["q_log_ratio_iters"][i]
+        sq, cq = ratio_l1(lq, torch.zeros_like(lq), batch["q_ref"], batch["q_mask"])
+        ls = out["s_log_ratio_iters"][i]
+        ss, cs = ratio_l1(ls, torch.zeros_like(ls), batch["s_ref"], batch["s_mask"])
+        total = total + gamma ** (n_it - 1 - i) * (sq / cq.clamp(min=1) + ss / cs.clamp(min=1))
+    return total
 
 
 def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainConfig,

@@ -67,6 +67,7 @@ class ModelConfig:
     time_freqs: int = 8          # sinusoidal channels (pairs) of the in-window frame index
     two_branch: bool = True      # False: one encoder over query+support tokens (Table 5 ablation)
     dropout: float = 0.0
+    still_reference: bool = False  # output f(window) - f(window held still): no motion, no depth change
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -119,6 +120,27 @@ class SupportCache:
     fused: bool = False                                  # CPU kernel fusion in the query branch too
     log_ratio_iters: list[torch.Tensor] = field(default_factory=list)  # [iter] (B, M, W) (outputs=True)
     pos_iters: list[torch.Tensor] = field(default_factory=list)        # [iter] (B, M, W, 2) normalised (outputs=True)
+    still: bool = False                                  # batch rows B..2B-1 are the window held still
+
+    @property
+    def batch(self) -> int:
+        """B: the windows of the caller (half the rows of `image_hw` with `still`)."""
+        return self.image_hw.shape[0] // (2 if self.still else 1)
+
+
+def held_still(uv: torch.Tensor) -> torch.Tensor:
+    """(B, N, W, 2) -> the same tracks held at their frame-0 position in every frame."""
+    return uv[:, :, :1].expand_as(uv)
+
+
+def with_still(x: torch.Tensor, still_x: torch.Tensor | None = None) -> torch.Tensor:
+    """Batch rows of the window, then of the window held still (`still_x`, default `x`)."""
+    return torch.cat([x, x if still_x is None else still_x], dim=0)
+
+
+def minus_still(x: torch.Tensor, b: int) -> torch.Tensor:
+    """(2B, ...) -> (B, ...): the window's output minus that of the window held still."""
+    return x[:b] - x[b:]
 
 
 def _not_first(w: int, device) -> torch.Tensor:
@@ -242,20 +264,33 @@ class SeuratNet(nn.Module):
         return iters
 
     # -- the cached path (two branches) -------------------------------------------------------
+    def _still(self, still: bool | None) -> bool:
+        return bool(self.cfg.still_reference if still is None else still)
+
     def encode_support(self, s_uv: torch.Tensor, s_vis: torch.Tensor, image_hw: torch.Tensor,
-                       iters: int | None = None, outputs: bool = False, fused: bool = False) -> SupportCache:
+                       iters: int | None = None, outputs: bool = False, fused: bool = False,
+                       still: bool | None = None) -> SupportCache:
         """The supporting branch of every iteration, once per window: s_uv (B, M, W, 2) px,
         s_vis (B, M, W), image_hw (B, 2) -> `SupportCache`. outputs: also the supporting log
-        ratios and positions of every iteration (training); fused: CPU kernel fusion (inference)."""
+        ratios and positions of every iteration (training); fused: CPU kernel fusion (inference).
+        still (default: the config's `still_reference`): the branch also runs on the window held
+        still (`held_still`, batch rows B..2B-1) and the outputs are the differences, so a window
+        in which nothing moves has no depth change whatever the weights (twice the cost)."""
         if not self.cfg.two_branch:
             raise ValueError("encode_support needs a two-branch model (the one-branch ablation mixes queries and support)")
         check_inputs(s_uv[:, :1], s_vis[:, :1], s_uv, s_vis, image_hw)          # with a one-query dummy
         iters = self._iters(iters)
+        still = self._still(still)
         s_uv, s_vis, image_hw = s_uv.float(), s_vis.float(), image_hw.float()
-        ps = normalise_positions(s_uv, image_hw)                                 # (B, M, W, 2)
+        b = s_uv.shape[0]
+        if still:
+            s_uv, s_vis, image_hw = with_still(s_uv, held_still(s_uv)), with_still(s_vis), with_still(image_hw)
+        ps = normalise_positions(s_uv, image_hw)                                 # (B', M, W, 2)
         layer_in, lrs, pos = self.support(ps, s_vis, iters, outputs=outputs, fused=fused)
         kv = [self.query.context(seen) for seen in layer_in]
-        return SupportCache(kv, image_hw, s_uv.shape[2], iters, bool(fused), lrs, pos)
+        if still:
+            lrs, pos = [minus_still(x, b) for x in lrs], [x[:b] for x in pos]
+        return SupportCache(kv, image_hw, s_uv.shape[2], iters, bool(fused), lrs, pos, still)
 
     def decode_queries(self, cache: SupportCache, q_uv: torch.Tensor, q_vis: torch.Tensor,
                        positions: bool = False) -> dict[str, Any]:
@@ -264,7 +299,7 @@ class SeuratNet(nn.Module):
         Returns {"q_log_ratio": (B, N, W) log ratios to frame 0 of the window, "q_log_ratio_iters":
         [iter] (B, N, W)} and, with `positions`, "q_pos_iters" ([iter] (B, N, W, 2) normalised)
         and "q_uv" (B, N, W, 2) pixels of the last iteration."""
-        b, w = cache.image_hw.shape[0], cache.window
+        b, w = cache.batch, cache.window
         if q_uv.dim() != 4 or q_uv.shape[-1] != 2 or q_uv.shape[0] != b or q_uv.shape[2] != w:
             raise ValueError(f"q_uv must be ({b}, N, {w}, 2), got {tuple(q_uv.shape)}")
         n = q_uv.shape[1]
@@ -273,41 +308,54 @@ class SeuratNet(nn.Module):
         if not torch.isfinite(q_uv).all():
             raise ValueError("track positions must be finite (fill occluded/unstarted frames first)")
         q_uv, q_vis = q_uv.float(), q_vis.float()
-        pq = normalise_positions(q_uv, cache.image_hw)                           # (B, N, W, 2)
+        if cache.still:
+            q_uv, q_vis = with_still(q_uv, held_still(q_uv)), with_still(q_vis)
+        pq = normalise_positions(q_uv, cache.image_hw)                           # (B', N, W, 2)
         if n == 0:
-            lrs, pos = [q_uv.new_zeros(b, 0, w)] * cache.iters, [pq] * cache.iters
+            lrs, pos = [q_uv.new_zeros(b, 0, w)] * cache.iters, [pq[:b]] * cache.iters
         else:
             lrs, pos = self.query(pq, q_vis, cache, positions=positions)
+            if cache.still:
+                lrs, pos = [minus_still(x, b) for x in lrs], [x[:b] for x in pos]
         out: dict[str, Any] = {"q_log_ratio": lrs[-1], "q_log_ratio_iters": lrs}
         if positions:
-            out.update(q_pos_iters=pos, q_uv=denormalise_positions(pos[-1], cache.image_hw))
+            out.update(q_pos_iters=pos, q_uv=denormalise_positions(pos[-1], cache.image_hw[:b]))
         return out
 
     # -- forward ------------------------------------------------------------------------------
-    def forward(self, q_uv, q_vis, s_uv, s_vis, image_hw, iters: int | None = None, fused: bool = False) -> dict[str, Any]:
+    def forward(self, q_uv, q_vis, s_uv, s_vis, image_hw, iters: int | None = None, fused: bool = False,
+                still: bool | None = None) -> dict[str, Any]:
         """q_uv (B, N, W, 2) px, q_vis (B, N, W), s_uv (B, M, W, 2), s_vis (B, M, W), image_hw (B, 2).
 
         Returns log ratios to frame 0 of the window (frame 0 exactly 0) for every iteration and
         the auxiliary positions (pixels) of the last iteration; see docs/design.md. Two branches:
-        `decode_queries(encode_support(...), ...)`, every output evaluated.
+        `decode_queries(encode_support(...), ...)`, every output evaluated. still: as in
+        `encode_support` (default: the config's `still_reference`).
         """
         check_inputs(q_uv, q_vis, s_uv, s_vis, image_hw)
         iters = self._iters(iters)
         if not self.cfg.two_branch:
-            return self._forward_joint(q_uv, q_vis, s_uv, s_vis, image_hw, iters, fused)
-        cache = self.encode_support(s_uv, s_vis, image_hw, iters, outputs=True, fused=fused)
+            return self._forward_joint(q_uv, q_vis, s_uv, s_vis, image_hw, iters, fused, self._still(still))
+        cache = self.encode_support(s_uv, s_vis, image_hw, iters, outputs=True, fused=fused, still=still)
         q = self.decode_queries(cache, q_uv, q_vis, positions=True)
         return _outputs(q["q_log_ratio_iters"], cache.log_ratio_iters, q["q_pos_iters"], cache.pos_iters,
-                        cache.image_hw)
+                        cache.image_hw[:cache.batch])
 
-    def _forward_joint(self, q_uv, q_vis, s_uv, s_vis, image_hw, iters: int, fused: bool) -> dict[str, Any]:
+    def _forward_joint(self, q_uv, q_vis, s_uv, s_vis, image_hw, iters: int, fused: bool,
+                       still: bool = False) -> dict[str, Any]:
         """The one-branch ablation: the supporting encoder over [queries; supports] (B, N+M, W, ...)."""
         image_hw = image_hw.float()
-        n, m = q_uv.shape[1], s_uv.shape[1]
-        p = normalise_positions(torch.cat([q_uv, s_uv], dim=1).float(), image_hw)    # (B, N+M, W, 2)
+        b, n, m = q_uv.shape[0], q_uv.shape[1], s_uv.shape[1]
+        uv = torch.cat([q_uv, s_uv], dim=1).float()                                  # (B, N+M, W, 2)
         vis = torch.cat([q_vis, s_vis], dim=1).float()
+        hw = image_hw
+        if still:
+            uv, vis, hw = with_still(uv, held_still(uv)), with_still(vis), with_still(image_hw)
+        p = normalise_positions(uv, hw)
         types = torch.cat([self.type_embed[0].expand(n, -1), self.type_embed[1].expand(m, -1)])  # (N+M, C)
         _, lrs, pos = self.support(p, vis, iters, tokens=False, extra=types[None, :, None, :], fused=fused)
+        if still:
+            lrs, pos = [minus_still(x, b) for x in lrs], [x[:b] for x in pos]
         return _outputs([x[:, :n] for x in lrs], [x[:, n:] for x in lrs], [x[:, :n] for x in pos],
                         [x[:, n:] for x in pos], image_hw)
 

@@ -78,7 +78,7 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.win
 
 
 #: options of a bench row that configure the `WindowPredictor` (the rest configure the lifter)
-PREDICTOR_OPTIONS = ("precision", "iters", "symmetric")
+PREDICTOR_OPTIONS = ("precision", "iters", "symmetric", "still_reference")
 
 
 class CachedPredictor:
@@ -119,11 +119,13 @@ _PREDICTORS: dict[tuple, Predictor] = {}
 
 def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride, device: str = "cpu",
                 metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, predictor: Predictor | None = None,
-                precision: str = "fp32", iters: int | None = None, symmetric: bool = False):
+                precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
+                still_reference: bool | None = None):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
-    window" ablation). precision / iters / symmetric configure the `WindowPredictor`. The
+    window" ablation). precision / iters / symmetric / still_reference (None: the checkpoint's)
+    configure the `WindowPredictor`. The
     checkpoint is loaded on first use and kept."""
     cache: dict[str, Predictor] = {}
     if predictor is not None:
@@ -132,10 +134,12 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
 
     def method(scene: Scene) -> np.ndarray:
         if "p" not in cache:
-            key = (str(checkpoint), device, precision, iters, bool(symmetric))
+            still = None if still_reference is None else bool(still_reference)
+            key = (str(checkpoint), device, precision, iters, bool(symmetric), still)
             if key not in _PREDICTORS:
                 _PREDICTORS[key] = CachedPredictor(WindowPredictor.from_checkpoint(
-                    checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric)))
+                    checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
+                    still_reference=still))
             cache["p"] = _PREDICTORS[key]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid)["depth"]
 

@@ -72,7 +72,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig) -> None:
     """Load the weights of checkpoint `path` (a run's best/last/step file or exported weights)
-    into `model`; ValueError when its architecture differs from `mcfg` (iterations aside)."""
+    into `model`; ValueError when its architecture differs from `mcfg` (iterations and
+    `still_reference` aside)."""
     if not path.is_file():
         raise ValueError(f"--init: {path} does not exist")
     try:
@@ -81,8 +82,12 @@ def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig) -> None:
         raise ValueError(f"--init: cannot read {path}: {exc}") from None
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise ValueError(f"--init: {path} is not a seurat checkpoint")
-    theirs = {k: v for k, v in dict(ck["config"]).items() if k != "iters"}
-    ours = {k: v for k, v in mcfg.to_dict().items() if k != "iters"}
+    free = ("iters", "still_reference")   # not the architecture: the same weights run either way
+    try:
+        theirs = {k: v for k, v in ModelConfig.from_dict(dict(ck["config"])).to_dict().items() if k not in free}
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--init: {path} has a bad model config: {exc}") from None
+    ours = {k: v for k, v in mcfg.to_dict().items() if k not in free}
     if theirs != ours:
         diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
         raise ValueError(f"--init: {path} has another architecture ({', '.join(diff)} differ)")
@@ -186,6 +191,8 @@ def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "
         f"| {r['step']} | {r['val_q_l1']:.4f} | {r['const_q_l1']:.4f} | {r['val_gain']:.2f} | {r['val_s_l1']:.4f} |"
         for r in vals)
     sps = np.median([r["sec_per_step"] for r in trains]) if trains else float("nan")
+    still = (f", plus {t['still_weight']} x the held-still loss (one window per step with every track held at its "
+             "first position: L1 of its log ratios, whose target is 0)" if t.get("still_weight", 0) > 0 else "")
     card = f"""# Seurat window model — model card
 
 Checkpoint `seurat.pt`: step {int(ck['step'])} of run `{run.name}` (best validation step), {nparams:,} parameters,
@@ -224,7 +231,7 @@ queries to the query's first visible frame when it starts inside the window (wha
 ## Optimisation
 Window-wise L1 on log ratios of queries and supports (Eq. 8), plus {t.get('chain_weight', 0.0) if d.get('chain', 1) > 1 else 0}
 x L1 on the queries' log ratio chained over the sample's windows (Eq. 9; drift control), summed over iterations with
-weight {t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}).
+weight {t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}){still}.
 AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} warm-up steps then linear decay to 0
 (by steps or by the wall-time budget of {t.get('time_budget_s', 0) / 60:.0f} min, whichever ends first), grad clip
 {t.get('clip')}, batch {t.get('batch')}, bf16={t.get('bf16')}, {t.get('threads')} CPU thread(s).

@@ -27,8 +27,8 @@ import torch.distributed as dist
 import torch.nn as nn
 
 from seurat_ros.model.data import DataConfig, WindowStream, collate, fixed_windows
-from seurat_ros.model.losses import ratio_l1, window_loss
-from seurat_ros.model.network import ModelConfig, SeuratNet
+from seurat_ros.model.losses import ratio_l1, still_loss, window_loss
+from seurat_ros.model.network import ModelConfig, SeuratNet, held_still
 from seurat_ros.model.run_files import (append_jsonl, init_weights, load_checkpoint, plot_curve, save_checkpoint,
                                        set_rng_state, unwrap)
 
@@ -57,6 +57,7 @@ class TrainConfig:
     time_budget_s: float = 0.0     # > 0: the lr decays to 0 and the run ends within this training time
     ema: float = 0.999             # exponential moving average of the weights (0: off); validated and exported
     chain_weight: float = 1.0      # weight of the chained-ratio loss (DataConfig.chain > 1)
+    still_weight: float = 0.0      # weight of the held-still loss: one window per step held still, target 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -208,6 +209,17 @@ def train_step(model: nn.Module, opt, sched, batch: dict[str, torch.Tensor], cfg
                  **{n: v for n, v in batch.items() if n.startswith("c_")}}
     out = forward_batch(model, batch, cfg.bf16)
     loss, parts = window_loss(out, batch, cfg, chain=chain)
+    if cfg.still_weight > 0:
+        # one window of the batch with every track held at its frame-0 position: a scene where
+        # nothing moves and the tracker is perfect, whose depth does not change (target 0)
+        j = int(torch.randint(batch["q_uv"].shape[0], (1,)))
+        held = {k: batch[k][j:j + 1] for k in ("q_uv", "q_vis", "s_uv", "s_vis", "image_hw", "q_ref", "s_ref",
+                                               "q_mask", "s_mask")}
+        held["q_uv"], held["s_uv"] = held_still(held["q_uv"]), held_still(held["s_uv"])
+        ls = still_loss(forward_batch(model, held, cfg.bf16), held, cfg.gamma)
+        loss = loss + cfg.still_weight * ls
+        parts["loss_still"] = float(ls.detach())
+        parts["loss"] = float(loss.detach())
     opt.zero_grad(set_to_none=True)
     loss.backward()
     gn = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
@@ -296,7 +308,7 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
     last = out / "last.pt"
     if resume and last.exists():
         ck = load_checkpoint(last)
-        if ck["config"] != mcfg.to_dict():
+        if ModelConfig.from_dict(dict(ck["config"])).to_dict() != mcfg.to_dict():   # older files lack new keys
             raise ValueError(f"--resume: model config in {last} differs from the requested one")
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])

@@ -22,6 +22,8 @@ from seurat_ros.errors import ConfigError
 
 #: values of `precision` ("auto" and seurat_ros.model.lifting.predictor.WindowPredictor.PRECISIONS)
 PRECISION_CHOICES = ("auto", "fp32", "bf16", "bf16_weights")
+#: values of `still_reference`: as the checkpoint was trained (`ModelConfig.still_reference`), on, off
+STILL_REFERENCE_CHOICES = ("auto", "on", "off")
 #: values of `points_filter`: which tracks of a frame `points` carries
 POINTS_FILTERS = ("all", "visible")
 #: the paper's supporting grid side (24 x 24): the bench's `seurat` row (the paper's configuration) and
@@ -56,6 +58,12 @@ class LifterConfig:
                                     "float32), fp32, bf16 (autocast) or bf16_weights", choices=PRECISION_CHOICES)
     symmetric: bool = _param(False, "also run every window time-reversed and average (more accurate on near-static "
                                     "cameras, twice the model time)", dynamic=True)
+    #: the model's output minus its output for the same window with every track held at its first
+    #: position: where nothing moves there is no depth change, whatever the weights' bias (on the real
+    #: clip pstudio the drift of static points drops ten-fold, docs/real_clips.md)
+    still_reference: str = _param("auto", "subtract the model's answer for the window held still (nothing moves: no "
+                                          "depth change): auto (as the checkpoint was trained), on or off; on costs "
+                                          "twice the model time", choices=STILL_REFERENCE_CHOICES, dynamic=True)
     threads: int = _param(0, "torch CPU threads; 0: torch's default", (0, 256))
     checkpoint: str = _param("", "model checkpoint path; empty: the weights shipped in the package")
     metric: str = _param("causal", "metric depth from `depth`: causal (the ratios fused frame by frame with the "
@@ -102,6 +110,10 @@ class LifterConfig:
                 raise ConfigError(why)
         if (names is None or "stride" in names) and self.stride > self.window:
             raise ConfigError(f"stride={self.stride} must be in 1..window ({self.window})")
+
+    def still_reference_flag(self) -> bool | None:
+        """`still_reference` as `WindowPredictor` takes it: None (the checkpoint's), True or False."""
+        return {"auto": None, "on": True, "off": False}[self.still_reference]
 
     def replace(self, **changes: Any) -> "LifterConfig":
         return dataclasses.replace(self, **changes)

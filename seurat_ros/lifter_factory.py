@@ -78,7 +78,8 @@ def build_lifter(config: LifterConfig) -> LifterFactory:
     try:
         predictor = WindowPredictor.from_checkpoint(checkpoint, device=config.device,
                                                     precision=resolve_precision(config.precision, config.device),
-                                                    symmetric=config.symmetric, iters=config.iterations or None)
+                                                    symmetric=config.symmetric, iters=config.iterations or None,
+                                                    still_reference=config.still_reference_flag())
     except CheckpointError as exc:
         raise LifterBuildError("checkpoint_bad", str(exc), checkpoint) from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line error

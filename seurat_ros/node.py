@@ -267,6 +267,9 @@ class LifterNode:
             self.pipeline.reconfigure(**pipe)
         if "symmetric" in changes:
             self._make_lifter.predictor.symmetric = bool(changes["symmetric"])
+        if "still_reference" in changes:
+            self._make_lifter.predictor.set_still_reference(
+                self.params.replace(still_reference=changes["still_reference"]).still_reference_flag())
         if "diagnostics_period" in changes:
             self.timer.timer_period_ns = int(round(changes["diagnostics_period"] * 1e9))
         self.params = self.params.replace(**changes)

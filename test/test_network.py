@@ -242,3 +242,79 @@ def test_checkpoints_with_the_old_key_names_load(rel):
     fresh = SeuratNet(cfg)
     fresh.load_state_dict(ck["model"])                                           # the pre-hook, strict
     fresh.load_state_dict(new)                                                   # and today's names
+
+
+# ------------------------------------------------------------------ the held-still reference
+
+def _still_pair(two_branch: bool = True):
+    net = _net(two_branch=two_branch)
+    still = SeuratNet(dataclasses.replace(net.cfg, still_reference=True)).eval()
+    still.load_state_dict(net.state_dict())
+    return net, still
+
+
+@pytest.mark.parametrize("two_branch", [True, False])
+def test_still_reference_is_the_output_minus_that_of_the_window_held_still(two_branch):
+    from seurat_ros.model.network import held_still
+
+    net, still = _still_pair(two_branch)
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=6, m=18)
+    with torch.no_grad():
+        out = still(q_uv, q_vis, s_uv, s_vis, hw)
+        a = net(q_uv, q_vis, s_uv, s_vis, hw)
+        b = net(held_still(q_uv), q_vis, held_still(s_uv), s_vis, hw)
+        plain = net(q_uv, q_vis, s_uv, s_vis, hw, still=False)
+        forced = net(q_uv, q_vis, s_uv, s_vis, hw, still=True)
+    for k in ("q_log_ratio", "s_log_ratio"):
+        torch.testing.assert_close(out[k], a[k] - b[k], atol=1e-6, rtol=0)
+        torch.testing.assert_close(forced[k], out[k], atol=0, rtol=0)
+        assert (b[k][..., 1:].abs().max() > 1e-3)              # the held-still answer is not zero by itself
+    torch.testing.assert_close(out["q_uv"], a["q_uv"], atol=1e-5, rtol=0)   # positions: the window's own
+    assert torch.equal(plain["q_log_ratio"], a["q_log_ratio"])
+    assert out["q_log_ratio"].shape == (2, 6, 8) and len(out["q_log_ratio_iters"]) == 3
+
+
+@pytest.mark.parametrize("two_branch", [True, False])
+def test_still_reference_gives_no_depth_change_where_nothing_moves(two_branch):
+    from seurat_ros.model.network import held_still
+
+    _, still = _still_pair(two_branch)
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=6, m=18)
+    with torch.no_grad():
+        out = still(held_still(q_uv), q_vis, held_still(s_uv), s_vis, hw)
+    assert torch.equal(out["q_log_ratio"], torch.zeros_like(out["q_log_ratio"]))
+    assert torch.equal(out["s_log_ratio"], torch.zeros_like(out["s_log_ratio"]))
+
+
+def test_still_reference_keeps_queries_independent_and_the_cached_path_equal():
+    _, still = _still_pair()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=7, m=20)
+    with torch.no_grad():
+        full = still(q_uv, q_vis, s_uv, s_vis, hw)
+        cache = still.encode_support(s_uv, s_vis, hw, fused=True)
+        part = still.decode_queries(cache, q_uv[:, 2:5], q_vis[:, 2:5])
+        one = still(q_uv[:, 3:4], q_vis[:, 3:4], s_uv, s_vis, hw)
+    assert cache.still and cache.batch == 2
+    torch.testing.assert_close(part["q_log_ratio"], full["q_log_ratio"][:, 2:5], atol=1e-5, rtol=0)
+    torch.testing.assert_close(one["q_log_ratio"], full["q_log_ratio"][:, 3:4], atol=1e-5, rtol=0)
+
+
+def test_still_reference_trains_and_fine_tunes_from_a_plain_checkpoint(tmp_path):
+    from seurat_ros.model.run_files import init_weights
+
+    net, still = _still_pair()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=4, m=18)
+    still.train()
+    out = still(q_uv, q_vis, s_uv, s_vis, hw)
+    sum(x.abs().mean() for x in out["q_log_ratio_iters"] + out["s_log_ratio_iters"]).backward()
+    assert all(p.grad is not None for n, p in still.named_parameters() if not n.startswith("support.heads")
+               and "pos" not in n)
+    # a checkpoint trained without the reference starts a run with it (same weights), and back
+    cfg = {k: v for k, v in net.cfg.to_dict().items() if k != "still_reference"}   # an older config: no such key
+    torch.save({"model": net.state_dict(), "config": cfg}, tmp_path / "plain.pt")
+    fresh = SeuratNet(still.cfg)
+    init_weights(fresh, tmp_path / "plain.pt", still.cfg)
+    assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), net.state_dict().values()))
+    other = dataclasses.replace(still.cfg, hidden=64, heads=4)
+    with pytest.raises(ValueError, match="another architecture"):
+        init_weights(SeuratNet(other), tmp_path / "plain.pt", other)

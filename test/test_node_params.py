@@ -125,8 +125,8 @@ def _run_dynamic(g, lp, scene, stamps, debug) -> None:
         assert get_parameters(g, "/lifter", ["window", "queue_size", "points_filter", "max_tracks"]) == {
             "window": 8, "queue_size": 64, "points_filter": "all", "max_tracks": 4096}
         # accepted, and in effect for the frames that follow
-        assert set_parameters(g, "/lifter", {"points_filter": "visible", "symmetric": True,
-                                             "diagnostics_period": 0.1}) == [(True, "")] * 3
+        assert set_parameters(g, "/lifter", {"points_filter": "visible", "symmetric": True, "still_reference": "on",
+                                             "diagnostics_period": 0.1}) == [(True, "")] * 4
         _publish(g, scene, range(8), image=True)
         counts = [ma.read_tracks(dict(rh.scene_frame_messages(ma.ROSBAGS, scene, t))["tracks"]).ids.size
                   for t in range(scene.num_frames)]
@@ -148,7 +148,8 @@ def _run_dynamic(g, lp, scene, stamps, debug) -> None:
         diag = g.last_diag()
         # frames 8.. had more tracks than the new max_tracks: skipped, counted; frames 0-7 came out
         assert int(diag["skipped/too_many_tracks"]) == scene.num_frames - 8
-        for text in ("points_filter=visible", "symmetric=True", "diagnostics_period=0.1", "max_tracks="):
+        for text in ("points_filter=visible", "symmetric=True", "still_reference=on", "diagnostics_period=0.1",
+                     "max_tracks="):
             assert "parameters set: " + text in log, log
         assert rh.wait_for(lambda: len(g.points.arrays) == len(g.ratios.arrays), 10)
         assert sorted(g.ratios.arrays) == stamps[:8]

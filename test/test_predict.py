@@ -162,6 +162,35 @@ def test_window_predictor_precision_names_and_time_symmetric_average():
     np.testing.assert_allclose((got_r - got_r[:, :1])[both], got[both], atol=1e-5)
 
 
+def test_window_predictor_still_reference_subtracts_the_window_held_still():
+    import dataclasses
+
+    from seurat_ros.model.network import SeuratNet
+
+    rng = np.random.default_rng(2)
+    net = _tiny_net()
+    q_uv, q_vis, s_uv, s_vis = _window_inputs(rng)
+    hold = lambda a: np.repeat(a[:, :1], a.shape[1], axis=1)  # noqa: E731
+    plain = WindowPredictor(net)
+    want = plain.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG) - plain.predict(hold(q_uv), q_vis, hold(s_uv), s_vis,
+                                                                            H, W_IMG)
+    assert not plain.still_reference                     # the checkpoint's setting: trained without
+    for fast in (True, False):
+        p = WindowPredictor(net, still_reference=True, fast=fast, chunk=3)
+        np.testing.assert_allclose(p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG), want, atol=1e-6)
+        assert np.all(p.predict(hold(q_uv), q_vis, hold(s_uv), s_vis, H, W_IMG) == 0)   # nothing moves
+    trained = SeuratNet(dataclasses.replace(net.cfg, still_reference=True)).eval()
+    trained.load_state_dict(net.state_dict())
+    p = WindowPredictor(trained)                         # a checkpoint trained with it runs with it
+    assert p.still_reference
+    np.testing.assert_allclose(p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG), want, atol=1e-6)
+    p.set_still_reference(False)
+    np.testing.assert_allclose(p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG),
+                               plain.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG), atol=1e-6)
+    p.set_still_reference(None)
+    assert p.still_reference
+
+
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 

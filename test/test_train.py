@@ -88,6 +88,35 @@ def test_loss_decreases_on_a_fixed_batch():
     assert parts["lr"] == pytest.approx(0.0)                    # linear decay reaches 0 at the last step
 
 
+def test_held_still_loss_teaches_no_depth_change_where_nothing_moves():
+    from seurat_ros.model.losses import still_loss
+    from seurat_ros.model.network import held_still
+
+    torch.manual_seed(0)
+    sc = toy_scene(5)
+    rng = np.random.default_rng(2)
+    batch = collate([make_window(sc, s, DCFG, rng, use_tracker=False) for s in (0, 4, 8)])
+    still = {**batch, "q_uv": held_still(batch["q_uv"]), "s_uv": held_still(batch["s_uv"])}
+    net = SeuratNet(TINY)
+    with torch.no_grad():   # the heads start at zero: give the untrained net a bias where nothing moves
+        for p in net.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+
+    def held_loss() -> float:
+        with torch.no_grad():
+            out = net(still["q_uv"], still["q_vis"], still["s_uv"], still["s_vis"], still["image_hw"])
+        return float(still_loss(out, still, 0.8))
+
+    cfg = TrainConfig(steps=30, warmup=2, lr=2e-3, still_weight=1.0)
+    opt, sched = make_optim(net, cfg)
+    first = held_loss()
+    for _ in range(30):
+        parts = train_step(net, opt, sched, batch, cfg)
+    assert "loss_still" in parts and parts["loss"] >= parts["loss_still"]
+    assert held_loss() < 0.5 * first, (first, held_loss())
+    assert "loss_still" not in train_step(net, opt, sched, batch, TrainConfig(steps=30))
+
+
 def _toy_make(seed: int):
     return toy_scene(int(seed), num_frames=16, num_queries=32, num_support=300)
 

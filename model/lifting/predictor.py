@@ -101,7 +101,11 @@ class WindowPredictor:
     (`resolve_precision`). `bf16=True` / `pure_bf16=True` are the older spellings of "bf16" /
     "bf16_weights". `symmetric` also runs the time-reversed window and averages the two
     estimates for the queries visible at both ends of the window (test-time augmentation; up to
-    twice the cost): a bias towards one direction of depth change cancels.
+    twice the cost): a bias towards one direction of depth change cancels. `still_reference`
+    (default: as the checkpoint was trained, `ModelConfig.still_reference`) subtracts the model's
+    output for the same window with every track held at its frame-0 position
+    (`SeuratNet.encode_support(still=True)`): where nothing moves, no depth change (twice the
+    cost, in one batch).
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
     The predictor changes no process-wide state: entry points call `keep_freed_memory()`.
     """
@@ -111,7 +115,8 @@ class WindowPredictor:
 
     def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None,
                  chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
-                 precision: "str | Precision | None" = None, symmetric: bool = False):
+                 precision: "str | Precision | None" = None, symmetric: bool = False,
+                 still_reference: bool | None = None):
         import torch
 
         if int(chunk) < 1:
@@ -129,6 +134,7 @@ class WindowPredictor:
             net = copy.deepcopy(net).to(torch.bfloat16).eval()
         self.precision: Precision = precision
         self.net = net
+        self.set_still_reference(still_reference)
         self.device = torch.device(device)
         #: the fused CPU kernels of the fast path (they apply to float32 only)
         self.fused = self.fast and self.device.type == "cpu"
@@ -136,6 +142,12 @@ class WindowPredictor:
         self.chunk = int(chunk)
         self.nonfinite = 0
         self.calls = 0
+
+    def set_still_reference(self, still_reference: bool | None) -> None:
+        """Subtract the model's output for the window held still; None: as the checkpoint was trained."""
+        #: whether windows run with the held-still reference
+        self.still_reference = (bool(getattr(self.net.cfg, "still_reference", False)) if still_reference is None
+                                else bool(still_reference))
 
     @property
     def bf16(self) -> bool:
@@ -200,7 +212,8 @@ class WindowPredictor:
         hw = torch.tensor([[float(height), float(width)]], device=dev)       # (1, 2)
         out = np.empty((n, w), np.float32)
         with torch.inference_mode(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.bf16):
-            cache = (self.net.encode_support(s_uv_t, s_vis_t, hw, self.iters, fused=self.fused)
+            still = self.still_reference
+            cache = (self.net.encode_support(s_uv_t, s_vis_t, hw, self.iters, fused=self.fused, still=still)
                      if self.fast else None)
             for lo in range(0, n, self.chunk):
                 hi = min(n, lo + self.chunk)
@@ -209,7 +222,7 @@ class WindowPredictor:
                 if cache is not None:
                     lr = self.net.decode_queries(cache, qu, qv)["q_log_ratio"]
                 else:
-                    lr = self.net(qu, qv, s_uv_t, s_vis_t, hw, iters=self.iters)["q_log_ratio"]
+                    lr = self.net(qu, qv, s_uv_t, s_vis_t, hw, iters=self.iters, still=still)["q_log_ratio"]
                 out[lo:hi] = lr[0].float().cpu().numpy()
         bad = ~np.isfinite(out)
         if bad.any():

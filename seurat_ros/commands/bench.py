@@ -37,14 +37,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--oracle-tracker", action="store_true", help="true 2D tracks instead of the noisy tracker")
     p.add_argument("--static-drift", type=int, default=0, metavar="N",
                    help="also measure static drift: |log ratio| of static points after 100 frames on N static-camera "
-                        "test scenes, for the model (--checkpoint) in the node's configuration, plain and symmetric")
+                        "test scenes, for the model (--checkpoint) in the node's configuration, plain, symmetric and "
+                        "with the held-still reference the other way")
     p.add_argument("--checkpoint", metavar="PATH", help="model weights for the \"seurat\" method (default: the shipped ones)")
     p.add_argument("--extra", action="append", default=[], metavar="NAME=CKPT[,window=W,stride=S,metric=M]",
                    help="another model row, e.g. an ablation: seurat_1branch=runs/abl/best.pt, "
                         "seurat_whole=runs/whole/best.pt,window=0 (window 0: the whole sequence at once), "
                         "seurat_causal=model/weights/seurat.pt,metric=causal, "
                         "seurat_bf16=model/weights/seurat.pt,precision=bf16_weights (precision fp32 | bf16 | "
-                        "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window) "
+                        "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window, "
+                        "still_reference=0|1: the held-still reference off/on) "
                         "(repeatable)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="device of the model (default cpu)")
     p.add_argument("--json", default="out/bench.json", metavar="FILE", help="results as JSON (default %(default)s)")
@@ -62,7 +64,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 #: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
-EXTRA_KEYS = ("window", "stride", "grid", "metric", "precision", "iters", "symmetric")
+EXTRA_KEYS = ("window", "stride", "grid", "metric", "precision", "iters", "symmetric", "still_reference")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:
@@ -315,7 +317,8 @@ def run(args: argparse.Namespace) -> int:
 
 def static_drift_rows(args: argparse.Namespace) -> dict:
     """{row: Drift} of the shipped (or --checkpoint) weights in the node's configuration
-    (`seurat_ros.drift.synthetic_static_drift`), plain and time-symmetric."""
+    (`seurat_ros.drift.synthetic_static_drift`): as configured, time-symmetric, and with the held-still
+    reference switched the other way from the checkpoint's."""
     from seurat_ros.model.predict import predict_scene
     from seurat_ros.model.shipped import default_weights
     from seurat_ros.model.lifting.predictor import WindowPredictor
@@ -324,9 +327,13 @@ def static_drift_rows(args: argparse.Namespace) -> dict:
 
     ck = args.checkpoint or str(default_weights())
     rows = {}
-    for sym in (False, True):
-        p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations, symmetric=sym)
+    from seurat_ros.model.network import load_model
+
+    trained_still = bool(load_model(ck)[0].cfg.still_reference)
+    variants = {"": {}, "_symmetric": {"symmetric": True},
+                "_still_reference_" + ("off" if trained_still else "on"): {"still_reference": not trained_still}}
+    for suffix, kw in variants.items():
+        p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations, **kw)
         fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULTS.support_grid)["ratio"]  # noqa: E731
-        rows["seurat_node" + ("_symmetric" if sym else "")] = synthetic_static_drift(fn, args.static_drift,
-                                                                                   progress=not args.no_progress)
+        rows["seurat_node" + suffix] = synthetic_static_drift(fn, args.static_drift, progress=not args.no_progress)
     return rows

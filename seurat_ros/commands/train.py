@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     br.add_argument("--two-branch", dest="two_branch", action="store_true", default=None)
     br.add_argument("--one-branch", dest="two_branch", action="store_false",
                     help="ablation: one encoder over query and supporting tracks together")
+    p.add_argument("--still-reference", action="store_true",
+                   help="the model's output is its answer for the window minus its answer for the window held still "
+                        "(no motion, no depth change, whatever the weights; twice the cost per window)")
     wg = p.add_mutually_exclusive_group()
     wg.add_argument("--window", type=_positive("--window"), default=8)
     wg.add_argument("--whole-sequence", action="store_true",
@@ -55,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="windows per sample; > 1 adds the loss on their chained ratio (drift control)")
     p.add_argument("--stride", type=_positive("--stride"), default=4, help="S between chained windows")
     p.add_argument("--chain-weight", type=float, default=1.0, help="weight of the chained-ratio loss")
+    p.add_argument("--still-weight", type=float, default=0.0,
+                   help="weight of the held-still loss: each step also runs one of its windows with every track held "
+                        "at its first position (nothing moves, the target is no depth change; +1/chain of the cost)")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=1e-5)
     p.add_argument("--warmup", type=int, default=1000)
@@ -100,6 +106,8 @@ def _model_config(args):
         d["two_branch"] = bool(args.two_branch)
     if args.iters is not None:
         d["iters"] = int(args.iters)
+    if args.still_reference:
+        d["still_reference"] = True
     d["window"] = args.frames if args.whole_sequence else args.window
     try:
         return ModelConfig.from_dict(d)
@@ -135,6 +143,8 @@ def run(args) -> int:
         raise SeuratError("--device cuda: no CUDA device available")
     if not 0.0 <= args.ema < 1.0:
         raise SeuratError(f"--ema must be in [0, 1), got {args.ema}")
+    if args.still_weight < 0 or args.chain_weight < 0:
+        raise SeuratError("--still-weight and --chain-weight must be non-negative")
     if not 0.0 <= args.reverse_prob <= 1.0:
         raise SeuratError(f"--reverse-prob must be in [0, 1], got {args.reverse_prob}")
     if not (args.lr > 0 and args.clip > 0 and args.weight_decay >= 0 and args.warmup >= 0):
@@ -168,7 +178,7 @@ def run(args) -> int:
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,
                        keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
                        time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema,
-                       chain_weight=args.chain_weight)
+                       chain_weight=args.chain_weight, still_weight=args.still_weight)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress, init=Path(args.init) if args.init else None)

@@ -310,3 +310,25 @@ def test_resume_a_checkpoint_with_the_old_key_names(tmp_path):
     assert 0 < step < 0.01                                        # one small Adam step from the resumed state
     ema_old, ema_new = ck["ema"]["model"]["q_cross.0.attn.kv.weight"], new["ema"]["model"]["query.cross.0.attn.kv.weight"]
     assert (ema_new - ema_old).abs().max() < 1e-3
+
+
+def test_the_gpu_script_passes_options_seurat_train_knows():
+    """model/train_gpu.sh is run only where a GPU is: its `seurat train` options must parse here."""
+    import argparse
+    import re
+    import shlex
+
+    from seurat_ros.commands import train as train_cmd
+
+    text = (Path(__file__).resolve().parents[1] / "model" / "train_gpu.sh").read_text()
+    assert subprocess.run(["bash", "-n", "-c", text]).returncode == 0
+    first = text.split("seurat_ros.cli train ", 1)[1].split('"$@"', 1)[0].replace("\\\n", " ")
+    subst = {'"$RUN"': "runs/gpu", '"${resume[@]}"': "", '"$WORKERS"': "2", '"$BATCH"': "16", '"$MINUTES"': "120"}
+    for k, v in subst.items():
+        first = first.replace(k, v)
+    assert "$" not in first, first
+    p = argparse.ArgumentParser()
+    train_cmd.add_arguments(p)
+    args = p.parse_args(shlex.split(first))
+    assert (args.device, args.bf16, args.chain, args.still_weight) == ("cuda", True, 3, 1.0)
+    assert re.search(r"--export \"\$RUN/export\"", text)

@@ -73,6 +73,29 @@ def test_depth_camera_kind_fused_is_smoother_and_not_worse():
     assert acc(log_err(z, d)) < 0.5 * acc(log_err(src, d))
 
 
+def test_publish_ahead_weighs_the_later_samples_and_keeps_the_state_causal():
+    d, r, vis, src = world(seed=3, flicker=0.0, noise=0.05, ratio_noise=0.0)
+    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=0.05 ** 2, flicker=0.0, smoothing=1.0)
+    plain = fuse_tracks(r, vis, src, p, window=8, stride=4)
+    ahead = fuse_tracks(r, vis, src, replace(p, publish_ahead=True), window=8, stride=4)
+    e_plain, e_ahead = np.abs(log_err(plain, d)), np.abs(log_err(ahead, d))
+    # frames decided with 4..7 later frames in hand weigh their samples too (the start already did)
+    assert np.mean(e_ahead[1:12]) < 0.9 * np.mean(e_plain[1:12])
+    assert np.mean(e_ahead[12:]) < 0.95 * np.mean(e_plain[12:])
+    # the last frame has no later sample: the same as without; the state is never corrected by them
+    np.testing.assert_allclose(ahead[-1], plain[-1], rtol=1e-12)
+    fu_a, fu_p = CausalFusion(replace(p, publish_ahead=True)), CausalFusion(p)
+    n = r.shape[1]
+    fu_a.ensure(n), fu_p.ensure(n)
+    cols = np.arange(n)
+    for t in range(6):
+        later, lv = lookahead_init(r, vis, src, t, 8, p, after=True)
+        a = fu_a.step(cols, r[t], vis[t], src[t], None, None, later, lv)
+        b = fu_p.step(cols, r[t], vis[t], src[t])
+        assert np.array_equal(fu_a._x, fu_p._x) and np.array_equal(fu_a._p, fu_p._p)
+        assert t == 0 or not np.allclose(a, b)
+
+
 def test_no_estimate_before_the_first_valid_sample_and_holes_keep_prediction():
     d, r, vis, src = world(seed=2, t=12, n=20, flicker=0.0, noise=0.0)
     src[:5, :10] = np.nan     # the first 10 tracks start in a hole

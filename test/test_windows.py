@@ -433,8 +433,12 @@ def test_causal_scaler_float32_storage_is_exact_for_float32_inputs():
     np.testing.assert_array_equal(out[np.float32], out[np.float64])
 
 
-@pytest.mark.parametrize("metric", ["causal", "offline"])
-def test_streaming_metric_depth_matches_truth_and_the_pure_functions(metric):
+@pytest.mark.parametrize("metric,publish_ahead", [("causal", False), ("causal", True), ("offline", False)])
+def test_streaming_metric_depth_matches_truth_and_the_pure_functions(metric, publish_ahead):
+    from dataclasses import replace
+
+    from seurat_ros.model.lifting.fusion import FusionParams
+
     t_all, window, stride = 30, 8, 4
     # causal: no occlusion, so that the look-ahead's provisional ratios (of the window that
     # decides a frame) equal the final ones the array reference sees
@@ -442,7 +446,8 @@ def test_streaming_metric_depth_matches_truth_and_the_pure_functions(metric):
     yy, xx = np.mgrid[0:H, 0:W_IMG].astype(np.float64)
     dmap = true_depth(np.stack([xx, yy], -1)).astype(np.float32)
     maps = [dmap * 1.5 if t % 5 else None for t in range(t_all)]  # some frames without depth
-    lifter = StreamingLifter(OraclePredictor(), window, stride, grid=4, metric=metric, max_missing=1000)
+    fusion = replace(FusionParams.preset("mono"), publish_ahead=publish_ahead)
+    lifter = StreamingLifter(OraclePredictor(), window, stride, grid=4, metric=metric, max_missing=1000, fusion=fusion)
     outs, _ = feed(lifter, ids, uv, vis, present, depth_maps=maps)
     for o in outs:
         t = (o.stamp_ns - 1000) // 10

@@ -31,6 +31,11 @@ frame, in log depth:
    corrected): x = log s', b = 0, with the covariance of that one sample (Var x =
    `depth_bias` + `depth_noise`, Cov(x, b) = -`depth_bias`). Until then it has no estimate:
    NaN (no point is published).
+5. **Publish.** The streaming lifter decides frame t when the window holding it has run, so
+   the samples of up to W-1-(t mod S) later frames have arrived. With `publish_ahead` they are
+   carried back to t by the window's ratios (`lookahead_init(after=True)`) and combined with
+   the state by inverse variance for what is published at t; the state is not corrected by
+   them (it stays causal and no sample counts twice). No extra latency.
 
 The noise levels are measured on the training world (`fit_fusion_params`, the command
 `python -m seurat_ros.model.lifting.fusion_fit`) for each kind of depth source and shipped in `model/weights/fusion.json`;
@@ -54,6 +59,8 @@ from seurat_ros.errors import ConfigError
 FUSION_FILE = Path(__file__).resolve().parent.parent / "weights" / "fusion.json"
 #: kinds of depth source with a fitted preset
 DEPTH_KINDS = ("mono", "camera")
+#: the switches among the fusion parameters
+BOOL_PARAMS = ("lookahead", "publish_ahead")
 
 
 @dataclass(frozen=True)
@@ -72,6 +79,8 @@ class FusionParams:
     lookahead: bool = True               # every track starts from the look-ahead (False: only those
                                          # without a valid sample at their first frame)
     smoothing: float = 0.1               # a in (0, 1]: the published level follows the filter's at rate a
+    publish_ahead: bool = False          # the published level also weighs the samples already received
+                                         # after the frame (carried back by the ratios; the state stays causal)
     huber: float = 2.5                   # outlier gate, in standard deviations of the innovation
     min_tracks: int = 8                  # tracks needed to estimate a frame's global scale
 
@@ -127,7 +136,7 @@ def load_presets(path: str | Path | None = None) -> dict[str, dict]:
     names = {f.name for f in fields(FusionParams)}
     out = {}
     for kind, vals in data.get("presets", {}).items():
-        out[kind] = {k: (int(v) if k == "min_tracks" else bool(v) if k == "lookahead" else float(v))
+        out[kind] = {k: (int(v) if k == "min_tracks" else bool(v) if k in BOOL_PARAMS else float(v))
                      for k, v in vals.items() if k in names}
     return out
 
@@ -174,7 +183,8 @@ class CausalFusion:
         return self._has[np.asarray(slots, dtype=np.int64)].copy()
 
     def step(self, slots: np.ndarray, ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray,
-             init: np.ndarray | None = None, init_var: np.ndarray | None = None) -> np.ndarray:
+             init: np.ndarray | None = None, init_var: np.ndarray | None = None,
+             ahead: np.ndarray | None = None, ahead_var: np.ndarray | None = None) -> np.ndarray:
         """One frame: slots (K,) unique, ratio (K,) chained ratio to the track's first frame,
         vis (K,) bool, samples (K,) depth source at the track in metres (NaN / <= 0 invalid)
         -> depth (K,) float64 metres, NaN where the track has no estimate yet.
@@ -182,7 +192,12 @@ class CausalFusion:
         init (K,) metres, init_var (K,) its log variance: where finite, a track without a
         state starts from `init` (`lookahead_init`: the samples of this frame and of the frames
         already received after it, carried back to this frame by the window's ratios - the
-        streaming lifter's look-ahead, no extra latency) instead of this frame's one sample."""
+        streaming lifter's look-ahead, no extra latency) instead of this frame's one sample.
+        ahead (K,) metres, ahead_var (K,): with `publish_ahead`, the samples of the frames
+        received after this one carried back to it (`lookahead_init` over those frames): the
+        published depth of a track with a state is its filtered state combined with them by
+        inverse variance (Huber-gated like a sample). The state itself is not corrected by them,
+        so the filter stays causal and no sample counts twice."""
         prm = self.params
         slots = np.asarray(slots, dtype=np.int64)
         ratio = np.asarray(ratio, dtype=np.float64)
@@ -262,9 +277,21 @@ class CausalFusion:
         pxb = np.where(new, -vb, pxb)
         pbb = np.where(new, vb, pbb)
         has = has | new
-        # the published level follows the filter's through a first-order low-pass (ratio
-        # changes pass at once): corrections become ramps instead of steps
-        y = np.where(new, x, y + prm.smoothing * (x - y))
+        # what is published: the state, with the look-ahead's samples when there are any
+        xp = x
+        if prm.publish_ahead and ahead is not None:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                a_ok = has & ~new & np.isfinite(ahead) & (np.asarray(ahead) > 0) & np.isfinite(ahead_var)
+                ya = np.log(np.where(a_ok, ahead, 1.0))
+                va = np.where(a_ok, np.asarray(ahead_var, np.float64), np.inf)
+                d = ya - x
+                sd_a = np.sqrt(pxx + va)
+                far = a_ok & (np.abs(d) > prm.huber * sd_a)
+                va = np.where(far, (pxx + va) * np.abs(d) / (prm.huber * sd_a) - pxx, va)
+                xp = np.where(a_ok, x + pxx / (pxx + va) * d, x)
+        # the published level follows that through a first-order low-pass (ratio changes pass
+        # at once): corrections become ramps instead of steps
+        y = np.where(new, x, y + prm.smoothing * (xp - y))
         self._x[slots], self._b[slots], self._has[slots], self._y[slots] = x, b, has, y
         self._p[slots] = np.stack([pxx, pxb, pbb], axis=1)
         with np.errstate(over="ignore"):
@@ -273,12 +300,14 @@ class CausalFusion:
 
 
 def lookahead_init(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, t: int, hi: int,
-                   params: FusionParams | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   params: FusionParams | None = None, after: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(init (N,) metres, var (N,)): each track's depth at frame t from the valid samples of
     frames t..hi-1 carried back to frame t by the ratios, y(b) = log s(b) - log r(b) + log r(t),
     each of variance depth_noise (+ depth_noise_z2 s(b)^2) + ratio_noise (b - t): their inverse-variance weighted mean
     after those further than `huber` standard deviations from the median are dropped, and its
-    variance (NaN, inf: no valid sample). ratio, vis, samples (L, N), frames 0..L-1 of a window."""
+    variance (NaN, inf: no valid sample). ratio, vis, samples (L, N), frames 0..L-1 of a window.
+    after: only the frames after t (t+1..hi-1; the `publish_ahead` measurement), each sample's
+    variance also counting the frame's global scale (`flicker`), which is not removed from them."""
     prm = params if params is not None else FusionParams()
     r = np.asarray(ratio[t:hi], np.float64)
     s = np.asarray(samples[t:hi], np.float64)
@@ -290,13 +319,16 @@ def lookahead_init(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, t: i
         r0 = r[0]
         ok = (np.asarray(vis[t:hi], bool) & np.isfinite(s) & (s > 0) & np.isfinite(r) & (r > 0)
               & (np.isfinite(r0) & (r0 > 0))[None, :])
+        if after:
+            ok[0] = False
         y = np.where(ok, np.log(np.where(ok, s, 1.0)) - np.log(np.where(ok, r, 1.0))
                      + np.log(np.where(np.isfinite(r0) & (r0 > 0), r0, 1.0))[None, :], np.nan)
     cols = np.flatnonzero(ok.any(axis=0))
     if cols.size == 0:
         return init, var
     y, ok = y[:, cols], ok[:, cols]
-    v = (prm.depth_noise + prm.depth_noise_z2 * np.where(ok, s[:, cols], 0.0) ** 2
+    v = (prm.depth_noise + (prm.flicker if after else 0.0)
+         + prm.depth_noise_z2 * np.where(ok, s[:, cols], 0.0) ** 2
          + prm.ratio_noise * np.arange(y.shape[0], dtype=np.float64)[:, None])                 # (L, n)
     med = np.nanmedian(y, axis=0)
     ok &= np.abs(np.nan_to_num(y - med[None, :])) <= prm.huber * np.sqrt(v)
@@ -320,14 +352,17 @@ def fuse_tracks(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, params:
     fu = CausalFusion(params)
     fu.ensure(n)
     out = np.full((t, n), np.nan)
+    vis, samples = np.asarray(vis), np.asarray(samples)
     for i in range(t):
         cols = np.flatnonzero(known[i])
-        init = n0 = None
+        init = n0 = ahead = a_var = None
         if window > 0 and stride > 0:
-            init, n0 = lookahead_init(ratio[:, cols], np.asarray(vis)[:, cols], np.asarray(samples)[:, cols],
-                                      i, min(t, (i // stride) * stride + window), fu.params)
-        out[i, cols] = fu.step(cols, ratio[i, cols], np.asarray(vis)[i, cols], np.asarray(samples)[i, cols],
-                               init, n0)
+            hi = min(t, (i // stride) * stride + window)
+            init, n0 = lookahead_init(ratio[:, cols], vis[:, cols], samples[:, cols], i, hi, fu.params)
+            if fu.params.publish_ahead:
+                ahead, a_var = lookahead_init(ratio[:, cols], vis[:, cols], samples[:, cols], i, hi, fu.params,
+                                              after=True)
+        out[i, cols] = fu.step(cols, ratio[i, cols], vis[i, cols], samples[i, cols], init, n0, ahead, a_var)
     return out
 
 
@@ -506,11 +541,12 @@ def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
 def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = DEFAULTS.window,
                        stride: int = DEFAULTS.stride,
                        smoothing=(1.0, 0.5, 0.25, 0.1), ratio_scale=(1.0, 2.0, 4.0),
-                       lookahead=(True, False), depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
+                       lookahead=(True, False), publish_ahead=(False, True),
+                       depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
     """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:
     the published level's `smoothing`, a factor on the measured ratio noise (the increments'
     errors are heavy-tailed: their robust variance understates them), and whether every track
-    starts from the look-ahead; with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
+    starts from the look-ahead, whether the published level weighs the look-ahead's samples; with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
     `depth_noise_vs_depth`) also whether the sample noise grows with depth (depth_noise c0,
     depth_noise_z2 c1) or is one variance. Picks the highest mean of the two APD-like scores.
     Returns (params, one row per candidate)."""
@@ -518,21 +554,20 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
     noise_models = [(params.depth_noise, params.depth_noise_z2)]
     if depth_model is not None and depth_model.get("per_m2", 0.0) > 0:
         noise_models.append((max(float(depth_model["at_0m"]), 1e-8), float(depth_model["per_m2"])))
-    for a, qs, la, (r0, r2) in ((a, qs, la, nm) for a in smoothing for qs in ratio_scale for la in lookahead
-                                for nm in noise_models):
-        if True:
-            if True:
-                p = replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
-                            ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
-                            depth_noise=r0, depth_noise_z2=r2)
-                sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
-                               for d in data])
-                pt, md, tc = np.nanmean(sc, axis=0)
-                rows.append({"smoothing": float(a), "ratio_scale": float(qs), "lookahead": bool(la),
-                             "depth_noise": r0, "depth_noise_z2": r2,
-                             "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc)})
-                if (pt + md) / 2 > best_score:
-                    best, best_score = p, (pt + md) / 2
+    grid = [(a, qs, la, pa, nm) for a in smoothing for qs in ratio_scale for la in lookahead for pa in publish_ahead
+            for nm in noise_models]
+    for a, qs, la, pa, (r0, r2) in grid:
+        p = replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
+                    ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
+                    publish_ahead=bool(pa), depth_noise=r0, depth_noise_z2=r2)
+        sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
+                       for d in data])
+        pt, md, tc = np.nanmean(sc, axis=0)
+        rows.append({"smoothing": float(a), "ratio_scale": float(qs), "lookahead": bool(la),
+                     "publish_ahead": bool(pa), "depth_noise": r0, "depth_noise_z2": r2,
+                     "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc)})
+        if (pt + md) / 2 > best_score:
+            best, best_score = p, (pt + md) / 2
     return best, rows
 
 

@@ -480,17 +480,21 @@ class StreamingLifter:
             p = np.searchsorted(q, fr.known)
             fr.ratio = ratio_at(base[p], lr[p, fr.t - lo])
             init = self._lookahead(fr, ahead or [], q, lr, base, lo)
-            out += self._emit(fr, *init)
+            publish = self._lookahead(fr, ahead or [], q, lr, base, lo, after=True)
+            out += self._emit(fr, *init, *publish)
         return out
 
     def _lookahead(self, fr: _Frame, ahead: list[_Frame], q: np.ndarray, lr: np.ndarray, base: np.ndarray,
-                   lo: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+                   lo: int, after: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The causal fusion's start of the tracks of `fr` without a depth estimate yet: their
         samples at `fr` and at the window's later frames (already received), carried back by
-        the window's ratios (`seurat_ros.model.lifting.fusion.lookahead_init`); (None, None) if none."""
-        if self.metric != "causal":
+        the window's ratios (`seurat_ros.model.lifting.fusion.lookahead_init`); (None, None) if none.
+        after (with the fusion's `publish_ahead`): the same for the tracks that have an estimate,
+        from the later frames only (what their published depth also weighs)."""
+        if self.metric != "causal" or (after and not self.fusion.publish_ahead):
             return None, None
-        new = np.flatnonzero(~self._scaler.has(fr.known))
+        has = self._scaler.has(fr.known)
+        new = np.flatnonzero(has if after else ~has)
         if new.size == 0:
             return None, None
         later = [fr] + [g for g in ahead if g.t > fr.t and g.samples is not None]  # row 0: this frame
@@ -507,7 +511,7 @@ class StreamingLifter:
             if g.samples is not None:
                 samples[i, hit], vis[i, hit] = g.samples[j], g.out_vis[j]
             ratio[i, hit] = ratio_at(base[p[hit]], lr[p[hit], g.t - lo])
-        init, var = lookahead_init(ratio, vis, samples, 0, len(later), self.fusion)
+        init, var = lookahead_init(ratio, vis, samples, 0, len(later), self.fusion, after=after)
         full_init = np.full(fr.known.size, np.nan)
         full_var = np.full(fr.known.size, np.inf)
         full_init[new], full_var[new] = init, var
@@ -550,14 +554,15 @@ class StreamingLifter:
         return out
 
     # -- outputs -------------------------------------------------------------------------------
-    def _emit(self, fr: _Frame, init: np.ndarray | None = None, init_var: np.ndarray | None = None) -> list[FrameOutput]:
+    def _emit(self, fr: _Frame, init: np.ndarray | None = None, init_var: np.ndarray | None = None,
+              ahead: np.ndarray | None = None, ahead_var: np.ndarray | None = None) -> list[FrameOutput]:
         if self.metric == "offline":
             self._held.append((fr, self._uid[fr.known].copy()))
             return []
         xyz = None
         if self.metric in ("causal", "causal_median"):
             samples = fr.samples if fr.samples is not None else np.full(fr.known.size, np.nan)
-            est = (self._scaler.step(fr.known, fr.ratio, fr.out_vis, samples, init, init_var)
+            est = (self._scaler.step(fr.known, fr.ratio, fr.out_vis, samples, init, init_var, ahead, ahead_var)
                    if self.metric == "causal" else self._scaler.step(fr.known, fr.ratio, fr.out_vis, samples))
             if fr.samples is not None:
                 z = est if self.metric == "causal" else est * fr.ratio

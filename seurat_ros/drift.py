@@ -35,18 +35,22 @@ class Drift:
     p90: float
     points: int
     frames: int
+    signed_median: float = float("nan")   # median log ratio: > 0 drifts away, < 0 towards the camera
 
     def row(self) -> str:
-        return (f"median |log ratio| {self.median:.4f}, 90th percentile {self.p90:.4f} "
+        signed = f", signed median {self.signed_median:+.4f}" if np.isfinite(self.signed_median) else ""
+        return (f"median |log ratio| {self.median:.4f}, 90th percentile {self.p90:.4f}{signed} "
                 f"({self.points} static points, after {self.frames} frames)")
 
 
-def summarise(abs_log: np.ndarray, frames: int) -> Drift:
-    a = np.asarray(abs_log, dtype=np.float64)
+def summarise(log_ratio: np.ndarray, frames: int) -> Drift:
+    """Drift of static points from their log ratios (signed)."""
+    a = np.asarray(log_ratio, dtype=np.float64)
     a = a[np.isfinite(a)]
     if a.size == 0:
         return Drift(float("nan"), float("nan"), 0, frames)
-    return Drift(float(np.median(a)), float(np.percentile(a, 90)), int(a.size), frames)
+    return Drift(float(np.median(np.abs(a))), float(np.percentile(np.abs(a), 90)), int(a.size), frames,
+                 float(np.median(a)))
 
 
 def static_mask(scene) -> np.ndarray:
@@ -68,7 +72,7 @@ def synthetic_static_drift(ratio_of: Callable, n_scenes: int = 6, after: int = 1
         sc = make_scene(seed, SceneConfig.varied(render=False, num_frames=after + 1, num_queries=256, family=fam))
         ratio = np.asarray(ratio_of(sc), dtype=np.float64)
         keep = static_mask(sc) & np.asarray(sc.query.alive[after], bool)
-        vals.append(np.abs(np.log(ratio[after, keep])))
+        vals.append(np.log(ratio[after, keep]))
     return summarise(np.concatenate(vals) if vals else np.zeros(0), after)
 
 
@@ -87,7 +91,7 @@ def bag_static_drift(path, min_frames: int = 100, max_motion_px: float = 1.5) ->
         uv = pred.uv[t, n]
         if np.max(np.linalg.norm(uv - uv[0], axis=-1)) > max_motion_px:
             continue
-        vals.append(abs(float(np.log(pred.ratio[t[-1], n]))))
+        vals.append(float(np.log(pred.ratio[t[-1], n])))
         spans.append(int(t[-1] - t[0]))
     return summarise(np.asarray(vals), int(np.median(spans)) if spans else 0)
 

@@ -31,6 +31,9 @@ def test_bag_static_drift_uses_static_long_tracks(tmp_path):
     assert d.points == 10 and d.frames == 119
     np.testing.assert_allclose(d.median, 0.055, atol=1e-4)          # |log r| of tracks 0..9: 0.01..0.10
     np.testing.assert_allclose(d.p90, np.percentile(np.arange(1, 11) / 100, 90), atol=1e-4)
+    # log ratios alternate in sign (+0.01, -0.02, ...): the signed median is that of the ten
+    np.testing.assert_allclose(d.signed_median, np.median([(k + 1) / 100 * (-1) ** k for k in range(10)]), atol=1e-4)
+    assert "signed median" in d.row()
     assert bag_static_drift(bag, min_frames=40, max_motion_px=5.0).points == 12
 
 

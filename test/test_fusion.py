@@ -96,6 +96,29 @@ def test_publish_ahead_weighs_the_later_samples_and_keeps_the_state_causal():
         assert t == 0 or not np.allclose(a, b)
 
 
+def test_adaptive_ratio_noise_follows_how_good_the_ratios_are():
+    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=0.01 ** 2, depth_noise_z2=0.0,
+                     flicker=0.0, smoothing=1.0)
+    pa = replace(p, adaptive=True)
+
+    def run(params, ratio_noise, seed):
+        d, r, vis, src = world(seed=seed, flicker=0.0, noise=0.01, ratio_noise=ratio_noise)
+        fu = CausalFusion(params)
+        fu.ensure(r.shape[1])
+        z = np.stack([fu.step(np.arange(r.shape[1]), r[t], vis[t], src[t]) for t in range(r.shape[0])])
+        return float(np.mean(np.abs(log_err(z, d))[10:])), fu.ratio_scale
+
+    # ratios far worse than the preset says (a scene unlike the training world): the factor
+    # grows and the filter leans on the depth source
+    e_fixed, k_fixed = run(p, 0.01, 4)
+    e_adapt, k_adapt = run(pa, 0.01, 4)
+    assert k_fixed == 1.0 and k_adapt > 5 and e_adapt < 0.8 * e_fixed
+    # exact ratios: the factor falls, and the error is no worse
+    e_fixed, _ = run(p, 0.0, 5)
+    e_adapt, k_adapt = run(pa, 0.0, 5)
+    assert k_adapt < 1 and e_adapt <= 1.05 * e_fixed
+
+
 def test_no_estimate_before_the_first_valid_sample_and_holes_keep_prediction():
     d, r, vis, src = world(seed=2, t=12, n=20, flicker=0.0, noise=0.0)
     src[:5, :10] = np.nan     # the first 10 tracks start in a hole

@@ -26,7 +26,12 @@ frame, in log depth:
 3. **Correction.** Each visible track with a valid sample: innovation v = log s' - x - b,
    S = H P H' + R with H = [1, 1], gains K = P H' / S (the standard Kalman update of [x, b]).
    Samples further than `huber` standard deviations from the prediction count with a Huber
-   weight (R inflated by |v| / (huber sqrt(S))): edges and holes give outliers.
+   weight (R inflated by |v| / (huber sqrt(S))): edges and holes give outliers. With
+   `adaptive`, the ratio noise q is scaled by a factor of the stream (covariance matching):
+   each frame moves it by the ratio of the median of v^2 / S over the frame's tracks to its
+   expected value (the chi-square median), at rate `ADAPT_RATE` in log, within `ADAPT_RANGE`.
+   Where the model's ratios are worse than on the training world (a scene unlike it), the filter
+   leans on the depth source; where they are better, on the ratios.
 4. **Start.** A track's state starts at its first frame with a valid sample (global-scale
    corrected): x = log s', b = 0, with the covariance of that one sample (Var x =
    `depth_bias` + `depth_noise`, Cov(x, b) = -`depth_bias`). Until then it has no estimate:
@@ -60,7 +65,11 @@ FUSION_FILE = Path(__file__).resolve().parent.parent / "weights" / "fusion.json"
 #: kinds of depth source with a fitted preset
 DEPTH_KINDS = ("mono", "camera")
 #: the switches among the fusion parameters
-BOOL_PARAMS = ("lookahead", "publish_ahead")
+BOOL_PARAMS = ("lookahead", "publish_ahead", "adaptive")
+#: median of a chi-square variable of one degree of freedom: that of v^2 / S when S is right
+CHI2_1_MEDIAN = 0.4549364
+#: per-frame rate and range of the adaptive factor on the ratio noise
+ADAPT_RATE, ADAPT_RANGE = 0.1, (0.1, 1000.0)
 
 
 @dataclass(frozen=True)
@@ -81,6 +90,7 @@ class FusionParams:
     smoothing: float = 0.1               # a in (0, 1]: the published level follows the filter's at rate a
     publish_ahead: bool = False          # the published level also weighs the samples already received
                                          # after the frame (carried back by the ratios; the state stays causal)
+    adaptive: bool = False               # scale the ratio noise by how the stream's innovations fit it
     huber: float = 2.5                   # outlier gate, in standard deviations of the innovation
     min_tracks: int = 8                  # tracks needed to estimate a frame's global scale
 
@@ -157,6 +167,7 @@ class CausalFusion:
         self._y = np.zeros(0)                 # (C,) published log depth
         self._c = 0.0                         # common offset source - states (log)
         self._pc = float(self.params.flicker)  # its variance
+        self.ratio_scale = 1.0                # the adaptive factor on the ratio noise (1 unless `adaptive`)
         self.last_flicker = 0.0               # f(t) of the last frame (diagnostics, tests)
         self.outliers = 0                     # samples down-weighted by the Huber gate
 
@@ -217,7 +228,7 @@ class CausalFusion:
         y = self._y[slots] + dl
         b_prev = self._b[slots]
         b = rho * b_prev
-        pxx = self._p[slots, 0] + np.where(vis, prm.ratio_noise, prm.ratio_noise_occluded)
+        pxx = self._p[slots, 0] + self.ratio_scale * np.where(vis, prm.ratio_noise, prm.ratio_noise_occluded)
         pxb = rho * self._p[slots, 1]
         pbb = rho * rho * self._p[slots, 2] + (1.0 - rho * rho) * vb
         self._lr[slots] = np.where(lr_ok, lr, self._lr[slots])
@@ -245,6 +256,12 @@ class CausalFusion:
         # 3. correction of the tracks with a state: z = x + b + w
         v = zc - x - b
         s = pxx + 2.0 * pxb + pbb + r
+        if prm.adaptive and int(meas.sum()) >= prm.min_tracks:
+            # covariance matching: the median normalised innovation of the frame's tracks says
+            # whether the ratios drift more (or less) than the fitted noise allows
+            fit = float(np.median(v[meas] ** 2 / s[meas])) / CHI2_1_MEDIAN
+            if np.isfinite(fit) and fit > 0:
+                self.ratio_scale = float(np.clip(self.ratio_scale * fit ** ADAPT_RATE, *ADAPT_RANGE))
         sd = np.sqrt(s)
         big = meas & (np.abs(v) > prm.huber * sd)
         w = np.ones_like(v)
@@ -541,12 +558,13 @@ def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
 def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = DEFAULTS.window,
                        stride: int = DEFAULTS.stride,
                        smoothing=(1.0, 0.5, 0.25, 0.1), ratio_scale=(1.0, 2.0, 4.0),
-                       lookahead=(True, False), publish_ahead=(False, True),
+                       lookahead=(True, False), publish_ahead=(False, True), adaptive: bool = True,
                        depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
     """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:
     the published level's `smoothing`, a factor on the measured ratio noise (the increments'
     errors are heavy-tailed: their robust variance understates them), and whether every track
-    starts from the look-ahead, whether the published level weighs the look-ahead's samples; with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
+    starts from the look-ahead, whether the published level weighs the look-ahead's samples, whether
+    the ratio noise adapts to the stream (`adaptive`, tried when `adaptive`); with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
     `depth_noise_vs_depth`) also whether the sample noise grows with depth (depth_noise c0,
     depth_noise_z2 c1) or is one variance. Picks the highest mean of the two APD-like scores.
     Returns (params, one row per candidate)."""
@@ -554,16 +572,18 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
     noise_models = [(params.depth_noise, params.depth_noise_z2)]
     if depth_model is not None and depth_model.get("per_m2", 0.0) > 0:
         noise_models.append((max(float(depth_model["at_0m"]), 1e-8), float(depth_model["per_m2"])))
-    grid = [(a, qs, la, pa, nm) for a in smoothing for qs in ratio_scale for la in lookahead for pa in publish_ahead
+    # the adaptive filter finds its own factor on the ratio noise: it starts from the measured one
+    noise = [(False, qs) for qs in ratio_scale] + [(True, 1.0)] * bool(adaptive)
+    grid = [(a, qs, ad, la, pa, nm) for a in smoothing for ad, qs in noise for la in lookahead for pa in publish_ahead
             for nm in noise_models]
-    for a, qs, la, pa, (r0, r2) in grid:
+    for a, qs, ad, la, pa, (r0, r2) in grid:
         p = replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
                     ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
-                    publish_ahead=bool(pa), depth_noise=r0, depth_noise_z2=r2)
+                    publish_ahead=bool(pa), adaptive=bool(ad), depth_noise=r0, depth_noise_z2=r2)
         sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
                        for d in data])
         pt, md, tc = np.nanmean(sc, axis=0)
-        rows.append({"smoothing": float(a), "ratio_scale": float(qs), "lookahead": bool(la),
+        rows.append({"smoothing": float(a), "ratio_scale": float(qs), "adaptive": bool(ad), "lookahead": bool(la),
                      "publish_ahead": bool(pa), "depth_noise": r0, "depth_noise_z2": r2,
                      "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc)})
         if (pt + md) / 2 > best_score:

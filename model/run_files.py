@@ -171,6 +171,8 @@ def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "
         raise ValueError(f"{src} does not exist")
     ck = load_checkpoint(src)
     slim = {k: ck[k] for k in ("model", "config", "data", "train", "step", "extra") if k in ck}
+    if "ema" in ck:        # a resumable checkpoint: ship its average, the weights that were validated
+        slim["model"] = ck["ema"]["model"]
     dest.mkdir(parents=True, exist_ok=True)
     tmp = dest / "seurat.pt.tmp"
     torch.save(slim, tmp)
@@ -193,9 +195,11 @@ def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "
     sps = np.median([r["sec_per_step"] for r in trains]) if trains else float("nan")
     still = (f", plus {t['still_weight']} x the held-still loss (one window per step with every track held at its "
              "first position: L1 of its log ratios, whose target is 0)" if t.get("still_weight", 0) > 0 else "")
+    which_text = ("best validation step" if which == "best.pt" else f"`{which}`") + (
+        ", its weight average" if "ema" in ck else "")
     card = f"""# Seurat window model — model card
 
-Checkpoint `seurat.pt`: step {int(ck['step'])} of run `{run.name}` (best validation step), {nparams:,} parameters,
+Checkpoint `seurat.pt`: step {int(ck['step'])} of run `{run.name}` ({which_text}), {nparams:,} parameters,
 {(dest / 'seurat.pt').stat().st_size / 1e6:.1f} MB. Load with `seurat_ros.model.network.load_model()` (`torch.load(weights_only=True)`).
 
 ## Architecture (paper Sec. 3.2-3.4)

@@ -226,12 +226,29 @@ def test_training_gradients_reach_every_parameter():
     assert missing == []
 
 
-@pytest.mark.parametrize("rel", ["model/weights/seurat.pt", "model/ablations/room_world/seurat.pt",
+def old_key_names(state: dict) -> dict:
+    """A state dict under the key names of before `SupportEncoder` / `QueryDecoder` (the inverse of `upgrade_key`)."""
+    from seurat_ros.model.network import OLD_KEY_PREFIXES
+
+    def down(k: str) -> str:
+        for old, new in OLD_KEY_PREFIXES:
+            if k.startswith(new):
+                return old + k[len(new):]
+        return k
+
+    return {down(k): v for k, v in state.items()}
+
+
+@pytest.mark.parametrize("rel", ["model/ablations/room_world/seurat.pt", "model/weights/seurat.pt",
                                  "model/checkpoints/varied/last.pt"])
-def test_checkpoints_with_the_old_key_names_load(rel):
+def test_checkpoints_with_the_old_key_names_load(rel, tmp_path):
     from seurat_ros.model.network import upgrade_key
 
     ck = torch.load(REPO / rel, weights_only=True)
+    if "embed_s.0.weight" not in ck["model"]:          # written today: store it as the older code did
+        ck = {**ck, "model": old_key_names(ck["model"])}
+        torch.save(ck, tmp_path / "old.pt")
+        rel = tmp_path / "old.pt"
     assert "embed_s.0.weight" in ck["model"]                                     # written before the modules
     net, cfg = load_model(REPO / rel)
     new = net.state_dict()

@@ -158,6 +158,11 @@ def test_train_resume_checkpoints(tmp_path):
     assert json.loads((tmp_path / "weights" / "config.json").read_text())["step"] == cfg_exp["step"]
     net2, _ = load_model(tmp_path / "weights" / "seurat.pt")
     assert "optim" not in torch.load(tmp_path / "weights" / "seurat.pt", weights_only=True)
+    # exporting the resumable last.pt ships its weight average too, not the raw weights
+    export_weights(out, tmp_path / "last", which="last.pt")
+    shipped = torch.load(tmp_path / "last" / "seurat.pt", weights_only=True)["model"]
+    assert torch.equal(shipped[k], ck6["ema"]["model"][k]) and not torch.equal(shipped[k], ck6["model"][k])
+    assert "`last.pt`, its weight average" in (tmp_path / "last" / "MODEL_CARD.md").read_text()
 
 
 DDP_SCRIPT = textwrap.dedent("""
@@ -286,16 +291,20 @@ def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
 
 
 def test_resume_a_checkpoint_with_the_old_key_names(tmp_path):
-    """model/checkpoints/varied/last.pt was written before the branches were modules: its
-    weights, optimiser state (matched by parameter position) and average resume."""
-    import shutil
+    """A resumable checkpoint written before the branches were modules (the committed one, its
+    keys renamed as the older code wrote them): its weights, optimiser state (matched by
+    parameter position) and average resume."""
+    from test_network import old_key_names
 
     src = Path(__file__).resolve().parents[1] / "model" / "checkpoints" / "varied" / "last.pt"
     ck = load_checkpoint(src)
+    if "embed_s.0.weight" not in ck["model"]:          # the committed run is newer: store it as the older code did
+        ck = {**ck, "model": old_key_names(ck["model"]),
+              "ema": {**ck["ema"], "model": old_key_names(ck["ema"]["model"])}}
     assert "embed_s.0.weight" in ck["model"]
     out = tmp_path / "run"
     out.mkdir()
-    shutil.copy(src, out / "last.pt")
+    torch.save(ck, out / "last.pt")
     mcfg = ModelConfig.from_dict(ck["config"])
     tc = TrainConfig(**{**ck["train"], "steps": ck["step"] + 1, "val_every": 0, "log_every": 1, "ckpt_every": 1,
                         "threads": 1, "workers": 0, "keep_steps": [], "time_budget_s": 0.0})

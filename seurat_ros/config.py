@@ -60,7 +60,7 @@ class LifterConfig:
                                     "cameras, twice the model time)", dynamic=True)
     #: the model's output minus its output for the same window with every track held at its first
     #: position: where nothing moves there is no depth change, whatever the weights' bias (on the real
-    #: clip pstudio the drift of static points drops ten-fold, docs/real_clips.md)
+    #: clip pstudio the median drift of static points drops 2-3 fold, docs/real_clips.md)
     still_reference: str = _param("auto", "subtract the model's answer for the window held still (nothing moves: no "
                                           "depth change): auto (as the checkpoint was trained), on or off; on costs "
                                           "twice the model time", choices=STILL_REFERENCE_CHOICES, dynamic=True)

@@ -68,11 +68,10 @@ def still_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], gamma: float
     n_it = len(out["q_log_ratio_iters"])
     total = torch.zeros((), device=batch["s_uv"].device)
     for i in range(n_it):
-        lq = out["q_log_ratio_iters"][i]
-        sq, cq = ratio_l1(lq, torch.zeros_like(lq), batch["q_ref"], batch["q_mask"])
-        ls = out["s_log_ratio_iters"][i]
-        ss, cs = ratio_l1(ls, torch.zeros_like(ls), batch["s_ref"], batch["s_mask"])
-        total = total + gamma ** (n_it - 1 - i) * (sq / cq.clamp(min=1) + ss / cs.clamp(min=1))
+        for k in ("q", "s"):
+            lr = out[f"{k}_log_ratio_iters"][i]
+            e, c = ratio_l1(lr, torch.zeros_like(lr), batch[f"{k}_ref"], batch[f"{k}_mask"])
+            total = total + gamma ** (n_it - 1 - i) * e / c.clamp(min=1)
     return total
 
 

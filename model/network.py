@@ -133,14 +133,16 @@ def held_still(uv: torch.Tensor) -> torch.Tensor:
     return uv[:, :, :1].expand_as(uv)
 
 
-def with_still(x: torch.Tensor, still_x: torch.Tensor | None = None) -> torch.Tensor:
-    """Batch rows of the window, then of the window held still (`still_x`, default `x`)."""
-    return torch.cat([x, x if still_x is None else still_x], dim=0)
+def with_still(uv: torch.Tensor, *same: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The batch rows of the window, then those of the window held still: uv (B, ...) held at
+    frame 0 (`held_still`), the `same` tensors (visibility, image sizes) repeated -> 2B rows each."""
+    return (torch.cat([uv, held_still(uv)]), *(torch.cat([x, x]) for x in same))
 
 
-def minus_still(x: torch.Tensor, b: int) -> torch.Tensor:
-    """(2B, ...) -> (B, ...): the window's output minus that of the window held still."""
-    return x[:b] - x[b:]
+def minus_still(lrs: list[torch.Tensor], pos: list[torch.Tensor], b: int) -> tuple[list, list]:
+    """Per-iteration outputs of 2B rows -> B: log ratios of the window minus those of the window
+    held still; positions of the window."""
+    return [x[:b] - x[b:] for x in lrs], [x[:b] for x in pos]
 
 
 def _not_first(w: int, device) -> torch.Tensor:
@@ -284,12 +286,12 @@ class SeuratNet(nn.Module):
         s_uv, s_vis, image_hw = s_uv.float(), s_vis.float(), image_hw.float()
         b = s_uv.shape[0]
         if still:
-            s_uv, s_vis, image_hw = with_still(s_uv, held_still(s_uv)), with_still(s_vis), with_still(image_hw)
+            s_uv, s_vis, image_hw = with_still(s_uv, s_vis, image_hw)
         ps = normalise_positions(s_uv, image_hw)                                 # (B', M, W, 2)
         layer_in, lrs, pos = self.support(ps, s_vis, iters, outputs=outputs, fused=fused)
         kv = [self.query.context(seen) for seen in layer_in]
         if still:
-            lrs, pos = [minus_still(x, b) for x in lrs], [x[:b] for x in pos]
+            lrs, pos = minus_still(lrs, pos, b)
         return SupportCache(kv, image_hw, s_uv.shape[2], iters, bool(fused), lrs, pos, still)
 
     def decode_queries(self, cache: SupportCache, q_uv: torch.Tensor, q_vis: torch.Tensor,
@@ -309,14 +311,14 @@ class SeuratNet(nn.Module):
             raise ValueError("track positions must be finite (fill occluded/unstarted frames first)")
         q_uv, q_vis = q_uv.float(), q_vis.float()
         if cache.still:
-            q_uv, q_vis = with_still(q_uv, held_still(q_uv)), with_still(q_vis)
+            q_uv, q_vis = with_still(q_uv, q_vis)
         pq = normalise_positions(q_uv, cache.image_hw)                           # (B', N, W, 2)
         if n == 0:
             lrs, pos = [q_uv.new_zeros(b, 0, w)] * cache.iters, [pq[:b]] * cache.iters
         else:
             lrs, pos = self.query(pq, q_vis, cache, positions=positions)
             if cache.still:
-                lrs, pos = [minus_still(x, b) for x in lrs], [x[:b] for x in pos]
+                lrs, pos = minus_still(lrs, pos, b)
         out: dict[str, Any] = {"q_log_ratio": lrs[-1], "q_log_ratio_iters": lrs}
         if positions:
             out.update(q_pos_iters=pos, q_uv=denormalise_positions(pos[-1], cache.image_hw[:b]))
@@ -350,12 +352,12 @@ class SeuratNet(nn.Module):
         vis = torch.cat([q_vis, s_vis], dim=1).float()
         hw = image_hw
         if still:
-            uv, vis, hw = with_still(uv, held_still(uv)), with_still(vis), with_still(image_hw)
+            uv, vis, hw = with_still(uv, vis, image_hw)
         p = normalise_positions(uv, hw)
         types = torch.cat([self.type_embed[0].expand(n, -1), self.type_embed[1].expand(m, -1)])  # (N+M, C)
         _, lrs, pos = self.support(p, vis, iters, tokens=False, extra=types[None, :, None, :], fused=fused)
         if still:
-            lrs, pos = [minus_still(x, b) for x in lrs], [x[:b] for x in pos]
+            lrs, pos = minus_still(lrs, pos, b)
         return _outputs([x[:, :n] for x in lrs], [x[:, n:] for x in lrs], [x[:, :n] for x in pos],
                         [x[:, n:] for x in pos], image_hw)
 

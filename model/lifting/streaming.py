@@ -479,30 +479,30 @@ class StreamingLifter:
         for fr in frames:
             p = np.searchsorted(q, fr.known)
             fr.ratio = ratio_at(base[p], lr[p, fr.t - lo])
-            init = self._lookahead(fr, ahead or [], q, lr, base, lo)
-            publish = self._lookahead(fr, ahead or [], q, lr, base, lo, after=True)
-            out += self._emit(fr, *init, *publish)
+            out += self._emit(fr, *self._lookahead(fr, ahead or [], q, lr, base, lo))
         return out
 
     def _lookahead(self, fr: _Frame, ahead: list[_Frame], q: np.ndarray, lr: np.ndarray, base: np.ndarray,
-                   lo: int, after: bool = False) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """The causal fusion's start of the tracks of `fr` without a depth estimate yet: their
-        samples at `fr` and at the window's later frames (already received), carried back by
-        the window's ratios (`seurat_ros.model.lifting.fusion.lookahead_init`); (None, None) if none.
-        after (with the fusion's `publish_ahead`): the same for the tracks that have an estimate,
-        from the later frames only (what their published depth also weighs)."""
-        if self.metric != "causal" or (after and not self.fusion.publish_ahead):
-            return None, None
+                   lo: int) -> tuple[np.ndarray | None, ...]:
+        """The causal fusion's look-ahead at `fr` (`fusion.lookahead_init`): samples at `fr` and at the
+        window's later frames (already received), carried back by the window's ratios. Returns
+        (init, init_var), the start of tracks without an estimate, and, with `publish_ahead`,
+        (ahead, ahead_var), what the published depth of the others also weighs (later frames
+        only); a pair is (None, None) when no track needs it."""
+        none = (None, None, None, None)
+        if self.metric != "causal":
+            return none
         has = self._scaler.has(fr.known)
-        new = np.flatnonzero(has if after else ~has)
-        if new.size == 0:
-            return None, None
+        need = np.ones_like(has) if self.fusion.publish_ahead else ~has      # the columns gathered
+        cols = np.flatnonzero(need)
+        if cols.size == 0:
+            return none
         later = [fr] + [g for g in ahead if g.t > fr.t and g.samples is not None]  # row 0: this frame
-        slots = fr.known[new]
+        slots = fr.known[cols]
         p = np.searchsorted(q, slots)                                    # the window's tracks
-        ratio = np.full((len(later), new.size), np.nan)
-        vis = np.zeros((len(later), new.size), bool)
-        samples = np.full((len(later), new.size), np.nan)
+        ratio = np.full((len(later), cols.size), np.nan)
+        vis = np.zeros((len(later), cols.size), bool)
+        samples = np.full((len(later), cols.size), np.nan)
         for i, g in enumerate(later):
             order = np.argsort(g.known, kind="stable")
             j = np.minimum(np.searchsorted(g.known, slots, sorter=order), g.known.size - 1)
@@ -511,11 +511,18 @@ class StreamingLifter:
             if g.samples is not None:
                 samples[i, hit], vis[i, hit] = g.samples[j], g.out_vis[j]
             ratio[i, hit] = ratio_at(base[p[hit]], lr[p[hit], g.t - lo])
-        init, var = lookahead_init(ratio, vis, samples, 0, len(later), self.fusion, after=after)
-        full_init = np.full(fr.known.size, np.nan)
-        full_var = np.full(fr.known.size, np.inf)
-        full_init[new], full_var[new] = init, var
-        return full_init, full_var
+        out: list[np.ndarray | None] = []
+        for after, which in ((False, ~has[cols]), (True, has[cols] & self.fusion.publish_ahead)):
+            sub = np.flatnonzero(which)                                  # lookahead_init is per column
+            if sub.size == 0:
+                out += [None, None]
+                continue
+            est, var = lookahead_init(ratio[:, sub], vis[:, sub], samples[:, sub], 0, len(later), self.fusion,
+                                      after=after)
+            full_est, full_var = np.full(fr.known.size, np.nan), np.full(fr.known.size, np.inf)
+            full_est[cols[sub]], full_var[cols[sub]] = est, var
+            out += [full_est, full_var]
+        return tuple(out)
 
     def _advance_carry(self, uv: np.ndarray, vis: np.ndarray, present: np.ndarray, q: np.ndarray) -> None:
         """Last visible / known positions of the window's tracks after its first S frames."""

@@ -327,13 +327,13 @@ def static_drift_rows(args: argparse.Namespace) -> dict:
 
     ck = args.checkpoint or str(default_weights())
     rows = {}
-    from seurat_ros.model.network import load_model
-
-    trained_still = bool(load_model(ck)[0].cfg.still_reference)
+    p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations)
+    trained_still = p.still_reference                 # as the checkpoint was trained; the third row flips it
     variants = {"": {}, "_symmetric": {"symmetric": True},
                 "_still_reference_" + ("off" if trained_still else "on"): {"still_reference": not trained_still}}
     for suffix, kw in variants.items():
-        p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations, **kw)
+        if kw:
+            p = WindowPredictor(p.net, device=args.device, iters=DEFAULTS.iterations, **kw)
         fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULTS.support_grid)["ratio"]  # noqa: E731
         rows["seurat_node" + suffix] = synthetic_static_drift(fn, args.static_drift, progress=not args.no_progress)
     return rows

@@ -55,6 +55,8 @@ class DataConfig:
     families: tuple = ()          # camera families the training scenes draw from; () = all
     chain: int = 1                # windows per sample; > 1 adds the loss on their chained ratio (Eq. 9)
     stride: int = 4               # S between the chained windows
+    lk_cache: str = ""            # directory of rendered training scenes (seurat_ros.model.lk_data)
+    p_lk: float = 0.0             # share of scenes whose supports are the lifter's LK grid on their images
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -162,6 +164,8 @@ def reverse_scene(scene: Scene) -> Scene:
     meta = {**scene.meta, "reversed": True}
     if "query_tracked_own" in meta:
         meta["query_tracked_own"] = np.asarray(meta["query_tracked_own"])[::-1].copy()
+    if meta.get("lk_gray") is not None:                   # LK supports (seurat_ros.model.lk_data)
+        meta["lk_gray"] = np.ascontiguousarray(meta["lk_gray"][::-1])
     return dataclasses.replace(
         scene, query=rev(scene.query), query_gt=q_gt, query_first=first,
         query_depth=scene.query_depth[::-1].copy(), query_xyz=scene.query_xyz[::-1].copy(),
@@ -268,6 +272,11 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
     # -- supports ------------------------------------------------------------------------------
     if grid is None:
         grid = draw_grid(cfg, rng)
+    if scene.meta.get("lk_gray") is not None:          # the lifter's LK grid on the scene's images
+        from seurat_ros.model.lk_data import lk_support_part
+
+        out.update(lk_support_part(scene, s, w, grid), image_hw=np.array([scene.height, scene.width], np.float32))
+        return _tensors(out)
     si = choose_supports(s_in, s, scene.height, scene.width, grid)         # (M,)
     svis_all = np.asarray(s_in.vis[:e, si], dtype=bool) & framed(s_in, scene.height, scene.width)[:e, si]
     s_uv = fill_occluded(s_in.uv[:e, si], svis_all)[s:]                         # (W, M, 2)
@@ -287,6 +296,10 @@ def make_window(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
         s_gt_uv=np.nan_to_num(s_gt).transpose(1, 0, 2), s_occ=s_occ.T,
         image_hw=np.array([scene.height, scene.width], dtype=np.float32),
     )
+    return _tensors(out)
+
+
+def _tensors(out: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     res = {}
     for k, v in out.items():
         v = np.ascontiguousarray(v)
@@ -347,20 +360,26 @@ def make_chain(scene: Scene, s: int, cfg: DataConfig, rng: np.random.Generator,
 
 def scene_factory(cfg: DataConfig, oracle: bool = False) -> Callable[[int], Scene]:
     """seed -> tracks-only synthetic scene (the synthetic world's fast path)."""
-    from seurat_ros.model.synth import SceneConfig, TrackerNoise, make_scene
+    from seurat_ros.model.synth import make_scene
 
-    kw = dict(render=False, num_frames=cfg.num_frames, num_queries=cfg.scene_queries, families=tuple(cfg.families))
-    if cfg.world == "varied":
-        sc = SceneConfig.varied(**kw, **({"tracker_noise": TrackerNoise.oracle()} if oracle else {}))
-    elif cfg.world == "room":
-        sc = SceneConfig(**kw, tracker_noise=TrackerNoise.oracle() if oracle else TrackerNoise())
-    else:
-        raise ValueError(f"unknown training world {cfg.world!r} (varied | room)")
+    sc = scene_config(cfg, oracle)
 
     def make(seed: int) -> Scene:
         return make_scene(int(seed), sc)
 
     return make
+
+
+def scene_config(cfg: DataConfig, oracle: bool = False):
+    """The SceneConfig (tracks only) of the training world `cfg.world`."""
+    from seurat_ros.model.synth import SceneConfig, TrackerNoise
+
+    kw = dict(render=False, num_frames=cfg.num_frames, num_queries=cfg.scene_queries, families=tuple(cfg.families))
+    if cfg.world == "varied":
+        return SceneConfig.varied(**kw, **({"tracker_noise": TrackerNoise.oracle()} if oracle else {}))
+    if cfg.world == "room":
+        return SceneConfig(**kw, tracker_noise=TrackerNoise.oracle() if oracle else TrackerNoise())
+    raise ValueError(f"unknown training world {cfg.world!r} (varied | room)")
 
 
 def split_seeds(split: str, n: int) -> np.ndarray:
@@ -386,6 +405,13 @@ class WindowStream(torch.utils.data.IterableDataset):
         self.cfg, self.seeds, self.make = cfg, np.asarray(seeds), make
         self.rng_seed, self.rank, self.world = int(rng_seed), int(rank), int(world)
         self.batch = max(1, int(batch))
+        self.lk = None
+        if cfg.p_lk > 0:                                   # LK supports on cached images (lk_data)
+            from seurat_ros.model.lk_data import LKCache
+
+            if cfg.world != "varied":
+                raise ValueError("LK-support windows (p_lk > 0) need the varied world")
+            self.lk = LKCache.open(cfg.lk_cache, cfg.num_frames, cfg.families)
 
     def __iter__(self) -> Iterator[dict[str, torch.Tensor]]:
         info = torch.utils.data.get_worker_info()
@@ -398,8 +424,16 @@ class WindowStream(torch.utils.data.IterableDataset):
         order = rng.permutation(len(seeds))
         pos = 0
 
+        lk_seeds = self.lk.seeds() if self.lk is not None else None
+
         def next_scene() -> Scene:
             nonlocal pos, order
+            if lk_seeds is not None and rng.random() < self.cfg.p_lk:
+                from seurat_ros.model.lk_data import lk_scene
+
+                sc = lk_scene(self.lk, int(rng.choice(lk_seeds)), self.make, scene_config(self.cfg))
+                if sc.num_frames >= self.cfg.span():
+                    return sc
             while True:
                 if pos >= len(order):
                     order, pos = rng.permutation(len(seeds)), 0

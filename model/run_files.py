@@ -70,6 +70,11 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
+def trained_families(path: Path) -> tuple[str, ...]:
+    """The camera families a checkpoint was trained on (its data config; () = every family)."""
+    return tuple(load_checkpoint(Path(path)).get("data", {}).get("families", ()) or ())
+
+
 def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig) -> None:
     """Load the weights of checkpoint `path` (a run's best/last/step file or exported weights)
     into `model`; ValueError when its architecture differs from `mcfg` (iterations and

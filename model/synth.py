@@ -419,6 +419,30 @@ def make_scene(seed: int, cfg: SceneConfig | None = None) -> Scene:
     return scene
 
 
+def scene_world(seed: int, cfg: SceneConfig) -> World:
+    """The world (geometry and motion) of `make_scene(seed, cfg)`: it is drawn first, from its
+    own stream, so it is the same whatever is rendered."""
+    validate_config(cfg)
+    return build_world(seed, cfg, _rngs(seed)["geometry"])[0]
+
+
+def scene_images(seed: int, cfg: SceneConfig, progress: bool = False) -> np.ndarray:
+    """(T, H, W, 3) uint8: the images `make_scene(seed, cfg)` renders, without its depth maps."""
+    from seurat_ros.model.synth_render import render_images
+
+    return render_images(scene_world(seed, cfg), _rngs(seed)["texture"], progress)[0]
+
+
+def surface_tracks(world: World, frame: int, uv: np.ndarray, both_ways: bool = False) -> TrueTracks:
+    """Ground truth of the surface points seen at pixels uv (M, 2) at `frame` (the nearest
+    surface along each pixel's ray), over all frames; each track starts at `frame` (with
+    `both_ways`, at its first visible frame, which may come before)."""
+    uv = np.asarray(uv, np.float64).reshape(-1, 2)
+    seed_frame = np.full(uv.shape[0], int(frame), np.int64)
+    _, obj, q = first_hit(world, seed_frame, pixel_rays(world, uv[None], frame=int(frame))[0])
+    return _true_tracks(world, obj, q, seed_frame, first_visible=both_ways)
+
+
 # ----------------------------------------------------------------------------------- bench
 def bench(n: int = 20, render_n: int = 2) -> dict:
     """Median CPU (process) time and wall time of the tracks-only and render paths."""

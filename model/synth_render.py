@@ -153,6 +153,12 @@ def mono_depth(depth: np.ndarray, rng: np.random.Generator, strength: float) -> 
 def render_scene(world: World, tex_rng: np.random.Generator, mono_rng: np.random.Generator,
                  mono_strength: float, progress: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Images (T, H, W, 3) uint8, true depth (T, H, W) float32 and mono depth (T, H, W) float32."""
+    images, depth = render_images(world, tex_rng, progress)
+    return images, depth, mono_depth(depth, mono_rng, mono_strength)
+
+
+def render_images(world: World, tex_rng: np.random.Generator, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Images (T, H, W, 3) uint8 and true depth (T, H, W) float32 (no mono depth)."""
     T, H, W = world.num_frames, world.height, world.width
     tex = _texture_bank(tex_rng, world.num_objects + 6)
     images = np.empty((T, H, W, 3), dtype=np.uint8)
@@ -163,4 +169,4 @@ def render_scene(world: World, tex_rng: np.random.Generator, mono_rng: np.random
         frames = tqdm(frames, desc="render", unit="frame", leave=False)
     for t in frames:
         images[t], depth[t] = render_frame(world, t, tex)
-    return images, depth, mono_depth(depth, mono_rng, mono_strength)
+    return images, depth

@@ -142,3 +142,47 @@ def format_tables(results: Mapping) -> str:
                  f"{fam.replace(GROUP_PREFIX, 'group ')}" if fam.startswith(GROUP_PREFIX) else f"family {fam}")
         blocks.append(format_table(summary_rows(results, fam), f"== {label} ({n} scenes) =="))
     return "\n\n".join(blocks)
+
+
+# ----------------------------------------------------------------------------------------------
+# leave-family-out study
+
+#: a held-out family passes when its score is at least this fraction of the in-family one (issue 11)
+HELD_OUT_TARGET = 0.85
+
+
+def held_out_rows(results: Mapping, out_row: str, in_row: str, held_out: Sequence[str],
+                  scaling: str = "per_trajectory", key: str = "apd") -> list[dict]:
+    """The leave-family-out comparison of two rows trained alike but for the families `held_out`
+    (`out_row` never saw them, `in_row` did): one row per family present in both, with the two
+    scores side by side (`key` under `scaling`, per-trajectory APD by default), their ratio and
+    whether the family was held out; then the mean over the families that both were trained on
+    ("trained in by both": the two runs' in-family parity)."""
+    rows, shared = [], []
+    fams = [f for f in families_of(results) if f != "all" and not f.startswith(GROUP_PREFIX)]
+    for fam in fams:
+        a = results.get(in_row, {}).get(fam, {}).get(scaling, {}).get(key)
+        b = results.get(out_row, {}).get(fam, {}).get(scaling, {}).get(key)
+        if a is None or b is None:
+            continue
+        row = {"family": fam, "held_out": fam in held_out, "in_family": float(a), "held_out_score": float(b),
+               "ratio": float(b / a) if a > 0 else float("nan")}
+        (rows if row["held_out"] else shared).append(row)
+    if shared:
+        a = float(np.mean([r["in_family"] for r in shared]))
+        b = float(np.mean([r["held_out_score"] for r in shared]))
+        rows.append({"family": "trained in by both", "held_out": False, "in_family": a, "held_out_score": b,
+                     "ratio": b / a if a > 0 else float("nan")})
+    return rows
+
+
+def format_held_out(rows: Sequence[Mapping], out_row: str, in_row: str, held_out: Sequence[str]) -> str:
+    """The leave-family-out table (per-trajectory APD in %)."""
+    lines = [f"== leave-family-out: {out_row} (trained without {', '.join(held_out)}) against {in_row} "
+             f"(trained on every family); per-trajectory APD, target ratio >= {HELD_OUT_TARGET} ==",
+             f"{'family':<20}{'held out':>9}{in_row[:14]:>15}{out_row[:14]:>15}{'ratio':>8}"]
+    for r in rows:
+        mark = "yes" if r["held_out"] else ""
+        lines.append(f"{r['family']:<20}{mark:>9}{100 * r['in_family']:>15.1f}{100 * r['held_out_score']:>15.1f}"
+                     f"{r['ratio']:>8.2f}")
+    return "\n".join(lines)

@@ -338,3 +338,34 @@ def test_bench_extra_model_rows(tmp_path, capsys):
     assert main(["bench", "--extra", f"x={tmp_path / 'missing.pt'}", "--method", "x"]) == 1
     assert main(["bench", "--extra", f"x={ck},precision=fp8", "--method", "x"]) == 1
     assert "precision" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_held_out_study_reads_the_families_from_the_checkpoint(tmp_path, capsys):
+    """`--held-out OUT=IN`: the families OUT's checkpoint was not trained on are held out, and
+    the two rows are tabulated side by side per family (the leave-family-out study)."""
+    import torch
+    from ros_helpers import tiny_checkpoint
+
+    ck_in = tiny_checkpoint(tmp_path / "in.pt")
+    ck_out = tmp_path / "out.pt"
+    doc = torch.load(ck_in, weights_only=True)
+    from seurat_ros.model.synth import CAMERA_FAMILIES
+
+    doc["data"] = {"families": [f for f in CAMERA_FAMILIES if f != "studio"]}
+    torch.save(doc, ck_out)
+    js = tmp_path / "b.json"
+    args = ["bench", "--scenes", "1", "--family", "static", "--family", "studio", "--frames", "6", "--depth", "mono",
+            "--method", "a", "--method", "x", "--extra", f"a={ck_in}", "--extra", f"x={ck_out}",
+            "--json", str(js), "--png", "", "--no-progress"]
+    assert main(args + ["--held-out", "x=a"]) == 0, capsys.readouterr().err
+    out = capsys.readouterr().out
+    assert "leave-family-out: x (trained without studio) against a" in out
+    held = json.loads(js.read_text())["held_out"]["x"]
+    assert held["families"] == ["studio"] and held["in_family_row"] == "a"
+    assert [(r["family"], r["held_out"]) for r in held["rows"]] == [("studio", True), ("trained in by both", False)]
+    # the IN row trained on every family cannot be the held-out one; rows must be benched
+    assert main(args + ["--held-out", "a=x"]) == 1
+    assert "trained on every family" in capsys.readouterr().err
+    assert main(args + ["--held-out", "x=nope"]) == 1
+    assert "not benched" in capsys.readouterr().err

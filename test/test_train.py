@@ -332,7 +332,7 @@ def test_the_gpu_script_passes_options_seurat_train_knows():
     text = (Path(__file__).resolve().parents[1] / "model" / "train_gpu.sh").read_text()
     assert subprocess.run(["bash", "-n", "-c", text]).returncode == 0
     first = text.split("seurat_ros.cli train ", 1)[1].split('"$@"', 1)[0].replace("\\\n", " ")
-    subst = {'"$RUN"': "runs/gpu", '"${resume[@]}"': "", '"$WORKERS"': "2", '"$BATCH"': "16", '"$MINUTES"': "120"}
+    subst = {'"$RUN/lk_cache"': "runs/gpu/lk_cache", '"$RUN"': "runs/gpu", '"${resume[@]}"': "", '"$WORKERS"': "2", '"$BATCH"': "16", '"$MINUTES"': "120"}
     for k, v in subst.items():
         first = first.replace(k, v)
     assert "$" not in first, first
@@ -340,4 +340,8 @@ def test_the_gpu_script_passes_options_seurat_train_knows():
     train_cmd.add_arguments(p)
     args = p.parse_args(shlex.split(first))
     assert (args.device, args.bf16, args.chain, args.still_weight) == ("cuda", True, 3, 1.0)
+    assert (args.lk_cache, args.lk_fraction) == ("runs/gpu/lk_cache", 0.25)
+    # the LK image cache it trains on is rendered first, for the run's frames
+    lk = text.split("seurat_ros.model.lk_data ", 1)[1].split("\n", 1)[0]
+    assert '--out "$RUN/lk_cache"' in lk and f"--frames {args.frames}" in lk
     assert re.search(r"--export \"\$RUN/export\"", text)

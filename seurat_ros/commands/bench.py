@@ -48,6 +48,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window, "
                         "still_reference=0|1: the held-still reference off/on) "
                         "(repeatable)")
+    p.add_argument("--held-out", action="append", default=[], metavar="OUT=IN",
+                   help="leave-family-out study: compare --extra row OUT, whose checkpoint was trained without some "
+                        "families (seurat train --exclude-family), with row IN, trained alike on every family, on "
+                        "each family side by side (repeatable)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="device of the model (default cpu)")
     p.add_argument("--json", default="out/bench.json", metavar="FILE", help="results as JSON (default %(default)s)")
     p.add_argument("--png", default="out/bench.png", metavar="FILE", help="bar chart (default %(default)s)")
@@ -279,6 +283,10 @@ def run(args: argparse.Namespace) -> int:
     plan = bench_scene_list(args.scenes, fams)
     t0 = time.perf_counter()
     methods = with_depth_kinds(methods, args.depth)
+    pairs = held_out_pairs(args)
+    missing = [n for o, i, _ in pairs for n in (o, i) if n not in methods]
+    if missing:
+        raise SeuratError(f"--held-out: row {missing[0]!r} is not benched (add it with --method / --extra)")
     results = B.run_bench(iter_scenes(plan, args.frames, args.oracle_tracker), methods, total=len(plan),
                           progress=not args.no_progress, groups=getattr(_synth(), "FAMILY_GROUPS", None))
     seconds = time.perf_counter() - t0
@@ -301,6 +309,16 @@ def run(args: argparse.Namespace) -> int:
         plot_bar_chart(args.png, B.summary_rows(results, "all"), cols, title=f"seurat bench ({len(plan)} scenes, {tracker})",
                        higher_is_better={c[0]: c[3] for c in B.COLUMNS})
         print(f"wrote {args.png}")
+    for out_row, in_row, fams_out in pairs:
+        rows = B.held_out_rows(results, out_row, in_row, fams_out)
+        print("\n" + B.format_held_out(rows, out_row, in_row, fams_out))
+        if args.json:
+            import json
+
+            doc = json.loads(Path(args.json).read_text())
+            doc.setdefault("held_out", {})[out_row] = {"in_family_row": in_row, "families": list(fams_out),
+                                                      "rows": rows}
+            write_json(args.json, doc)
     if args.static_drift > 0:
         drift = static_drift_rows(args)
         print("\n== static drift: static points of static-camera test scenes (node configuration) ==")
@@ -313,6 +331,24 @@ def run(args: argparse.Namespace) -> int:
             doc["static_drift"] = {n: vars(d) for n, d in drift.items()}
             write_json(args.json, doc)
     return 0
+
+
+def held_out_pairs(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, ...]]]:
+    """(OUT row, IN row, families OUT's checkpoint was not trained on) of every --held-out."""
+    from seurat_ros.model.run_files import trained_families
+
+    extra = parse_extra(args.extra)
+    out = []
+    for spec in args.held_out:
+        o, sep, i = spec.partition("=")
+        if not sep or o not in extra or not i:
+            raise SeuratError(f"--held-out {spec!r}: expected OUT=IN with OUT an --extra row")
+        trained = trained_families(extra[o]["checkpoint"])
+        held = tuple(f for f in _synth().CAMERA_FAMILIES if trained and f not in trained)
+        if not held:
+            raise SeuratError(f"--held-out {spec!r}: {extra[o]['checkpoint']} was trained on every family")
+        out.append((o, i, held))
+    return out
 
 
 def static_drift_rows(args: argparse.Namespace) -> dict:

@@ -61,6 +61,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--still-weight", type=float, default=0.0,
                    help="weight of the held-still loss: each step also runs one of its windows with every track held "
                         "at its first position (nothing moves, the target is no depth change; +1/chain of the cost)")
+    p.add_argument("--lk-cache", metavar="DIR", default="",
+                   help="rendered training scenes (python -m seurat_ros.model.lk_data --out DIR): with --lk-fraction, "
+                        "their windows take the lifter's own Lucas-Kanade supporting grid on the images")
+    p.add_argument("--lk-fraction", type=float, default=0.0,
+                   help="share of training scenes drawn from --lk-cache with LK supports (default 0)")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=1e-5)
     p.add_argument("--warmup", type=int, default=1000)
@@ -145,6 +150,8 @@ def run(args) -> int:
         raise SeuratError(f"--ema must be in [0, 1), got {args.ema}")
     if args.still_weight < 0 or args.chain_weight < 0:
         raise SeuratError("--still-weight and --chain-weight must be non-negative")
+    if not 0.0 <= args.lk_fraction <= 1.0 or (args.lk_fraction > 0) != bool(args.lk_cache):
+        raise SeuratError("--lk-fraction (in [0, 1]) and --lk-cache go together")
     if not 0.0 <= args.reverse_prob <= 1.0:
         raise SeuratError(f"--reverse-prob must be in [0, 1], got {args.reverse_prob}")
     if not (args.lr > 0 and args.clip > 0 and args.weight_decay >= 0 and args.warmup >= 0):
@@ -172,7 +179,8 @@ def run(args) -> int:
         raise SeuratError(f"--chain {args.chain} needs --stride in 1..W-1 and W + (chain-1) x stride <= --frames")
     dcfg = DataConfig(window=window, num_frames=args.frames, num_queries=args.queries, grid=args.grid,
                       grid_max=max(0, args.grid_max), p_reverse=args.reverse_prob, world=args.world,
-                      families=families, chain=args.chain, stride=args.stride)
+                      families=families, chain=args.chain, stride=args.stride, lk_cache=args.lk_cache,
+                      p_lk=args.lk_fraction)
     tcfg = TrainConfig(steps=args.steps, batch=args.batch, lr=args.lr, weight_decay=args.weight_decay,
                        warmup=args.warmup, clip=args.clip, bf16=args.bf16, seed=args.seed,
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,

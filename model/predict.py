@@ -24,15 +24,26 @@ from seurat_ros.model.lifting.streaming import FrameInput, StreamingLifter
 SEURAT_WEIGHTS = SOURCE_WEIGHTS
 
 
-def scene_frames(scene: Scene, with_depth: bool = True, with_support: bool = True) -> Iterator[FrameInput]:
-    """The scene's frames as the lifter receives them from a contract bag."""
+def scene_frames(scene: Scene, with_depth: bool = True, with_support: bool = True,
+                 lk_tracker=None) -> Iterator[FrameInput]:
+    """The scene's frames as the lifter receives them from a contract bag (with `lk_tracker`, a
+    `seurat_ros.lk_support.LKSupportTracker`: the supporting tracks are its grid on the scene's
+    images, as the pipeline makes them from /image when no /support_tracks is published)."""
     if with_depth and scene.mono_depth is None:
         raise ValueError("metric prediction needs scene.mono_depth (render the scene with mono depth)")
+    if lk_tracker is not None and scene.images is None:
+        raise ValueError("LK supports need the scene's images (render the scene)")
     stamps = scene.frame_stamps()
     h, w = int(scene.height), int(scene.width)
     for t in range(scene.num_frames):
         ids, uv, vis = frame_tracks(scene.query, t, h, w)
-        s = frame_tracks(scene.support, t, h, w) if with_support else (None, None, None)
+        if lk_tracker is not None:
+            from seurat_ros.lk_support import to_gray
+
+            f = lk_tracker.step(to_gray(scene.images[t]))
+            s = (f.ids, f.uv, f.vis)
+        else:
+            s = frame_tracks(scene.support, t, h, w) if with_support else (None, None, None)
         depth = np.asarray(scene.mono_depth[t], dtype=np.float32) if with_depth else None
         yield FrameInput(int(stamps[t]), np.asarray(scene.K, dtype=np.float64), h, w, ids, uv, vis,
                          s[0], s[1], s[2], depth)
@@ -40,9 +51,12 @@ def scene_frames(scene: Scene, with_depth: bool = True, with_support: bool = Tru
 
 def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride,
                   metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, max_missing: int | None = None,
-                  with_support: bool = True, fusion: FusionParams | None = None) -> dict[str, np.ndarray]:
+                  with_support: bool = True, fusion: FusionParams | None = None,
+                  supports: str = "scene") -> dict[str, np.ndarray]:
     """Run the streaming lifter over `scene`.
 
+    supports: "scene" (the scene's supporting tracks, a contract bag's /support_tracks) or "lk"
+    (the pipeline's own Lucas-Kanade grid on the scene's images, as from /image).
     window / stride: the sliding windows (window <= 0: the whole sequence in one window).
     metric: "offline" (Eq. 10 on whole visible runs), "causal" (what the live node does) or
     "none". max_missing: frames a track may be missing before it is ended (default: never
@@ -61,7 +75,14 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.win
     lifter = StreamingLifter(predictor, window=window, stride=stride, grid=grid, metric=metric,
                              max_missing=max_missing, fusion=fusion)
     outs = []
-    for f in scene_frames(scene, with_depth=metric != "none", with_support=with_support):
+    if supports not in ("scene", "lk"):
+        raise ValueError(f"supports must be 'scene' or 'lk', got {supports!r}")
+    lk = None
+    if supports == "lk":
+        from seurat_ros.lk_support import LKSupportTracker
+
+        lk = LKSupportTracker(grid, window, stride)
+    for f in scene_frames(scene, with_depth=metric != "none", with_support=with_support, lk_tracker=lk):
         outs += lifter.push(f)
     outs += lifter.flush()
     if len(outs) != t_all:
@@ -120,7 +141,7 @@ _PREDICTORS: dict[tuple, Predictor] = {}
 def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride, device: str = "cpu",
                 metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
-                still_reference: bool | None = None):
+                still_reference: bool | None = None, supports: str = "scene"):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
@@ -141,7 +162,8 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                     checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
                     still_reference=still))
             cache["p"] = _PREDICTORS[key]
-        return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid)["depth"]
+        return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,
+                             supports=supports)["depth"]
 
     return method
 
@@ -175,12 +197,16 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
             register_method(name, make_method(w, device=device, metric=metric, grid=NODE_GRID, iters=NODE_ITERATIONS,
                                               precision="auto"))
             names.append(name)
+        # what a user who publishes /image and no /support_tracks gets: the pipeline's LK grid
+        register_method("seurat_node_lk", make_method(w, device=device, metric="causal", grid=NODE_GRID,
+                                                      iters=NODE_ITERATIONS, precision="auto", supports="lk"))
+        names.append("seurat_node_lk")
     for name, spec in (extra or {}).items():
         spec = dict(spec)
         ckpt = spec.pop("checkpoint", None)
         if ckpt is None or not Path(ckpt).is_file():
             raise ValueError(f"method {name!r}: checkpoint {ckpt!r} not found")
-        unknown = set(spec) - {"window", "stride", "metric", "grid", *PREDICTOR_OPTIONS}
+        unknown = set(spec) - {"window", "stride", "metric", "grid", "supports", *PREDICTOR_OPTIONS}
         if unknown:
             raise ValueError(f"method {name!r}: unknown options {sorted(unknown)}")
         register_method(name, make_method(ckpt, device=device, **spec))

@@ -352,7 +352,7 @@ def model(tmp_path_factory):
 def _lifter(predictor, **kw):
     from seurat_ros.model.lifting.streaming import StreamingLifter
 
-    return StreamingLifter(predictor, window=8, stride=4, grid=24, metric=kw.pop("metric", "causal"), **kw)
+    return StreamingLifter(predictor, window=8, stride=4, grid=kw.pop("grid", 24), metric=kw.pop("metric", "causal"), **kw)
 
 
 class _Collect:
@@ -586,3 +586,27 @@ def test_sync_optional_topic_that_resumes_after_a_long_gap_is_used_again():
     assert [r.stamp for r in released] == list(range(40))
     with_depth = {r.stamp for r in released if "depth" in r.parts}
     assert set(range(1, 10)) <= with_depth and set(range(23, 40)) <= with_depth
+
+
+def test_bench_lk_supports_equal_the_pipeline_on_image(model):
+    """`predict_scene(supports="lk")` (the bench's seurat_node_lk row) gives what the pipeline
+    publishes when a bag has /image and no /support_tracks (it tracks its own LK grid)."""
+    from seurat_ros.model.predict import predict_scene
+
+    scene = model["scene"]
+    col = _Collect()
+    pipe = LifterPipeline(_lifter(model["predictor"], grid=16), PipelineConfig(blocking=True, inline=True, support_grid=16),
+                          col, _quiet)
+    for t in range(scene.num_frames):
+        for topic, msg in rh.scene_frame_messages(F, scene, t, support=False, image=True):
+            pipe.on_message(topic, msg)
+    pipe.close()
+    assert pipe.stats().support_source == "image"
+    got = predict_scene(scene, model["predictor"], metric="causal", grid=16, supports="lk")
+    col_of = {int(i): j for j, i in enumerate(scene.query.ids.tolist())}
+    for t, o in enumerate(col.outs):
+        c = [col_of[int(i)] for i in o.ids]
+        np.testing.assert_allclose(got["ratio"][t, c], o.ratio, rtol=1e-6)
+        np.testing.assert_allclose(got["depth"][t, c], o.xyz[:, 2], rtol=1e-5)
+    scene_sup = predict_scene(scene, model["predictor"], metric="causal", grid=16)
+    assert not np.allclose(np.nan_to_num(scene_sup["ratio"]), np.nan_to_num(got["ratio"]))

@@ -46,7 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "seurat_causal=model/weights/seurat.pt,metric=causal, "
                         "seurat_bf16=model/weights/seurat.pt,precision=bf16_weights (precision fp32 | bf16 | "
                         "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window, "
-                        "still_reference=0|1: the held-still reference off/on) "
+                        "still_reference=0|1: the held-still reference off/on, supports=lk: the supporting grid "
+                        "tracked by Lucas-Kanade on the images, as the node does from /image) "
                         "(repeatable)")
     p.add_argument("--held-out", action="append", default=[], metavar="OUT=IN",
                    help="leave-family-out study: compare --extra row OUT, whose checkpoint was trained without some "
@@ -68,7 +69,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 #: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
-EXTRA_KEYS = ("window", "stride", "grid", "metric", "precision", "iters", "symmetric", "still_reference")
+EXTRA_KEYS = ("window", "stride", "grid", "metric", "precision", "iters", "symmetric", "still_reference", "supports")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:
@@ -87,7 +88,7 @@ def parse_extra(specs: list[str]) -> dict[str, dict]:
             if not eq or k not in EXTRA_KEYS:
                 raise SeuratError(f"--extra {spec!r}: unknown option {kv!r} ({', '.join(EXTRA_KEYS)})")
             try:
-                entry[k] = v if k in ("metric", "precision") else int(v)
+                entry[k] = v if k in ("metric", "precision", "supports") else int(v)
             except ValueError:
                 raise SeuratError(f"--extra {spec!r}: {k} must be an integer") from None
         out[name] = entry

@@ -20,7 +20,14 @@ from seurat_ros.model.lifting.fusion import (
     lookahead_init,
 )
 
-MONO = FusionParams(ratio_noise=4e-5, ratio_noise_occluded=7e-4, depth_noise=8e-3, flicker=3.6e-3,
+def scalar_filter(**kw) -> FusionParams:
+    """The scalar filter these tests were written for: no publish-ahead, no adaptive noise, the
+    published level at rate 0.1, whatever the shipped defaults are (`kw` override)."""
+    return FusionParams(**{"publish_ahead": False, "adaptive": False, "depth_noise_z2": 4.2e-6, "smoothing": 0.1,
+                           **kw})
+
+
+MONO = scalar_filter(ratio_noise=4e-5, ratio_noise_occluded=7e-4, depth_noise=8e-3, flicker=3.6e-3,
                     common_drift=2.5e-5, smoothing=1.0)
 
 
@@ -65,7 +72,7 @@ def test_fusion_beats_the_source_and_removes_the_frame_flicker():
 
 def test_depth_camera_kind_fused_is_smoother_and_not_worse():
     d, r, vis, src = world(seed=1, flicker=0.0, noise=0.01, ratio_noise=0.003)
-    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=1e-4, flicker=0.0)
+    p = scalar_filter(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=1e-4, flicker=0.0)
     z = fuse_tracks(r, vis, src, p)
     e_src, e_fu = np.abs(log_err(src, d)), np.abs(log_err(z, d))
     assert np.mean(e_fu[5:]) <= np.mean(e_src[5:])
@@ -75,7 +82,7 @@ def test_depth_camera_kind_fused_is_smoother_and_not_worse():
 
 def test_publish_ahead_weighs_the_later_samples_and_keeps_the_state_causal():
     d, r, vis, src = world(seed=3, flicker=0.0, noise=0.05, ratio_noise=0.0)
-    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=0.05 ** 2, flicker=0.0, smoothing=1.0)
+    p = scalar_filter(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=0.05 ** 2, flicker=0.0, smoothing=1.0)
     plain = fuse_tracks(r, vis, src, p, window=8, stride=4)
     ahead = fuse_tracks(r, vis, src, replace(p, publish_ahead=True), window=8, stride=4)
     e_plain, e_ahead = np.abs(log_err(plain, d)), np.abs(log_err(ahead, d))
@@ -97,7 +104,7 @@ def test_publish_ahead_weighs_the_later_samples_and_keeps_the_state_causal():
 
 
 def test_adaptive_ratio_noise_follows_how_good_the_ratios_are():
-    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=0.01 ** 2, depth_noise_z2=0.0,
+    p = scalar_filter(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=0.01 ** 2, depth_noise_z2=0.0,
                      flicker=0.0, smoothing=1.0)
     pa = replace(p, adaptive=True)
 
@@ -196,7 +203,7 @@ def test_depth_noise_vs_depth_recovers_a_camera_like_model():
     c0, c1, _ = depth_noise_vs_depth(rng.normal(0.0, 0.1, d.size), d)   # no depth dependence
     assert c0 == pytest.approx(0.01, rel=0.1) and c1 * 400 < 0.1 * c0
     # the fusion weighs far samples less: a far track follows the ratios more than a near one
-    p = FusionParams(ratio_noise=1e-5, ratio_noise_occluded=1e-5, depth_noise=1e-5, depth_noise_z2=1e-5, flicker=0.0)
+    p = scalar_filter(ratio_noise=1e-5, ratio_noise_occluded=1e-5, depth_noise=1e-5, depth_noise_z2=1e-5, flicker=0.0)
     fu = CausalFusion(p)
     fu.ensure(2)
     for _ in range(30):  # to the steady state

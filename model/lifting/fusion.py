@@ -77,20 +77,20 @@ class FusionParams:
     """Noise levels of the fusion (variances in log depth, per frame)."""
 
     # defaults: the fitted "mono" preset (model/weights/fusion.json), rounded
-    ratio_noise: float = 3.7e-5          # q: one frame's log-ratio increment error, visible track
-    ratio_noise_occluded: float = 6.7e-4  # q while the track is occluded
-    depth_noise: float = 7.8e-3          # R: a sample's log error (after the global scale) ...
-    depth_noise_z2: float = 4.2e-6       # ... grows by this x (depth in m)^2 (a depth camera's noise ~ z^2)
+    ratio_noise: float = 3.2e-5          # q: one frame's log-ratio increment error, visible track
+    ratio_noise_occluded: float = 6.0e-4  # q while the track is occluded
+    depth_noise: float = 6.5e-3          # R: a sample's log error (after the global scale) ...
+    depth_noise_z2: float = 1.0e-6       # ... grows by this x (depth in m)^2 (a depth camera's noise ~ z^2)
     depth_bias: float = 0.0              # variance of a slowly varying part of the source's error (0: none)
     depth_bias_corr: float = 0.0         # its correlation from one frame to the next
     flicker: float = 3.7e-3              # variance of the frame's global log scale (0: none)
-    common_drift: float = 2.5e-5         # per-frame variance of the slow common offset
+    common_drift: float = 1.6e-5         # per-frame variance of the slow common offset
     lookahead: bool = True               # every track starts from the look-ahead (False: only those
                                          # without a valid sample at their first frame)
-    smoothing: float = 0.1               # a in (0, 1]: the published level follows the filter's at rate a
-    publish_ahead: bool = False          # the published level also weighs the samples already received
+    smoothing: float = 0.01              # a in (0, 1]: the published level follows the filter's at rate a
+    publish_ahead: bool = True           # the published level also weighs the samples already received
                                          # after the frame (carried back by the ratios; the state stays causal)
-    adaptive: bool = False               # scale the ratio noise by how the stream's innovations fit it
+    adaptive: bool = True                # scale the ratio noise by how the stream's innovations fit it
     huber: float = 2.5                   # outlier gate, in standard deviations of the innovation
     min_tracks: int = 8                  # tracks needed to estimate a frame's global scale
 
@@ -557,7 +557,7 @@ def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
 
 def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = DEFAULTS.window,
                        stride: int = DEFAULTS.stride,
-                       smoothing=(1.0, 0.5, 0.25, 0.1), ratio_scale=(1.0, 2.0, 4.0),
+                       smoothing=(1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01), ratio_scale=(1.0, 2.0, 4.0),
                        lookahead=(True, False), publish_ahead=(False, True), adaptive: bool = True,
                        depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
     """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:

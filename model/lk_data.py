@@ -81,11 +81,11 @@ class LKCache:
         return gray
 
 
-def scene_config(num_frames: int, families: tuple | list = (), render: bool = False):
-    """The varied world's SceneConfig of training scenes (`seurat_ros.model.data.scene_factory`)."""
-    from seurat_ros.model.synth import SceneConfig
+def scene_config(num_frames: int, families: tuple | list = ()):
+    """The SceneConfig of the varied world's training scenes (`seurat_ros.model.data.scene_config`)."""
+    from seurat_ros.model.data import DataConfig, scene_config as training_scene_config
 
-    return SceneConfig.varied(render=render, num_frames=int(num_frames), families=tuple(families or ()))
+    return training_scene_config(DataConfig(num_frames=int(num_frames), families=tuple(families or ())))
 
 
 def _render_one(job: tuple) -> None:

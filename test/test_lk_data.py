@@ -1,6 +1,8 @@
 """Training windows with the lifter's own Lucas-Kanade supports (`seurat_ros.model.lk_data`)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -32,7 +34,7 @@ def test_cache_holds_the_scene_images_and_checks_its_config(cache, tmp_path):
     from seurat_ros.model.synth import make_scene
 
     assert cache.seeds().tolist() == [5, 6]
-    rgb = make_scene(5, L.scene_config(FRAMES, render=True)).images
+    rgb = make_scene(5, dataclasses.replace(L.scene_config(FRAMES), render=True)).images
     np.testing.assert_array_equal(cache.load(5), np.stack([cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in rgb]))
     with pytest.raises(ValueError, match="needs"):
         L.LKCache.open(cache.root, FRAMES + 1)

@@ -168,6 +168,14 @@ def _world_line(d: dict[str, Any]) -> str:
     return "256x256, 30 Hz, one tracker-noise setting"
 
 
+def _lk_line(d: dict[str, Any]) -> str:
+    """The share of scenes with Lucas-Kanade supports, for the model card ("" when none)."""
+    if not d.get("p_lk"):
+        return ""
+    return (f"; for {100 * float(d['p_lk']):.0f} % of the scenes, instead, the lifter's own Lucas-Kanade grid tracked on "
+            "the rendered images (`model/lk_data.py`)")
+
+
 def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "") -> dict[str, Any]:
     """Copy a run's checkpoint (weights only) to `dest`/seurat.pt with config.json and MODEL_CARD.md."""
     run, dest = Path(run), Path(dest)
@@ -229,7 +237,7 @@ Synthetic world (`model/synth.py`, tracks-only path, world `{d.get('world', 'roo
 {d.get('num_frames')} frames; camera families {', '.join(d.get('families') or ['all'])} ({_world_line(d)}).
 Samples of {d.get('chain', 1)} window(s) of W={m['window']} frames, S={d.get('stride', 4)} apart, at random starts, with the same
 {d.get('num_queries')} query tracks; supporting tracks re-chosen at each window start from the dense tracks, nearest to
-the centre of each cell of a G x G grid (G drawn per batch from [{d.get('grid')}, {max(d.get('grid', 0), d.get('grid_max', 0))}]).
+the centre of each cell of a G x G grid (G drawn per batch from [{d.get('grid')}, {max(d.get('grid', 0), d.get('grid_max', 0))}]){_lk_line(d)}.
 Inputs: with p={d.get('p_tracker')} the scene's simulated tracker output (its noise strengths drawn per scene), else the
 ground-truth tracks plus jitter/drift/visibility-flip augmentation; occluded positions replaced by the last visible
 position (before the first visible frame: the first visible position), as at inference. Frames where the simulated

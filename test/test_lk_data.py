@@ -122,3 +122,15 @@ def test_train_cli_needs_both_lk_options(tmp_path, capsys):
     assert main(["train", "--out", str(tmp_path / "r"), "--lk-cache", str(tmp_path), "--lk-fraction", "0.5",
                  "--steps", "1", "--frames", str(FRAMES)]) == 1
     assert "not an LK image cache" in capsys.readouterr().err
+
+
+def test_a_run_trains_on_lk_windows_and_its_card_says_so(cache, tmp_path):
+    from seurat_ros.cli import main
+
+    run = tmp_path / "run"
+    assert main(["train", "--out", str(run), "--config", "tiny", "--steps", "2", "--frames", str(FRAMES),
+                 "--queries", "16", "--lk-cache", str(cache.root), "--lk-fraction", "1.0", "--val-every", "0",
+                 "--threads", "1", "--no-progress"]) == 0
+    assert main(["train", "--out", str(run), "--export", str(tmp_path / "w"), "--export-which", "last.pt"]) == 0
+    card = (tmp_path / "w" / "MODEL_CARD.md").read_text()
+    assert "for 100 % of the scenes, instead, the lifter's own Lucas-Kanade grid" in card

@@ -9,6 +9,8 @@ import pytest
 from seurat_ros.model import lk_data as L
 from seurat_ros.model.data import DataConfig, WindowStream, make_chain, make_window, reverse_scene, scene_factory
 
+pytestmark = pytest.mark.slow    # renders scenes (a few seconds each)
+
 FRAMES = 12
 
 

@@ -425,13 +425,15 @@ class WindowStream(torch.utils.data.IterableDataset):
         pos = 0
 
         lk_seeds = self.lk.seeds() if self.lk is not None else None
+        if lk_seeds is not None:
+            from seurat_ros.model.lk_data import lk_scene
+
+            lk_world_cfg = scene_config(self.cfg)
 
         def next_scene() -> Scene:
             nonlocal pos, order
             if lk_seeds is not None and rng.random() < self.cfg.p_lk:
-                from seurat_ros.model.lk_data import lk_scene
-
-                sc = lk_scene(self.lk, int(rng.choice(lk_seeds)), self.make, scene_config(self.cfg))
+                sc = lk_scene(self.lk, int(rng.choice(lk_seeds)), self.make, lk_world_cfg)
                 if sc.num_frames >= self.cfg.span():
                     return sc
             while True:

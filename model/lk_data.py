@@ -183,7 +183,7 @@ def lk_support_part(scene, s: int, w: int, grid: int) -> dict[str, np.ndarray]:
     tr = surface_tracks(world, int(orig[0]), uv[0], both_ways=bool(scene.meta.get("reversed")))
     alive = tr.alive[orig]
     z = tr.xyz[orig, :, 2]                                                       # (W, M)
-    gt_uv = np.where(np.isfinite(tr.uv[orig]), tr.uv[orig], np.nan).astype(np.float32)
+    gt_uv = tr.uv[orig].astype(np.float32)                                      # (W, M, 2), NaN where not alive
     ld, ok = log_depth(z)
     ok &= alive & (z >= MIN_DEPTH)
     off = vis & (np.linalg.norm(uv - np.nan_to_num(gt_uv, nan=1e9), axis=-1) > LK_DEVIATION_PX)

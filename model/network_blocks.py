@@ -119,6 +119,16 @@ class Block(nn.Module):
         return self.mlp.residual(self.norm2(x), x, fused)
 
 
+@torch.no_grad()
+def make_identity(block: Block) -> None:
+    """Zero the output projections of a pre-norm block's attention and MLP, so that the block is
+    the identity (x + 0 + 0) until training moves them (a layer added to a trained model)."""
+    for lin in (block.attn.proj, block.mlp.fc2):
+        lin.weight.zero_()
+        if lin.bias is not None:
+            lin.bias.zero_()
+
+
 def temporal(block: Block, h: torch.Tensor, fused: bool = False) -> torch.Tensor:
     """Attention over the W frames of each track: h (B, K, W, C) -> (B, K, W, C)."""
     b, k, w, c = h.shape

@@ -75,10 +75,17 @@ def trained_families(path: Path) -> tuple[str, ...]:
     return tuple(load_checkpoint(Path(path)).get("data", {}).get("families", ()) or ())
 
 
-def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig) -> None:
+def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig, grow: bool = False) -> list[str]:
     """Load the weights of checkpoint `path` (a run's best/last/step file or exported weights)
     into `model`; ValueError when its architecture differs from `mcfg` (iterations and
-    `still_reference` aside)."""
+    `still_reference` aside).
+
+    grow: the checkpoint may have fewer `layers` than `mcfg`. Its layers fill the first ones of
+    every branch and each added layer starts as the identity (`make_identity`), so the grown model
+    computes exactly what the checkpoint did. Returns the names of the added blocks.
+    """
+    from seurat_ros.model.network_blocks import Block, make_identity
+
     if not path.is_file():
         raise ValueError(f"--init: {path} does not exist")
     try:
@@ -88,15 +95,33 @@ def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig) -> None:
     if not isinstance(ck, dict) or "model" not in ck or "config" not in ck:
         raise ValueError(f"--init: {path} is not a seurat checkpoint")
     free = ("iters", "still_reference")   # not the architecture: the same weights run either way
+    if grow:
+        free += ("layers",)
     try:
-        theirs = {k: v for k, v in ModelConfig.from_dict(dict(ck["config"])).to_dict().items() if k not in free}
+        theirs_cfg = ModelConfig.from_dict(dict(ck["config"]))
     except (TypeError, ValueError) as exc:
         raise ValueError(f"--init: {path} has a bad model config: {exc}") from None
+    theirs = {k: v for k, v in theirs_cfg.to_dict().items() if k not in free}
     ours = {k: v for k, v in mcfg.to_dict().items() if k not in free}
     if theirs != ours:
         diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
         raise ValueError(f"--init: {path} has another architecture ({', '.join(diff)} differ)")
-    model.load_state_dict({k.removeprefix("module."): v for k, v in ck["model"].items()})
+    if grow and theirs_cfg.layers > mcfg.layers:
+        raise ValueError(f"--grow: {path} has {theirs_cfg.layers} layers, more than the {mcfg.layers} requested")
+    state = {k.removeprefix("module."): v for k, v in ck["model"].items()}
+    if not grow or theirs_cfg.layers == mcfg.layers:
+        model.load_state_dict(state)
+        return []
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    added = [n for n, m in model.named_modules() if isinstance(m, Block)
+             and all(f"{n}.{p}" in missing for p, _ in m.named_parameters())]
+    left = set(missing) - {f"{n}.{p}" for n in added for p, _ in model.get_submodule(n).named_parameters()}
+    if unexpected or left:
+        raise ValueError(f"--grow: {path} does not fit the grown model (missing {sorted(left)[:3]}, "
+                         f"unexpected {sorted(unexpected)[:3]})")
+    for n in added:
+        make_identity(model.get_submodule(n))
+    return added
 
 
 # --------------------------------------------------------------------------------------------

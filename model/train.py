@@ -273,11 +273,13 @@ def dist_env() -> tuple[int, int, int]:
 
 def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, resume: bool = False,
           device: str = "cpu", make_scene: Callable | None = None, train_seeds: np.ndarray | None = None,
-          val_seeds: np.ndarray | None = None, progress: bool = True, init: Path | None = None) -> dict[str, Any]:
+          val_seeds: np.ndarray | None = None, progress: bool = True, init: Path | None = None,
+          grow: bool = False) -> dict[str, Any]:
     """Train (or resume) into directory `out`. Returns a summary dict.
 
     init: a checkpoint whose weights start a fresh run (fine-tuning: new optimiser and schedule;
-    its model config must match `mcfg` except for the refinement iterations, which own no weights).
+    its model config must match `mcfg` except for the refinement iterations, which own no weights;
+    with `grow` it may have fewer layers, the added ones starting as the identity).
 
     make_scene / train_seeds / val_seeds default to the synthetic world's fast path and its
     TRAIN / VALIDATION splits.
@@ -317,7 +319,9 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
         best = float(ck["extra"].get("best", math.inf))
         set_rng_state(ck["rng"])
     elif init is not None:
-        init_weights(model, Path(init), mcfg)
+        added = init_weights(model, Path(init), mcfg, grow=grow)
+        if added and main_proc:
+            print(f"--grow: {len(added)} blocks added to {init} as the identity ({', '.join(added)})")
     ema = Ema(model, tcfg.ema) if tcfg.ema > 0 else None
     if resume and last.exists() and ema is not None and "ema" in ck:
         ema.load_state_dict(ck["ema"])

@@ -335,3 +335,34 @@ def test_still_reference_trains_and_fine_tunes_from_a_plain_checkpoint(tmp_path)
     other = dataclasses.replace(still.cfg, hidden=64, heads=4)
     with pytest.raises(ValueError, match="another architecture"):
         init_weights(SeuratNet(other), tmp_path / "plain.pt", other)
+
+
+@pytest.mark.parametrize("two_branch", [True, False])
+def test_grow_adds_identity_layers_that_keep_the_output_and_train(tmp_path, two_branch):
+    from seurat_ros.model.run_files import init_weights
+
+    net = _net(two_branch=two_branch)
+    torch.save({"model": net.state_dict(), "config": net.cfg.to_dict()}, tmp_path / "two.pt")
+    deeper = dataclasses.replace(net.cfg, layers=3)
+    grown = SeuratNet(deeper).eval()
+    added = init_weights(grown, tmp_path / "two.pt", deeper, grow=True)
+    want = (["support.time.2", "support.space.2", "query.time.2", "query.cross.2"] if two_branch
+            else ["support.time.2", "support.space.2"])
+    assert added == want
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs()
+    with torch.no_grad():
+        a, b = net(q_uv, q_vis, s_uv, s_vis, hw), grown(q_uv, q_vis, s_uv, s_vis, hw)
+    for k in ("q_log_ratio", "s_log_ratio", "q_uv", "s_uv"):
+        if k in a:
+            torch.testing.assert_close(b[k], a[k], atol=1e-6, rtol=0)
+    # the added layers learn: their zeroed output projections get gradients
+    grown.train()
+    out = grown(q_uv, q_vis, s_uv, s_vis, hw)
+    (out["q_log_ratio"].square().mean() + out["s_log_ratio"].square().mean()).backward()
+    assert grown.support.space[2].mlp.fc2.weight.grad.abs().sum() > 0
+    # without --grow, or from a deeper checkpoint, the architectures differ
+    with pytest.raises(ValueError, match="another architecture"):
+        init_weights(SeuratNet(deeper), tmp_path / "two.pt", deeper)
+    torch.save({"model": grown.state_dict(), "config": deeper.to_dict()}, tmp_path / "three.pt")
+    with pytest.raises(ValueError, match="more than"):
+        init_weights(SeuratNet(net.cfg), tmp_path / "three.pt", net.cfg, grow=True)

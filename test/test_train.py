@@ -288,6 +288,20 @@ def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
     with pytest.raises(ValueError, match="does not exist"):
         train(tmp_path / "bad2", TINY, DCFG, tc, make_scene=_toy_make, train_seeds=seeds,
               val_seeds=seeds[:1], progress=False, init=tmp_path / "nope.pt")
+    # --grow: a deeper model starts from the shallower run's weights, its added layers the identity
+    deeper = replace(TINY, layers=TINY.layers + 1)
+    s = train(tmp_path / "grown", deeper, DCFG, TrainConfig(**{**tc.to_dict(), "steps": 1}), make_scene=_toy_make,
+              train_seeds=seeds, val_seeds=seeds[:1], progress=False, init=src / "last.pt", grow=True)
+    grown = load_checkpoint(tmp_path / "grown" / "last.pt")
+    assert s["step"] == 1 and grown["config"]["layers"] == TINY.layers + 1
+    assert (grown["model"][k] - src_w[k]).abs().max() < 0.5 * (fresh[k] - src_w[k]).abs().max()
+
+
+def test_train_cli_grow_needs_init(tmp_path, capsys):
+    from seurat_ros.cli import main
+
+    assert main(["train", "--out", str(tmp_path / "r"), "--layers", "3", "--grow", "--steps", "1"]) == 1
+    assert "--grow needs --init" in capsys.readouterr().err
 
 
 def test_resume_a_checkpoint_with_the_old_key_names(tmp_path):

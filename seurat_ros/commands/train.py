@@ -42,6 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     wg.add_argument("--whole-sequence", action="store_true",
                     help="ablation: no sliding windows, the window is the whole sequence")
     p.add_argument("--iters", type=_positive("--iters"), default=None, help="refinement iterations (default: preset)")
+    p.add_argument("--layers", type=_positive("--layers"), default=None,
+                   help="transformer layers per branch (default: preset or --config)")
     p.add_argument("--reverse-prob", type=float, default=0.0,
                    help="probability of playing a training scene backwards (time-reversal augmentation)")
     p.add_argument("--frames", type=_positive("--frames"), default=32, help="frames per synthetic scene")
@@ -76,6 +78,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init", metavar="CKPT", default=None,
                    help="start from these weights (fine-tuning: fresh optimiser and schedule; same architecture, "
                         "the refinement iterations may differ), e.g. model/weights/seurat.pt")
+    p.add_argument("--grow", action="store_true",
+                   help="with --init: the checkpoint may have fewer --layers; each added layer starts as the identity, "
+                        "so the run starts from exactly what the checkpoint computes")
     p.add_argument("--ckpt-every", type=_positive("--ckpt-every"), default=250)
     p.add_argument("--val-every", type=int, default=250, help="0 disables validation")
     p.add_argument("--val-scenes", type=_positive("--val-scenes"), default=16)
@@ -111,6 +116,8 @@ def _model_config(args):
         d["two_branch"] = bool(args.two_branch)
     if args.iters is not None:
         d["iters"] = int(args.iters)
+    if args.layers is not None:
+        d["layers"] = int(args.layers)
     if args.still_reference:
         d["still_reference"] = True
     d["window"] = args.frames if args.whole_sequence else args.window
@@ -165,6 +172,8 @@ def run(args) -> int:
         raise SeuratError(f"--out {out} exists and is not a directory")
     if args.resume and not (out / "last.pt").is_file():
         raise SeuratError(f"--resume: {out / 'last.pt'} does not exist")
+    if args.grow and not args.init:
+        raise SeuratError("--grow needs --init")
     if not args.resume and (out / "last.pt").exists():
         raise SeuratError(f"{out} already holds a run; use --resume or another --out")
     from seurat_ros.model.synth import CAMERA_FAMILIES
@@ -189,7 +198,8 @@ def run(args) -> int:
                        chain_weight=args.chain_weight, still_weight=args.still_weight)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
-                        progress=not args.no_progress, init=Path(args.init) if args.init else None)
+                        progress=not args.no_progress, init=Path(args.init) if args.init else None,
+                        grow=args.grow)
     except ValueError as exc:
         raise SeuratError(str(exc)) from exc
     if summary.get("val_q_l1") is not None and "const_q_l1" in summary:

@@ -227,9 +227,13 @@ def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "
     (dest / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
     m, d, t = ck["config"], ck.get("data", {}), ck.get("train", {})
     ex = ck.get("extra", {})
+    median_col = bool(vals) and all("val_q_median" in r for r in vals)   # logged by runs since 2026-12-16
+    median_head, median_rule = (" median window (queries) |", "---|") if median_col else ("", "")
+    median_text = ("; the median window's is the median over windows of their queries' mean error (a few "
+                   "windows of large depth change weigh on the mean)") if median_col else ""
     val_table = "\n".join(
         f"| {r['step']} | {r['val_q_l1']:.4f} | {r['const_q_l1']:.4f} | {r['val_gain']:.2f} | {r['val_s_l1']:.4f} |"
-        for r in vals)
+        + (f" {r['val_q_median']:.4f} |" if median_col else "") for r in vals)
     sps = np.median([r["sec_per_step"] for r in trains]) if trains else float("nan")
     still = (f", plus {t['still_weight']} x the held-still loss (one window per step with every track held at its "
              "first position: L1 of its log ratios, whose target is 0)" if t.get("still_weight", 0) > 0 else "")
@@ -280,10 +284,10 @@ AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} 
 {len(trains) and trains[-1]['step']} steps in {elapsed / 60:.1f} min of training on a shared 2-core CPU (median {sps:.2f} s/step).
 
 ## Validation (VALIDATION split, {t.get('val_scenes')} scenes x {t.get('val_per_scene')} windows, simulated tracker, 24x24 grid)
-Mean |log ratio error| per window frame of query tracks; "constant depth" predicts ratio 1.
+Mean |log ratio error| per window frame of query tracks; "constant depth" predicts ratio 1{median_text}.
 
-| step | model (queries) | constant depth | gain | model (supports) |
-|---|---|---|---|---|
+| step | model (queries) | constant depth | gain | model (supports) |{median_head}
+|---|---|---|---|---|{median_rule}
 {val_table}
 
 Shipped checkpoint: queries {ex.get('val_q_l1', float('nan')):.4f} vs constant depth {ex.get('const_q_l1', float('nan')):.4f}

@@ -235,9 +235,12 @@ def train_step(model: nn.Module, opt, sched, batch: dict[str, torch.Tensor], cfg
 
 @torch.no_grad()
 def validate(model: nn.Module, windows: list[dict[str, torch.Tensor]], device: torch.device, bf16: bool) -> dict[str, float]:
-    """Window log-ratio L1 of the model vs. the constant-depth baseline (log ratio 0)."""
+    """Window log-ratio L1 of the model vs. the constant-depth baseline (log ratio 0), over every
+    scored frame; also the median over windows of the queries' per-window L1 (`val_q_median`: a few
+    windows of large depth change dominate the mean)."""
     model.eval()
     acc = {"q": [0.0, 0.0, 0.0], "s": [0.0, 0.0, 0.0]}     # model err, const err, count
+    per_window: list[float] = []                          # queries' mean error of each window
     for w in windows:
         b = to_device(collate([w]), device)
         out = forward_batch(model, b, bf16)
@@ -247,7 +250,9 @@ def validate(model: nn.Module, windows: list[dict[str, torch.Tensor]], device: t
             acc[k][0] += float(e)
             acc[k][1] += float(e0)
             acc[k][2] += float(c)
-    res = {}
+            if k == "q" and float(c) > 0:
+                per_window.append(float(e) / float(c))
+    res = {"val_q_median": float(np.median(per_window)) if per_window else float("nan")}
     for k in ("q", "s"):
         c = max(acc[k][2], 1.0)
         res[f"val_{k}_l1"] = acc[k][0] / c

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -140,7 +141,9 @@ def test_train_resume_checkpoints(tmp_path):
     rows = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in rows if r["kind"] == "train"]
     assert steps == [2, 3, 4, 6]                                # resumed at 3, not from 0
-    assert any(r["kind"] == "val" and r["step"] == 6 for r in rows)
+    vals = [r for r in rows if r["kind"] == "val"]
+    assert any(r["step"] == 6 for r in vals)
+    assert all(0 < r["val_q_median"] < 10 and math.isfinite(r["val_q_l1"]) for r in vals)
     assert (out / "curve.png").stat().st_size > 1000
     assert (out / "step_3.pt").exists() and (out / "best.pt").exists()
     net, cfg = load_model(out / "best.pt")
@@ -154,7 +157,8 @@ def test_train_resume_checkpoints(tmp_path):
     from seurat_ros.model.run_files import export_weights
 
     cfg_exp = export_weights(out, tmp_path / "weights")
-    assert (tmp_path / "weights" / "MODEL_CARD.md").read_text().count("| ") > 5
+    card = (tmp_path / "weights" / "MODEL_CARD.md").read_text()
+    assert card.count("| ") > 5 and "| median window (queries) |" in card
     assert json.loads((tmp_path / "weights" / "config.json").read_text())["step"] == cfg_exp["step"]
     net2, _ = load_model(tmp_path / "weights" / "seurat.pt")
     assert "optim" not in torch.load(tmp_path / "weights" / "seurat.pt", weights_only=True)

@@ -83,16 +83,17 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for r in rows:
-        y = r["apd_traj"]
-        if y is None:
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    trained = [r for r in rows if r["apd_traj"] is not None]
+    for r in trained:
+        ax.scatter(r["median_ms"], r["apd_traj"], s=40)
+        ax.annotate(r["config"], (r["median_ms"], r["apd_traj"]), fontsize=7, xytext=(4, 4), textcoords="offset points")
+    ax.margins(x=0.3, y=0.2)
+    for r in rows:                                   # speed only: a line at its window time
+        if r["apd_traj"] is None:
             ax.axvline(r["median_ms"], color="0.8", lw=1)
-            ax.text(r["median_ms"], ax.get_ylim()[0], " " + r["config"].split(",")[0] + f", {r['layers']} layers",
+            ax.text(r["median_ms"], ax.get_ylim()[0], f" hidden {r['hidden']}, {r['layers']} layers (not trained)",
                     rotation=90, fontsize=7, color="0.4", va="bottom")
-            continue
-        ax.scatter(r["median_ms"], y, s=40)
-        ax.annotate(r["config"], (r["median_ms"], y), fontsize=7, xytext=(4, 4), textcoords="offset points")
     ax.axvline(TARGET_MS, color="r", ls="--", lw=1)
     ax.text(TARGET_MS, np.mean(ax.get_ylim()), " 133 ms target", color="r", fontsize=8)
     ax.set_xlabel(f"window time at {QUERIES} queries (ms, fast float32, 2 threads)")

@@ -48,7 +48,7 @@ def speeds() -> dict[str, dict]:
     fns, params = {}, {}
     for label, hidden, layers, iters, _row in CONFIGS:
         torch.manual_seed(0)
-        cfg = dataclasses.replace(base, hidden=hidden, layers=layers, heads=base.heads)
+        cfg = dataclasses.replace(base, hidden=hidden, layers=layers)
         net = SeuratNet(cfg).eval()
         pred = make_predictor("fast", net, "float32", iters, 4096)
         fns[label] = lambda pred=pred: pred.predict(*win, SIZE, SIZE)
@@ -60,8 +60,9 @@ def speeds() -> dict[str, dict]:
 def main(bench_json: Path | None) -> dict:
     bench = json.loads(bench_json.read_text()) if bench_json else {}
     summary = bench.get("summary", {})            # {row: {"APD(traj)": fraction, ...}} over every scene
-    rows = []
-    for (label, hidden, layers, iters, row), (_k, sp) in zip(CONFIGS, speeds().items()):
+    rows, timed = [], speeds()
+    for label, hidden, layers, iters, row in CONFIGS:
+        sp = timed[label]
         apd = summary.get(row, {}).get("APD(traj)") if row else None
         rows.append({"config": label, "hidden": hidden, "layers": layers, "iters": iters,
                      "parameters": sp["parameters"], "median_ms": sp["median_ms"], "p90_ms": sp["p90_ms"],

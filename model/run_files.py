@@ -113,9 +113,9 @@ def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig, grow: bool = F
         model.load_state_dict(state)
         return []
     missing, unexpected = model.load_state_dict(state, strict=False)
-    added = [n for n, m in model.named_modules() if isinstance(m, Block)
-             and all(f"{n}.{p}" in missing for p, _ in m.named_parameters())]
-    left = set(missing) - {f"{n}.{p}" for n in added for p, _ in model.get_submodule(n).named_parameters()}
+    params = {n: {f"{n}.{p}" for p, _ in m.named_parameters()} for n, m in model.named_modules() if isinstance(m, Block)}
+    added = [n for n, keys in params.items() if keys <= set(missing)]
+    left = set(missing).difference(*(params[n] for n in added))
     if unexpected or left:
         raise ValueError(f"--grow: {path} does not fit the grown model (missing {sorted(left)[:3]}, "
                          f"unexpected {sorted(unexpected)[:3]})")

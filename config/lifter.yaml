@@ -9,6 +9,8 @@
     window: 8
     # frames between window starts (S), 1..window [1..64]
     stride: 4
+    # window frame a through which the windows are chained: frame stride + a of a window is frame a of the next (0: the paper's, each window's first frame; 1-2 halve the drift of static points, cost accuracy and smoothness on moving cameras); at most window - 1 - stride, a larger value acts as that [0..63]
+    chain_anchor: 0
     # supporting grid size (grid x grid tracks; the paper uses 24; 16 costs about two thirds of its model time) [1..128]
     support_grid: 16
     # refinement iterations of the model at inference; 0: the checkpoint's own (the shipped model is trained with 4; 1 is ~3x faster) [0..16]

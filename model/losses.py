@@ -42,17 +42,22 @@ def position_l1(pred_p: torch.Tensor, gt_uv: torch.Tensor, occ: torch.Tensor, im
     return (e * m).sum(), m.sum()
 
 
-def chain_log_ratios(lr: torch.Tensor, ref: torch.Tensor, stride: int) -> torch.Tensor:
+def chain_log_ratios(lr: torch.Tensor, ref: torch.Tensor, stride: int, anchor: int = 0) -> torch.Tensor:
     """Eq. 9 in torch: K per-window log ratios -> the chained log ratio over the span.
 
     lr (B, K, N, W) log ratio of each window's frames to its frame 0, windows S apart; ref (B, N)
     long the span frame each query's chain starts at. Returns (B, N, F), F = W + (K-1) S: the
     log ratio of span frame f to frame ref, frame f decided by window min(f // S, K-1), windows
-    linked through their frame S (as `seurat_ros.model.lifting.chaining.chain_windows` does at inference).
+    linked through their frame S + a (a = `anchor`, 0..W-1-S), each window's ratios taken to its
+    frame a - as `seurat_ros.model.lifting.chaining.chain_windows` does at inference.
     """
     b, k, n, w = lr.shape
     span = w + (k - 1) * stride
-    link = lr[..., stride]                                            # (B, K, N)
+    if not 0 <= anchor <= w - 1 - stride:
+        raise ValueError(f"chain anchor {anchor} must be in 0..W-1-S ({w - 1 - stride})")
+    if anchor:
+        lr = lr - lr[..., anchor:anchor + 1]
+    link = lr[..., stride + anchor]                                   # (B, K, N)
     base = torch.cumsum(link, 1) - link                               # (B, K, N): sum of earlier links
     f = torch.arange(span, device=lr.device)
     kf = torch.clamp(f // stride, max=k - 1)                          # (F,) deciding window
@@ -97,7 +102,7 @@ def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainC
         if chain is not None:
             k, stride = chain
             q = out["q_log_ratio_iters"][i]
-            pred = chain_log_ratios(q.reshape(-1, k, *q.shape[1:]), batch["c_ref"], stride)
+            pred = chain_log_ratios(q.reshape(-1, k, *q.shape[1:]), batch["c_ref"], stride, cfg.chain_anchor)
             m = batch["c_mask"].to(pred.dtype)
             lc = ((pred - batch["c_lr"]).abs() * m).sum() / m.sum().clamp(min=1)
         total = total + wgt * (lq + ls + cfg.aux_weight * lp + cfg.chain_weight * lc)

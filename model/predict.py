@@ -52,12 +52,13 @@ def scene_frames(scene: Scene, with_depth: bool = True, with_support: bool = Tru
 def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride,
                   metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, max_missing: int | None = None,
                   with_support: bool = True, fusion: FusionParams | None = None,
-                  supports: str = "scene") -> dict[str, np.ndarray]:
+                  supports: str = "scene", anchor: int = DEFAULTS.chain_anchor) -> dict[str, np.ndarray]:
     """Run the streaming lifter over `scene`.
 
     supports: "scene" (the scene's supporting tracks, a contract bag's /support_tracks) or "lk"
     (the pipeline's own Lucas-Kanade grid on the scene's images, as from /image).
-    window / stride: the sliding windows (window <= 0: the whole sequence in one window).
+    window / stride: the sliding windows (window <= 0: the whole sequence in one window);
+    anchor: the window frame they are chained through (`StreamingLifter`).
     metric: "offline" (Eq. 10 on whole visible runs), "causal" (what the live node does) or
     "none". max_missing: frames a track may be missing before it is ended (default: never
     within the scene). fusion: the causal fusion's noise levels (default: the fitted preset of
@@ -73,7 +74,7 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.win
     if fusion is None:
         fusion = FusionParams.preset(str(scene.meta.get("depth_kind", "mono")))
     lifter = StreamingLifter(predictor, window=window, stride=stride, grid=grid, metric=metric,
-                             max_missing=max_missing, fusion=fusion)
+                             max_missing=max_missing, fusion=fusion, anchor=anchor)
     outs = []
     if supports not in ("scene", "lk"):
         raise ValueError(f"supports must be 'scene' or 'lk', got {supports!r}")
@@ -141,11 +142,11 @@ _PREDICTORS: dict[tuple, Predictor] = {}
 def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride, device: str = "cpu",
                 metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
-                still_reference: bool | None = None, supports: str = "scene"):
+                still_reference: bool | None = None, supports: str = "scene", anchor: int = DEFAULTS.chain_anchor):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
-    window" ablation). precision / iters / symmetric / still_reference (None: the checkpoint's)
+    window" ablation). anchor: the window frame the chain passes through. precision / iters / symmetric / still_reference (None: the checkpoint's)
     configure the `WindowPredictor`. The
     checkpoint is loaded on first use and kept."""
     cache: dict[str, Predictor] = {}
@@ -163,7 +164,7 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                     still_reference=still))
             cache["p"] = _PREDICTORS[key]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,
-                             supports=supports)["depth"]
+                             supports=supports, anchor=anchor)["depth"]
 
     return method
 
@@ -206,7 +207,7 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
         ckpt = spec.pop("checkpoint", None)
         if ckpt is None or not Path(ckpt).is_file():
             raise ValueError(f"method {name!r}: checkpoint {ckpt!r} not found")
-        unknown = set(spec) - {"window", "stride", "metric", "grid", "supports", *PREDICTOR_OPTIONS}
+        unknown = set(spec) - {"window", "stride", "anchor", "metric", "grid", "supports", *PREDICTOR_OPTIONS}
         if unknown:
             raise ValueError(f"method {name!r}: unknown options {sorted(unknown)}")
         register_method(name, make_method(ckpt, device=device, **spec))

@@ -276,7 +276,7 @@ queries to the query's first visible frame when it starts inside the window (wha
 
 ## Optimisation
 Window-wise L1 on log ratios of queries and supports (Eq. 8), plus {t.get('chain_weight', 0.0) if d.get('chain', 1) > 1 else 0}
-x L1 on the queries' log ratio chained over the sample's windows (Eq. 9; drift control), summed over iterations with
+x L1 on the queries' log ratio chained over the sample's windows (Eq. 9 through window frame S + {t.get('chain_anchor', 0)}; drift control), summed over iterations with
 weight {t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}){still}.
 AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} warm-up steps then linear decay to 0
 (by steps or by the wall-time budget of {t.get('time_budget_s', 0) / 60:.0f} min, whichever ends first), grad clip

@@ -57,6 +57,7 @@ class TrainConfig:
     time_budget_s: float = 0.0     # > 0: the lr decays to 0 and the run ends within this training time
     ema: float = 0.999             # exponential moving average of the weights (0: off); validated and exported
     chain_weight: float = 1.0      # weight of the chained-ratio loss (DataConfig.chain > 1)
+    chain_anchor: int = 0          # the chained-ratio loss links windows through their frame S + a (0: Eq. 9)
     still_weight: float = 0.0      # weight of the held-still loss: one window per step held still, target 0
 
     def to_dict(self) -> dict[str, Any]:

@@ -44,6 +44,14 @@ class LifterConfig:
 
     window: int = _param(8, "frames per sliding window (W)", (2, 64))
     stride: int = _param(4, "frames between window starts (S), 1..window", (1, 64))
+    #: the model's answer for a window's first frame carries a bias of its own; chained through that
+    #: frame (the paper's Eq. 9, a = 0) it adds up window after window. Through frames 1 or 2 static
+    #: points drift about half as much, but moving cameras score lower and the depth jitters more at
+    #: window joins (model/ablations/README.md, "Chain anchor"): 0 stays the default
+    chain_anchor: int = _param(0, "window frame a through which the windows are chained: frame stride + a of a "
+                                  "window is frame a of the next (0: the paper's, each window's first frame; 1-2 "
+                                  "halve the drift of static points, cost accuracy and smoothness on moving "
+                                  "cameras); at most window - 1 - stride, a larger value acts as that", (0, 63))
     #: the paper uses 24 x 24; the shipped model is trained on grids drawn from 16..24, and 16 x 16
     #: costs about two thirds of the model time and under half of the Lucas-Kanade time of 24 x 24
     #: (docs/perf.md; `seurat bench --extra NAME=CKPT,grid=24` compares the accuracy)

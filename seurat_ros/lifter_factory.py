@@ -55,7 +55,7 @@ class LifterFactory:
 
         c = self.config
         return StreamingLifter(self.predictor, window=c.window, stride=c.stride, grid=c.support_grid, metric=c.metric,
-                               fusion=self.fusion)
+                               fusion=self.fusion, anchor=c.chain_anchor)
 
 
 def build_lifter(config: LifterConfig) -> LifterFactory:

@@ -195,6 +195,53 @@ def test_chain_with_oracle_reproduces_true_ratio(window, stride, t_all):
     np.testing.assert_array_equal(to_dense(outs, ids, t_all), np.where(known, ratio, np.nan))
 
 
+class FirstFrameBiased(OraclePredictor):
+    """The oracle, except that every frame after a window's first is off by `bias` in log ratio:
+    a bias of the window's first frame, the kind the model's answers carry."""
+
+    def __init__(self, bias: float):
+        super().__init__()
+        self.bias = bias
+
+    def predict(self, *args):
+        lr = super().predict(*args).copy()
+        lr[:, 1:] += self.bias
+        return lr
+
+
+@pytest.mark.parametrize("anchor", [0, 1, 2, 3])
+def test_chain_anchor_cancels_a_first_frame_bias(anchor):
+    """Chained through frame 0 of each window (Eq. 9), a bias of the window's first frame adds up
+    window after window; through frames a and S + a it cancels: the error stays within one bias."""
+    window, stride, t_all, bias = 8, 4, 41, 0.01
+    ids, uv, vis, present, first = make_tracks(4, t_all, 20)
+    lrs = window_log_ratios(FirstFrameBiased(bias), uv, vis, present, H, W_IMG, window, stride)
+    known = known_mask(present, max_missing=1000)
+    ratio = chain_windows(lrs, first, known, window, stride, anchor=anchor)
+    d = true_depth(uv)
+    err = np.abs(np.log(ratio) - np.log(d / d[first, np.arange(first.size)][None]))[present]
+    if anchor == 0:
+        assert err.max() > 5 * bias          # about one bias per window passed
+    else:
+        assert err.max() <= bias + 1e-5
+    lifter = StreamingLifter(FirstFrameBiased(bias), window, stride, grid=4, metric="none", max_missing=1000,
+                             anchor=anchor)
+    outs, _ = feed(lifter, ids, uv, vis, present)
+    np.testing.assert_array_equal(to_dense(outs, ids, t_all), np.where(known, ratio, np.nan))
+
+
+def test_chain_anchor_range():
+    from seurat_ros.model.lifting.chaining import check_anchor, link_index
+
+    assert [check_anchor(8, 4, a) for a in range(6)] == [0, 1, 2, 3, 3, 3]   # within the shared frames
+    assert check_anchor(8, 7, 2) == 0 and check_anchor(8, 8, 2) == 0
+    assert link_index(8, 4, 2) == 6 and link_index(8, 4, 9) == 7 and link_index(8, 8, 2) == 7
+    with pytest.raises(ValueError, match="anchor"):
+        check_anchor(8, 4, -1)
+    with pytest.raises(ValueError, match="anchor"):
+        StreamingLifter(OraclePredictor(), 8, 4, anchor=-1)
+
+
 def test_chain_stride_equal_window_documented_approximation():
     window = stride = 8
     t_all = 30

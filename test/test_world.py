@@ -129,18 +129,25 @@ def test_stick_to_neighbours_follows_the_occluder_and_is_not_scored():
     np.testing.assert_array_equal(tracked_own(reverse_scene(sc)), own[::-1])
 
 
-def test_chained_training_ratio_equals_the_inference_chain():
-    """Train / inference parity of Eq. 9: the torch chain of the loss is `chain_windows`."""
+@pytest.mark.parametrize("anchor", [0, 1, 2, 3])
+def test_chained_training_ratio_equals_the_inference_chain(anchor):
+    """Train / inference parity of Eq. 9: the torch chain of the loss is `chain_windows`, for
+    every window frame the chain can pass through."""
     rng = np.random.default_rng(0)
     K, S, W, N = 3, 4, 8, 6
     lr = rng.normal(size=(K, N, W)).astype(np.float32)
     lr[..., 0] = 0
     span = W + (K - 1) * S
     first = np.array([0, 0, 3, 4, 9, 15])
-    ref = chain_windows([lr[k] for k in range(K)], first, np.ones((span, N), bool), W, S)
-    got = chain_log_ratios(torch.from_numpy(lr)[None], torch.from_numpy(first)[None], S)[0].numpy()
+    ref = chain_windows([lr[k] for k in range(K)], first, np.ones((span, N), bool), W, S, anchor=anchor)
+    got = chain_log_ratios(torch.from_numpy(lr)[None], torch.from_numpy(first)[None], S, anchor)[0].numpy()
     known = np.isfinite(ref.T)
     np.testing.assert_allclose(got[known], np.log(ref.T[known]), atol=1e-5)
+    if anchor:   # a different link frame gives a different chain (the test can fail)
+        other = chain_windows([lr[k] for k in range(K)], first, np.ones((span, N), bool), W, S, anchor=0)
+        assert not np.allclose(other[known.T], ref[known.T], atol=1e-3)
+    with pytest.raises(ValueError, match="anchor"):
+        chain_log_ratios(torch.from_numpy(lr)[None], torch.from_numpy(first)[None], S, W - S)
 
 
 def test_make_chain_windows_share_queries_and_targets_chain():

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from seurat_ros.config import DEFAULTS
+
 
 def check_window_stride(window: int, stride: int) -> tuple[int, int]:
     window, stride = int(window), int(stride)
@@ -16,13 +18,38 @@ def check_window_stride(window: int, stride: int) -> tuple[int, int]:
     return window, stride
 
 
-def link_index(window: int, stride: int) -> int:
+def check_anchor(window: int, stride: int, anchor: int) -> int:
+    """The chain anchor in effect: `anchor` within 0..W-1-S (the frames that two windows S apart
+    share), so 0 when the windows do not overlap by more than one frame."""
+    if int(anchor) < 0:
+        raise ValueError(f"chain anchor={anchor} must be >= 0")
+    return min(int(anchor), max(0, int(window) - 1 - int(stride)))
+
+
+def link_index(window: int, stride: int, anchor: int = 0) -> int:
     """Local frame of window k through which the chain passes to window k+1.
 
-    Frame S of window k is frame 0 of window k+1 (paper Eq. 9). With S == W the windows do not
-    overlap: the link goes through the last frame, i.e. the one-frame step between windows is
-    taken as no depth change (the only approximation; use S < W for exact chaining)."""
-    return stride if stride < window else window - 1
+    Frame S + a of window k is frame a of window k+1, a = `anchor` (`check_anchor`); a = 0 is
+    the paper's Eq. 9 (frame S of window k is frame 0 of window k+1). With S == W the windows
+    do not overlap: the link goes through the last frame, i.e. the one-frame step between
+    windows is taken as no depth change (the only approximation; use S < W for exact chaining)."""
+    return stride + check_anchor(window, stride, anchor) if stride < window else window - 1
+
+
+def rereference(lr: np.ndarray, anchor: int) -> np.ndarray:
+    """(N, W) log ratios to a window's frame 0 -> to its frame `anchor`.
+
+    Why an anchor: the model's answer for a window's first frame carries a bias of its own (on
+    static points of the static-camera test scenes about -0.0004 in log ratio per window, the
+    same whether the chain passes through frame 4, 6 or 7). Linked through frame 0 of every
+    window it adds up window after window; linked through frames a and S + a, both away from the
+    window's start, it cancels. The price: under camera motion the model's answers a few frames
+    from its reference frame are noisier than the reference itself, and each join of two windows
+    shows that (model/ablations/README.md, "Chain anchor")."""
+    lr = np.asarray(lr, dtype=np.float32)
+    if anchor == 0 or lr.shape[1] == 0:
+        return lr
+    return lr - lr[:, anchor:anchor + 1]
 
 
 def num_windows(num_frames: int, window: int, stride: int) -> int:
@@ -48,6 +75,7 @@ def chain_windows(
     known: np.ndarray,
     window: int,
     stride: int,
+    anchor: int = DEFAULTS.chain_anchor,
 ) -> np.ndarray:
     """Eq. 9 offline: per-window log ratios -> (T, N) ratio of each track to its first frame.
 
@@ -58,7 +86,8 @@ def chain_windows(
 
     Frame t is decided by window k = min(t // S, K-1): log r(t) = base_k + l^k[t - kS], where a
     track starts in window k0 = min(first // S, K-1) with base = -l^k0[first - k0 S] and
-    base_{k+1} = base_k + l^k[link_index(W, S)].
+    base_{k+1} = base_k + l^k[link_index(W, S, a)], l^k re-referenced to its frame a
+    (`rereference`, a = `check_anchor(W, S, anchor)`).
     """
     window, stride = check_window_stride(window, stride)
     known = np.asarray(known, dtype=bool)
@@ -74,12 +103,14 @@ def chain_windows(
         return out
     k0 = decided_window(np.clip(first, 0, t_all - 1), stride, k_all)  # (N,)
     base = np.full(n, np.nan, np.float64)
-    link = link_index(window, stride)
+    anchor = check_anchor(window, stride, anchor)
+    link = link_index(window, stride, anchor)
     ar = np.arange(n)
     for k in range(k_all):
         lr = np.asarray(log_ratios[k], dtype=np.float32)
         if lr.shape != (n, window):
             raise ValueError(f"log_ratios[{k}] must be {(n, window)}, got {lr.shape}")
+        lr = rereference(lr, anchor)
         start = k0 == k
         base = start_chain(base, lr, start, first - k * stride)
         lo = k * stride

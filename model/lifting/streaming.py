@@ -10,7 +10,8 @@ import numpy as np
 from seurat_ros.config import DEFAULTS
 from seurat_ros.model.lifting.fusion import CausalFusion, FusionParams, lookahead_init
 from seurat_ros.model.geometry import bilinear_sample, lift_points
-from seurat_ros.model.lifting.chaining import advance_chain, check_window_stride, link_index, ratio_at, start_chain
+from seurat_ros.model.lifting.chaining import (advance_chain, check_anchor, check_window_stride, link_index, ratio_at,
+                                               rereference, start_chain)
 from seurat_ros.model.lifting.predictor import Predictor
 from seurat_ros.model.lifting.scale import CausalScaler, scale_offline
 from seurat_ros.model.lifting.support import fill_empty_cells, prepare_window, queries_as_support, select_support_grid
@@ -208,7 +209,11 @@ class StreamingLifter:
     (memory grows with the stream; for bench); "none" - no xyz. xyz is NaN for a track that
     has no estimate yet (`FrameOutput.finite_points` leaves it out).
 
-    Window, stride, grid and metric default to the node's (`seurat_ros.config.LifterConfig`).
+    Chaining (Eq. 9) passes through frame S + a of each window, frame a of the next, with every
+    window's log ratios taken to its frame a (`anchor`, `seurat_ros.model.lifting.chaining.rereference`;
+    a = 0 is the paper's).
+
+    Window, stride, grid, metric and anchor default to the node's (`seurat_ros.config.LifterConfig`).
     `FrameInput.meta` (anything: the caller's metadata of the frame) comes back untouched as the
     frame's `FrameOutput.meta`.
 
@@ -221,7 +226,7 @@ class StreamingLifter:
     def __init__(self, predictor: Predictor, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride,
                  grid: int = DEFAULTS.support_grid, metric: str = DEFAULTS.metric, max_missing: int = 150,
                  max_run: int = 256,
-                 fusion: "FusionParams | None" = None):
+                 fusion: "FusionParams | None" = None, anchor: int = DEFAULTS.chain_anchor):
         self.window, self.stride = check_window_stride(window, stride)
         if self.window < 2:
             raise ValueError("window must be >= 2")
@@ -237,7 +242,8 @@ class StreamingLifter:
         self.max_missing = int(max_missing)
         self.max_run = int(max_run)
         self.fusion = fusion if fusion is not None else FusionParams.preset("mono")
-        self.link = link_index(self.window, self.stride)
+        self.anchor = check_anchor(self.window, self.stride, anchor)
+        self.link = link_index(self.window, self.stride, self.anchor)
         self.windows_run = 0
         self._queued: list[FrameOutput] = []
         self._last_stamp: int | None = None
@@ -447,6 +453,7 @@ class StreamingLifter:
                             dtype=np.float32)
             if lr.shape != (q.size, self.window):
                 raise ValueError(f"predictor returned {lr.shape}, expected {(q.size, self.window)}")
+            lr = rereference(lr, self.anchor)
         else:
             lr = np.zeros((0, self.window), np.float32)
         self.windows_run += 1

@@ -47,7 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "seurat_bf16=model/weights/seurat.pt,precision=bf16_weights (precision fp32 | bf16 | "
                         "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window, "
                         "still_reference=0|1: the held-still reference off/on, supports=lk: the supporting grid "
-                        "tracked by Lucas-Kanade on the images, as the node does from /image) "
+                        "tracked by Lucas-Kanade on the images, as the node does from /image, anchor=A: the window "
+                        "frame the chain passes through, 0 the paper's) "
                         "(repeatable)")
     p.add_argument("--held-out", action="append", default=[], metavar="OUT=IN",
                    help="leave-family-out study: compare --extra row OUT, whose checkpoint was trained without some "
@@ -69,7 +70,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 #: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
-EXTRA_KEYS = ("window", "stride", "grid", "metric", "precision", "iters", "symmetric", "still_reference", "supports")
+EXTRA_KEYS = ("window", "stride", "anchor", "grid", "metric", "precision", "iters", "symmetric", "still_reference", "supports")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:
@@ -354,8 +355,9 @@ def held_out_pairs(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, 
 
 def static_drift_rows(args: argparse.Namespace) -> dict:
     """{row: Drift} of the shipped (or --checkpoint) weights in the node's configuration
-    (`seurat_ros.drift.synthetic_static_drift`): as configured, time-symmetric, and with the held-still
-    reference switched the other way from the checkpoint's."""
+    (`seurat_ros.drift.synthetic_static_drift`): as configured, time-symmetric, with the held-still
+    reference switched the other way from the checkpoint's, and chained through window frame 2
+    (`chain_anchor`; frame 0 where the node's default is 2)."""
     from seurat_ros.model.predict import predict_scene
     from seurat_ros.model.shipped import default_weights
     from seurat_ros.model.lifting.predictor import WindowPredictor
@@ -366,11 +368,15 @@ def static_drift_rows(args: argparse.Namespace) -> dict:
     rows = {}
     p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations)
     trained_still = p.still_reference                 # as the checkpoint was trained; the third row flips it
+    node = p
+    other_anchor = 2 if DEFAULTS.chain_anchor != 2 else 0
     variants = {"": {}, "_symmetric": {"symmetric": True},
-                "_still_reference_" + ("off" if trained_still else "on"): {"still_reference": not trained_still}}
+                "_still_reference_" + ("off" if trained_still else "on"): {"still_reference": not trained_still},
+                f"_chain_anchor_{other_anchor}": {"anchor": other_anchor}}
     for suffix, kw in variants.items():
-        if kw:
-            p = WindowPredictor(p.net, device=args.device, iters=DEFAULTS.iterations, **kw)
-        fn = lambda sc, p=p: predict_scene(sc, p, metric="none", grid=DEFAULTS.support_grid)["ratio"]  # noqa: E731
+        anchor = kw.pop("anchor", DEFAULTS.chain_anchor)
+        p = WindowPredictor(node.net, device=args.device, iters=DEFAULTS.iterations, **kw) if kw else node
+        fn = lambda sc, p=p, a=anchor: predict_scene(sc, p, metric="none", grid=DEFAULTS.support_grid,  # noqa: E731
+                                                     anchor=a)["ratio"]
         rows["seurat_node" + suffix] = synthetic_static_drift(fn, args.static_drift, progress=not args.no_progress)
     return rows

@@ -60,6 +60,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="windows per sample; > 1 adds the loss on their chained ratio (drift control)")
     p.add_argument("--stride", type=_positive("--stride"), default=4, help="S between chained windows")
     p.add_argument("--chain-weight", type=float, default=1.0, help="weight of the chained-ratio loss")
+    p.add_argument("--chain-anchor", type=int, default=0, metavar="A",
+                   help="the chained-ratio loss links the windows through their frame stride + A, as the node's "
+                        "chain_anchor does (default 0: Eq. 9, through frame 0 of each window)")
     p.add_argument("--still-weight", type=float, default=0.0,
                    help="weight of the held-still loss: each step also runs one of its windows with every track held "
                         "at its first position (nothing moves, the target is no depth change; +1/chain of the cost)")
@@ -186,6 +189,8 @@ def run(args) -> int:
         raise SeuratError("--exclude-family leaves no family to train on")
     if args.chain > 1 and (window == 0 or not 1 <= args.stride < w or w + (args.chain - 1) * args.stride > args.frames):
         raise SeuratError(f"--chain {args.chain} needs --stride in 1..W-1 and W + (chain-1) x stride <= --frames")
+    if args.chain > 1 and not 0 <= args.chain_anchor <= w - 1 - args.stride:
+        raise SeuratError(f"--chain-anchor {args.chain_anchor} must be in 0..W-1-stride ({w - 1 - args.stride})")
     dcfg = DataConfig(window=window, num_frames=args.frames, num_queries=args.queries, grid=args.grid,
                       grid_max=max(0, args.grid_max), p_reverse=args.reverse_prob, world=args.world,
                       families=families, chain=args.chain, stride=args.stride, lk_cache=args.lk_cache,
@@ -195,7 +200,7 @@ def run(args) -> int:
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,
                        keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
                        time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema,
-                       chain_weight=args.chain_weight, still_weight=args.still_weight)
+                       chain_weight=args.chain_weight, chain_anchor=args.chain_anchor, still_weight=args.still_weight)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress, init=Path(args.init) if args.init else None,

@@ -10,11 +10,12 @@ import numpy as np
 from seurat_ros.config import DEFAULTS
 from seurat_ros.model.lifting.fusion import CausalFusion, FusionParams, lookahead_init
 from seurat_ros.model.geometry import bilinear_sample, lift_points
-from seurat_ros.model.lifting.chaining import (advance_chain, check_anchor, check_window_stride, link_index, ratio_at,
-                                               rereference, start_chain)
+from seurat_ros.model.lifting.chaining import (advance_chain, check_anchor, check_window_stride, link_index,
+                                               ratio_at, rereference, start_chain)
 from seurat_ros.model.lifting.predictor import Predictor
 from seurat_ros.model.lifting.scale import CausalScaler, scale_offline
-from seurat_ros.model.lifting.support import fill_empty_cells, prepare_window, queries_as_support, select_support_grid
+from seurat_ros.model.lifting.support import (fill_empty_cells, prepare_window, queries_as_support,
+                                              select_support_grid, sorted_unique)
 
 
 METRICS = ("causal", "causal_median", "offline", "none")
@@ -73,14 +74,6 @@ def depth_use(depth: np.ndarray | None, height: int, width: int, metric: str = "
     return "scaled" if other_size else None
 
 
-def _sorted_unique(a: np.ndarray) -> np.ndarray:
-    """np.unique(a) for 1-D integer arrays, by sorting (much faster than np.unique's hashing)."""
-    a = np.sort(a)
-    keep = np.ones(a.size, bool)
-    keep[1:] = a[1:] != a[:-1]
-    return a[keep]
-
-
 def _as_ids(x, name: str) -> np.ndarray:
     a = np.asarray(x)
     if a.ndim != 1:
@@ -90,7 +83,7 @@ def _as_ids(x, name: str) -> np.ndarray:
     if a.size and (int(a.min()) < 0 or int(a.max()) > 0xFFFFFFFF):
         raise ValueError(f"{name} must fit in uint32")
     a = a.astype(np.uint32)
-    if _sorted_unique(a).size != a.size:
+    if sorted_unique(a).size != a.size:
         raise ValueError(f"{name} has duplicate ids")
     return a
 
@@ -209,11 +202,8 @@ class StreamingLifter:
     (memory grows with the stream; for bench); "none" - no xyz. xyz is NaN for a track that
     has no estimate yet (`FrameOutput.finite_points` leaves it out).
 
-    Chaining (Eq. 9) passes through frame S + a of each window, frame a of the next, with every
-    window's log ratios taken to its frame a (`anchor`, `seurat_ros.model.lifting.chaining.rereference`;
-    a = 0 is the paper's).
-
-    Window, stride, grid, metric and anchor default to the node's (`seurat_ros.config.LifterConfig`).
+    Window, stride, grid, metric and `anchor` (the chain passes through frame S + a of each window,
+    `chaining.rereference`) default to the node's (`seurat_ros.config.LifterConfig`).
     `FrameInput.meta` (anything: the caller's metadata of the frame) comes back untouched as the
     frame's `FrameOutput.meta`.
 
@@ -225,8 +215,7 @@ class StreamingLifter:
 
     def __init__(self, predictor: Predictor, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride,
                  grid: int = DEFAULTS.support_grid, metric: str = DEFAULTS.metric, max_missing: int = 150,
-                 max_run: int = 256,
-                 fusion: "FusionParams | None" = None, anchor: int = DEFAULTS.chain_anchor):
+                 max_run: int = 256, fusion: "FusionParams | None" = None, anchor: int = DEFAULTS.chain_anchor):
         self.window, self.stride = check_window_stride(window, stride)
         if self.window < 2:
             raise ValueError("window must be >= 2")
@@ -408,7 +397,7 @@ class StreamingLifter:
     def _window_inputs(self, frames: list[_Frame]):
         """Dense inputs of the window over `frames` (W frames; padding repeats the last)."""
         w = len(frames)
-        q = _sorted_unique(np.concatenate([fr.known for fr in frames]))  # (N,) slots, sorted
+        q = sorted_unique(np.concatenate([fr.known for fr in frames]))  # (N,) slots, sorted
         n = q.size
         uv = np.zeros((w, n, 2), np.float32)
         vis = np.zeros((w, n), bool)

@@ -79,6 +79,14 @@ def fill_empty_cells(sel: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------
 # Window inputs
 # ----------------------------------------------------------------------------------------
+def sorted_unique(a: np.ndarray) -> np.ndarray:
+    """np.unique(a) for 1-D integer arrays, by sorting (much faster than np.unique's hashing)."""
+    a = np.sort(a)
+    keep = np.ones(a.size, bool)
+    keep[1:] = a[1:] != a[:-1]
+    return a[keep]
+
+
 def _last_index(mask: np.ndarray) -> np.ndarray:
     """mask (W, N) -> (W, N) index of the last True at or before each frame, -1 if none."""
     ar = np.arange(mask.shape[0])[:, None]

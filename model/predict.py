@@ -146,8 +146,8 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
-    window" ablation). anchor: the window frame the chain passes through. precision / iters / symmetric / still_reference (None: the checkpoint's)
-    configure the `WindowPredictor`. The
+    window" ablation). anchor: the window frame the chain passes through. precision / iters /
+    symmetric / still_reference (None: the checkpoint's) configure the `WindowPredictor`. The
     checkpoint is loaded on first use and kept."""
     cache: dict[str, Predictor] = {}
     if predictor is not None:

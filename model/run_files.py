@@ -201,6 +201,12 @@ def _lk_line(d: dict[str, Any]) -> str:
             "the rendered images (`model/lk_data.py`)")
 
 
+def _anchor_text(t: dict[str, Any]) -> str:
+    """The chained loss's link frame, for the model card ("" for Eq. 9's frame S)."""
+    a = int(t.get("chain_anchor", 0))
+    return f", linked through window frame S + {a}" if a else ""
+
+
 def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "") -> dict[str, Any]:
     """Copy a run's checkpoint (weights only) to `dest`/seurat.pt with config.json and MODEL_CARD.md."""
     run, dest = Path(run), Path(dest)
@@ -276,7 +282,7 @@ queries to the query's first visible frame when it starts inside the window (wha
 
 ## Optimisation
 Window-wise L1 on log ratios of queries and supports (Eq. 8), plus {t.get('chain_weight', 0.0) if d.get('chain', 1) > 1 else 0}
-x L1 on the queries' log ratio chained over the sample's windows (Eq. 9 through window frame S + {t.get('chain_anchor', 0)}; drift control), summed over iterations with
+x L1 on the queries' log ratio chained over the sample's windows (Eq. 9{_anchor_text(t)}; drift control), summed over iterations with
 weight {t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}){still}.
 AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} warm-up steps then linear decay to 0
 (by steps or by the wall-time budget of {t.get('time_budget_s', 0) / 60:.0f} min, whichever ends first), grad clip

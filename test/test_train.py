@@ -308,6 +308,15 @@ def test_train_cli_grow_needs_init(tmp_path, capsys):
     assert "--grow needs --init" in capsys.readouterr().err
 
 
+def test_train_cli_chain_anchor_range(tmp_path, capsys):
+    from seurat_ros.cli import main
+
+    # W 8, stride 4: the chained loss can link through window frames 4..7, so the anchor is 0..3
+    args = ["train", "--out", str(tmp_path / "r"), "--chain", "2", "--stride", "4", "--steps", "1"]
+    assert main(args + ["--chain-anchor", "4"]) == 1
+    assert "--chain-anchor 4 must be in 0..W-1-stride (3)" in capsys.readouterr().err
+
+
 def test_resume_a_checkpoint_with_the_old_key_names(tmp_path):
     """A resumable checkpoint written before the branches were modules (the committed one, its
     keys renamed as the older code wrote them): its weights, optimiser state (matched by

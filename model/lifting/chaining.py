@@ -39,17 +39,15 @@ def link_index(window: int, stride: int, anchor: int = 0) -> int:
 def rereference(lr: np.ndarray, anchor: int) -> np.ndarray:
     """(N, W) log ratios to a window's frame 0 -> to its frame `anchor`.
 
-    Why an anchor: the model's answer for a window's first frame carries a bias of its own (on
-    static points of the static-camera test scenes about -0.0004 in log ratio per window, the
-    same whether the chain passes through frame 4, 6 or 7). Linked through frame 0 of every
+    Why an anchor: the model's answer for a window's first frame may carry a bias of its own (the
+    shipped weights of 2026-12-16: on static points of the static-camera test scenes about -0.0004
+    in log ratio per window, the same whether the chain passes through frame 4, 6 or 7). Linked through frame 0 of every
     window it adds up window after window; linked through frames a and S + a, both away from the
     window's start, it cancels. The price: under camera motion the model's answers a few frames
     from its reference frame are noisier than the reference itself, and each join of two windows
     shows that (model/ablations/README.md, "Chain anchor")."""
     lr = np.asarray(lr, dtype=np.float32)
-    if anchor == 0 or lr.shape[1] == 0:
-        return lr
-    return lr - lr[:, anchor:anchor + 1]
+    return lr - lr[:, anchor:anchor + 1] if anchor else lr
 
 
 def num_windows(num_frames: int, window: int, stride: int) -> int:
@@ -107,10 +105,10 @@ def chain_windows(
     link = link_index(window, stride, anchor)
     ar = np.arange(n)
     for k in range(k_all):
-        lr = np.asarray(log_ratios[k], dtype=np.float32)
+        lr = np.asarray(log_ratios[k])
         if lr.shape != (n, window):
             raise ValueError(f"log_ratios[{k}] must be {(n, window)}, got {lr.shape}")
-        lr = rereference(lr, anchor)
+        lr = rereference(lr, anchor)            # float32, to frame a
         start = k0 == k
         base = start_chain(base, lr, start, first - k * stride)
         lo = k * stride

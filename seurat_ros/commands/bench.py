@@ -366,15 +366,15 @@ def static_drift_rows(args: argparse.Namespace) -> dict:
 
     ck = args.checkpoint or str(default_weights())
     rows = {}
-    p = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations)
-    trained_still = p.still_reference                 # as the checkpoint was trained; the third row flips it
-    node = p
+    node = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations)
+    trained_still = node.still_reference              # as the checkpoint was trained; the third row flips it
     other_anchor = 2 if DEFAULTS.chain_anchor != 2 else 0
-    variants = {"": {}, "_symmetric": {"symmetric": True},
-                "_still_reference_" + ("off" if trained_still else "on"): {"still_reference": not trained_still},
-                f"_chain_anchor_{other_anchor}": {"anchor": other_anchor}}
-    for suffix, kw in variants.items():
-        anchor = kw.pop("anchor", DEFAULTS.chain_anchor)
+    # suffix: (the predictor's options beyond the node's, chain anchor)
+    variants = {"": ({}, DEFAULTS.chain_anchor), "_symmetric": ({"symmetric": True}, DEFAULTS.chain_anchor),
+                "_still_reference_" + ("off" if trained_still else "on"):
+                    ({"still_reference": not trained_still}, DEFAULTS.chain_anchor),
+                f"_chain_anchor_{other_anchor}": ({}, other_anchor)}
+    for suffix, (kw, anchor) in variants.items():
         p = WindowPredictor(node.net, device=args.device, iters=DEFAULTS.iterations, **kw) if kw else node
         fn = lambda sc, p=p, a=anchor: predict_scene(sc, p, metric="none", grid=DEFAULTS.support_grid,  # noqa: E731
                                                      anchor=a)["ratio"]

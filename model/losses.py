@@ -1,8 +1,11 @@
 """Training losses of the Seurat window model (paper Eq. 8; supplement): window-wise L1 on log depth
 ratios of query and supporting points (masked), summed over refinement iterations with weight
 gamma^(iters-1-i) (CoTracker), the L1 loss of the chained ratio of K windows (Eq. 9), and the
-auxiliary L1 loss on the positions of truly occluded points (normalised image units), and the
-held-still loss (`still_loss`: a window in which nothing moves has no depth change).
+auxiliary L1 loss on the positions of truly occluded points (normalised image units), the
+held-still loss (`still_loss`: a window in which nothing moves has no depth change), and the
+acceleration loss (`accel_l1`: L1 of the second difference in time of the log-ratio error, over
+the chained span where windows are chained - the quantity the bench's temporal coherence TC
+measures in 3D, joins of windows included).
 
 Shapes: B batch, N queries, M supports, W window, K chained windows.
 """
@@ -40,6 +43,19 @@ def position_l1(pred_p: torch.Tensor, gt_uv: torch.Tensor, occ: torch.Tensor, im
     e = (pred_p - gt).abs().sum(-1) * scale                         # (B, K, W)
     m = occ.to(e.dtype)
     return (e * m).sum(), m.sum()
+
+
+def accel_l1(pred: torch.Tensor, tgt: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """L1 of the second difference along the last axis of the log-ratio error.
+
+    pred, tgt (..., F), mask (..., F) bool -> (sum of |a_pred - a_tgt|, number of frame triples),
+    a(t) = x(t+1) - 2 x(t) + x(t-1), over triples whose three frames are all in `mask`. It does not
+    depend on the reference frame (a constant offset has no second difference).
+    """
+    e = pred - tgt
+    a = e[..., 2:] - 2.0 * e[..., 1:-1] + e[..., :-2]
+    m = (mask[..., 2:] & mask[..., 1:-1] & mask[..., :-2]).to(a.dtype)
+    return (a.abs() * m).sum(), m.sum()
 
 
 def chain_log_ratios(lr: torch.Tensor, ref: torch.Tensor, stride: int, anchor: int = 0) -> torch.Tensor:
@@ -99,16 +115,25 @@ def window_loss(out: dict[str, Any], batch: dict[str, torch.Tensor], cfg: TrainC
         ls = ss / cs.clamp(min=1)
         lp = (pq + ps) / (npq + nps).clamp(min=1)
         lc = torch.zeros((), device=total.device)
+        la = torch.zeros((), device=total.device)
+        q = out["q_log_ratio_iters"][i]
         if chain is not None:
             k, stride = chain
-            q = out["q_log_ratio_iters"][i]
             pred = chain_log_ratios(q.reshape(-1, k, *q.shape[1:]), batch["c_ref"], stride, cfg.chain_anchor)
             m = batch["c_mask"].to(pred.dtype)
             lc = ((pred - batch["c_lr"]).abs() * m).sum() / m.sum().clamp(min=1)
-        total = total + wgt * (lq + ls + cfg.aux_weight * lp + cfg.chain_weight * lc)
+            if cfg.accel_weight > 0:
+                sa, ca = accel_l1(pred, batch["c_lr"], batch["c_mask"])
+                la = sa / ca.clamp(min=1)
+        elif cfg.accel_weight > 0:
+            sa, ca = accel_l1(q, batch["q_lr"], batch["q_mask"])
+            la = sa / ca.clamp(min=1)
+        total = total + wgt * (lq + ls + cfg.aux_weight * lp + cfg.chain_weight * lc + cfg.accel_weight * la)
         if i == n_it - 1:
             parts = {"loss_q": float(lq.detach()), "loss_s": float(ls.detach()), "loss_pos": float(lp.detach())}
             if chain is not None:
                 parts["loss_chain"] = float(lc.detach())
+            if cfg.accel_weight > 0:
+                parts["loss_accel"] = float(la.detach())
     parts["loss"] = float(total.detach())
     return total, parts

@@ -243,6 +243,8 @@ def export_weights(run: Path, dest: Path, which: str = "best.pt", notes: str = "
     sps = np.median([r["sec_per_step"] for r in trains]) if trains else float("nan")
     still = (f", plus {t['still_weight']} x the held-still loss (one window per step with every track held at its "
              "first position: L1 of its log ratios, whose target is 0)" if t.get("still_weight", 0) > 0 else "")
+    accel = (f", plus {t['accel_weight']} x the acceleration loss (L1 of the second difference in time of the "
+             "queries' log-ratio error over the chained span, joins of windows included)" if t.get("accel_weight", 0) > 0 else "")
     which_text = ("best validation step" if which == "best.pt" else f"`{which}`") + (
         ", its weight average" if "ema" in ck else "")
     card = f"""# Seurat window model — model card
@@ -283,7 +285,7 @@ queries to the query's first visible frame when it starts inside the window (wha
 ## Optimisation
 Window-wise L1 on log ratios of queries and supports (Eq. 8), plus {t.get('chain_weight', 0.0) if d.get('chain', 1) > 1 else 0}
 x L1 on the queries' log ratio chained over the sample's windows (Eq. 9{_anchor_text(t)}; drift control), summed over iterations with
-weight {t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}){still}.
+weight {t.get('gamma')}^(iters-1-i), plus {t.get('aux_weight')} x L1 on occluded positions (units of S/{t.get('pos_scale')}){still}{accel}.
 AdamW lr {t.get('lr')}, weight decay {t.get('weight_decay')}, {t.get('warmup')} warm-up steps then linear decay to 0
 (by steps or by the wall-time budget of {t.get('time_budget_s', 0) / 60:.0f} min, whichever ends first), grad clip
 {t.get('clip')}, batch {t.get('batch')}, bf16={t.get('bf16')}, {t.get('threads')} CPU thread(s).

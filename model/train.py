@@ -59,6 +59,7 @@ class TrainConfig:
     chain_weight: float = 1.0      # weight of the chained-ratio loss (DataConfig.chain > 1)
     chain_anchor: int = 0          # the chained-ratio loss links windows through their frame S + a (0: Eq. 9)
     still_weight: float = 0.0      # weight of the held-still loss: one window per step held still, target 0
+    accel_weight: float = 0.0      # weight of the acceleration loss (second difference of the chained ratio's error)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -1,7 +1,9 @@
 """`seurat bench` logic: every registered method over held-out synthetic scenes, scored.
 
 - `score_depth(scene, depth)`      metrics of one method's (T, N) depth on one scene, all scalings
-- `run_bench(scenes, methods)`     {method: {family | "all": {scaling: metrics}}} (mean over scenes)
+- `run_bench(scenes, methods)`     {method: {family | "all": {scaling: metrics}}} (mean over scenes);
+                                   groups of families, and the tracks of some families in bins of
+                                   their true depth change (`change_bins`)
 - `format_tables(results)`         the text tables (one per family and the average)
 - `summary_rows(results, family)`  the headline numbers per method (the bench columns)
 
@@ -51,6 +53,46 @@ def score_depth(scene: Scene, depth: np.ndarray, scalings: Sequence[str] = SCALI
 
 
 GROUP_PREFIX = "group: "
+CHANGE_PREFIX = "change: "
+#: edges of the bins of a track's true depth change: the range of its true log depth over the
+#: frames it is evaluated and visible (0.003: a third of a percent, below the smallest APD threshold
+#: of most cameras)
+CHANGE_EDGES: tuple[float, ...] = (0.0, 0.003, 0.03, 0.1, np.inf)
+
+
+def change_label(i: int) -> str:
+    """Name of bin i of `CHANGE_EDGES`: the depth change in percent of the log depth range."""
+    lo, hi = CHANGE_EDGES[i], CHANGE_EDGES[i + 1]
+    return f"{CHANGE_PREFIX}< {100 * hi:g} %" if lo == 0 else (
+        f"{CHANGE_PREFIX}> {100 * lo:g} %" if not np.isfinite(hi) else f"{CHANGE_PREFIX}{100 * lo:g}-{100 * hi:g} %")
+
+
+def change_bins(scene: Scene) -> np.ndarray:
+    """(N,) int bin of `CHANGE_EDGES` of each query track's true depth change (-1: under 2 frames)."""
+    T = scene.query.vis.shape[0]
+    z = np.asarray(scene.query_xyz[..., 2], np.float64)
+    ok = np.asarray(scene.query_gt.vis, bool) & started_mask(T, track_start(scene)) & (z > 0)
+    lz = np.log(np.where(ok, z, 1.0))
+    span = np.where(ok.sum(0) >= 2, np.where(ok, lz, -np.inf).max(0) - np.where(ok, lz, np.inf).min(0), np.nan)
+    out = np.full(span.shape, -1)
+    fin = np.isfinite(span)
+    out[fin] = np.searchsorted(np.asarray(CHANGE_EDGES), span[fin], side="right") - 1
+    return out
+
+
+def score_by_change(scene: Scene, depth: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:
+    """{change bin label: {"per_trajectory": metrics}} of one method on one scene's tracks, split by
+    their true depth change (bins with no track are left out)."""
+    xyz, vis = prediction_of(scene, depth)
+    gt_vis = np.asarray(scene.query_gt.vis, bool)
+    bins, start = change_bins(scene), track_start(scene)
+    out = {}
+    for i in range(len(CHANGE_EDGES) - 1):
+        sel = bins == i
+        if sel.any():
+            out[change_label(i)] = {"per_trajectory": M.evaluate(xyz[:, sel], vis[:, sel], scene.query_xyz[:, sel],
+                                                                 gt_vis[:, sel], start[sel], scene.K)}
+    return out
 
 
 def run_bench(
@@ -59,9 +101,12 @@ def run_bench(
     total: int | None = None,
     progress: bool = True,
     groups: Mapping[str, Sequence[str]] | None = None,
+    change_families: Sequence[str] = (),
 ) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
     """Score every method on every scene; means per camera family, per group of families
-    (`groups`: {name: families}, keys "group: NAME") and over all scenes.
+    (`groups`: {name: families}, keys "group: NAME") and over all scenes; the tracks of the
+    scenes of `change_families` also by their true depth change (keys "change: ...", per-trajectory
+    scaling only, the mean over scenes that have tracks in the bin).
 
     Returns results[method][family, "group: NAME" or "all"][scaling] = mean metrics, plus
     results[method][...]["_scenes"] = number of scenes. Scenes are consumed one at a time
@@ -72,8 +117,11 @@ def run_bench(
     for scene in bar:
         for name, fn in methods.items():
             bar.set_postfix_str(f"{scene.family}/{name}")
-            scores = score_depth(scene, fn(scene))
-            per[name].setdefault(scene.family, []).append(scores)
+            depth = fn(scene)
+            per[name].setdefault(scene.family, []).append(score_depth(scene, depth))
+            if scene.family in change_families:
+                for label, scores in score_by_change(scene, depth).items():
+                    per[name].setdefault(label, []).append(scores)
     results: dict = {}
     for name, fams in per.items():
         results[name] = {}
@@ -81,7 +129,10 @@ def run_bench(
         for fam, rows in sorted(fams.items()):
             results[name][fam] = _mean_by_scaling(rows)
             results[name][fam]["_scenes"] = len(rows)
-            all_rows += rows
+            if fam.startswith(CHANGE_PREFIX):
+                results[name][fam]["_families"] = list(change_families)
+            else:
+                all_rows += rows
         for g, members in (groups or {}).items():
             rows = [r for f in members for r in fams.get(f, [])]
             if rows:
@@ -98,13 +149,22 @@ def _mean_by_scaling(rows: list[dict[str, dict[str, float]]]) -> dict:
 
 
 def families_of(results: Mapping) -> list[str]:
-    """Camera families present in `results`, sorted, then the groups, then "all"."""
+    """Camera families present in `results`, sorted, then the groups, then "all", then the depth
+    change bins (in the order of `CHANGE_EDGES`)."""
     fams: set[str] = set()
     groups: list[str] = []
+    changes: set[str] = set()
     for per_fam in results.values():
-        fams |= {f for f in per_fam if f != "all" and not f.startswith(GROUP_PREFIX)}
+        fams |= {f for f in per_fam if f != "all" and not f.startswith((GROUP_PREFIX, CHANGE_PREFIX))}
         groups += [g for g in per_fam if g.startswith(GROUP_PREFIX) and g not in groups]
-    return sorted(fams) + groups + ["all"]
+        changes |= {f for f in per_fam if f.startswith(CHANGE_PREFIX)}
+    ordered = [change_label(i) for i in range(len(CHANGE_EDGES) - 1)]
+    return sorted(fams) + groups + ["all"] + [c for c in ordered if c in changes]
+
+
+def is_family(key: str) -> bool:
+    """Whether a key of `results[method]` is a camera family (not a group, a change bin or "all")."""
+    return key != "all" and not key.startswith((GROUP_PREFIX, CHANGE_PREFIX))
 
 
 def summary_rows(results: Mapping, family: str = "all") -> dict[str, dict[str, float]]:
@@ -138,6 +198,11 @@ def format_tables(results: Mapping) -> str:
     blocks = []
     for fam in families_of(results):
         n = max((int(r.get(fam, {}).get("_scenes", 0)) for r in results.values()), default=0)
+        if fam.startswith(CHANGE_PREFIX):
+            fams = ", ".join(next(r[fam]["_families"] for r in results.values() if fam in r))
+            blocks.append(format_table(summary_rows(results, fam), f"== tracks of {fams} whose true depth changes by "
+                                       f"{fam[len(CHANGE_PREFIX):]} ({n} scenes; per-trajectory columns) =="))
+            continue
         label = ("average over all scenes" if fam == "all" else
                  f"{fam.replace(GROUP_PREFIX, 'group ')}" if fam.startswith(GROUP_PREFIX) else f"family {fam}")
         blocks.append(format_table(summary_rows(results, fam), f"== {label} ({n} scenes) =="))
@@ -159,7 +224,7 @@ def held_out_rows(results: Mapping, out_row: str, in_row: str, held_out: Sequenc
     whether the family was held out; then the mean over the families that both were trained on
     ("trained in by both": the two runs' in-family parity)."""
     rows, shared = [], []
-    fams = [f for f in families_of(results) if f != "all" and not f.startswith(GROUP_PREFIX)]
+    fams = [f for f in families_of(results) if is_family(f)]
     for fam in fams:
         a = results.get(in_row, {}).get(fam, {}).get(scaling, {}).get(key)
         b = results.get(out_row, {}).get(fam, {}).get(scaling, {}).get(key)

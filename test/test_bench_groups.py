@@ -10,11 +10,14 @@ from seurat_ros.model.baselines import METHODS
 from seurat_ros import bench as B
 
 
+def _with_mono(sc, fam):
+    mono = np.broadcast_to(sc.query_depth.mean(), (sc.num_frames, sc.height, sc.width)).astype(np.float32)
+    return dataclasses.replace(sc, family=fam, mono_depth=mono)
+
+
 def test_groups_are_the_mean_over_their_scenes_and_are_tabulated():
     def scene(seed, fam):
-        sc = toy_scene(seed)
-        mono = np.broadcast_to(sc.query_depth.mean(), (sc.num_frames, sc.height, sc.width)).astype(np.float32)
-        return dataclasses.replace(sc, family=fam, mono_depth=mono)
+        return _with_mono(toy_scene(seed), fam)
 
     scenes = [scene(s, f) for s, f in ((0, "a"), (1, "a"), (2, "b"), (3, "c"))]
     methods = {"constant": METHODS["constant"]}
@@ -26,6 +29,34 @@ def test_groups_are_the_mean_over_their_scenes_and_are_tabulated():
     assert B.families_of(res) == ["a", "b", "c", "group: ab", "all"]
     text = B.format_tables(res)
     assert "== group ab (3 scenes) ==" in text and "== family c (1 scenes) ==" in text
+
+
+def test_tracks_of_some_families_are_also_scored_by_their_true_depth_change():
+    sc = _with_mono(toy_scene(4), "still")
+    seen = np.flatnonzero(np.asarray(sc.query_gt.vis).sum(0) >= 8)[:4]   # tracks seen on 8 frames or more
+    z = np.array(sc.query_xyz[..., 2], np.float64)
+    z[:, seen[:3]] = z[:1, seen[:3]]                      # three tracks whose depth never changes
+    z[:, seen[3]] = z[0, seen[3]] * np.linspace(1.0, 1.2, sc.num_frames)   # one that grows by 18 % in log depth
+    xyz = np.array(sc.query_xyz, np.float64)
+    xyz[..., :2] *= (z / sc.query_xyz[..., 2])[..., None]        # the same rays, the new depths
+    xyz[..., 2] = z
+    sc = dataclasses.replace(sc, query_xyz=xyz, query_depth=z.astype(np.float32))
+    bins = B.change_bins(sc)
+    assert (bins[seen[:3]] == 0).all() and bins[seen[3]] == len(B.CHANGE_EDGES) - 2
+    unseen = np.asarray(sc.query_gt.vis).sum(0) == 0      # never visible: no depth change to bin
+    assert (bins[unseen] == -1).all() and set(bins[~unseen].tolist()) <= set(range(len(B.CHANGE_EDGES) - 1))
+    other = _with_mono(toy_scene(5), "moving")
+    methods = {"constant": METHODS["constant"]}
+    res = B.run_bench([sc, other], methods, progress=False, change_families=("still",))["constant"]
+    still, grows = B.change_label(0), B.change_label(len(B.CHANGE_EDGES) - 2)
+    assert still == "change: < 0.3 %" and grows == "change: > 10 %"
+    # constant depth is exact where nothing changes; the bins never enter the average over scenes
+    assert res[still]["per_trajectory"]["apd"] > res[grows]["per_trajectory"]["apd"]
+    assert res["all"]["_scenes"] == 2 and res[grows]["_scenes"] == 1 and res[grows]["_families"] == ["still"]
+    keys = B.families_of({"constant": res})
+    assert keys[:3] == ["moving", "still", "all"] and all(k.startswith(B.CHANGE_PREFIX) for k in keys[3:])
+    text = B.format_tables({"constant": res})
+    assert "== tracks of still whose true depth changes by > 10 % (1 scenes; per-trajectory columns) ==" in text
 
 
 def _cell(apd):

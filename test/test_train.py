@@ -118,6 +118,46 @@ def test_held_still_loss_teaches_no_depth_change_where_nothing_moves():
     assert "loss_still" not in train_step(net, opt, sched, batch, TrainConfig(steps=30))
 
 
+def test_accel_loss_sees_jitter_not_offsets_or_trends():
+    from seurat_ros.model.losses import accel_l1
+
+    t = torch.arange(12, dtype=torch.float32)
+    tgt = 0.01 * t ** 2                                   # a depth change with its own acceleration
+    mask = torch.ones(12, dtype=torch.bool)
+    smooth = tgt + 0.3 - 0.02 * t                         # wrong level and wrong rate: no acceleration error
+    assert float(accel_l1(smooth, tgt, mask)[0]) == pytest.approx(0.0, abs=1e-5)
+    jitter = tgt + 0.05 * (-1.0) ** t                     # per-frame flicker of +-0.05: |a| = 0.2 per triple
+    s, n = accel_l1(jitter, tgt, mask)
+    assert int(n) == 10 and float(s / n) == pytest.approx(0.2, rel=1e-5)
+    mask[5] = False                                       # a hole removes the three triples through frame 5
+    assert int(accel_l1(jitter, tgt, mask)[1]) == 7
+
+
+def test_accel_weight_smooths_the_predicted_ratios():
+    from seurat_ros.model.losses import accel_l1
+
+    torch.manual_seed(0)
+    sc = toy_scene(5)
+    rng = np.random.default_rng(2)
+    batch = collate([make_window(sc, s, DCFG, rng, use_tracker=False) for s in (0, 4, 8)])
+
+    def accel_after(weight: float) -> float:
+        torch.manual_seed(1)
+        net = SeuratNet(TINY)
+        cfg = TrainConfig(steps=30, warmup=2, lr=2e-3, accel_weight=weight)
+        opt, sched = make_optim(net, cfg)
+        for _ in range(30):
+            parts = train_step(net, opt, sched, batch, cfg)
+        assert ("loss_accel" in parts) == (weight > 0)
+        with torch.no_grad():
+            q = net(batch["q_uv"], batch["q_vis"], batch["s_uv"], batch["s_vis"], batch["image_hw"])["q_log_ratio"]
+        s, n = accel_l1(q, batch["q_lr"], batch["q_mask"])
+        return float(s / n)
+
+    a0, a20 = accel_after(0.0), accel_after(20.0)                  # 1.5e-3 and 2.8e-4 when written
+    assert a20 < 0.8 * a0, (a0, a20)
+
+
 def _toy_make(seed: int):
     return toy_scene(int(seed), num_frames=16, num_queries=32, num_support=300)
 

@@ -27,6 +27,9 @@ DEFAULT_FRAMES = 24
 DEFAULT_SCENES = 5
 MAX_FRAMES = 2000
 MAX_SCENES = 1000
+#: the group of families whose tracks are also scored by their true depth change: with a static
+#: camera, a track's depth changes only when its point moves by itself
+CHANGE_GROUP = "static camera"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -289,8 +292,10 @@ def run(args: argparse.Namespace) -> int:
     missing = [n for o, i, _ in pairs for n in (o, i) if n not in methods]
     if missing:
         raise SeuratError(f"--held-out: row {missing[0]!r} is not benched (add it with --method / --extra)")
+    groups = dict(getattr(_synth(), "FAMILY_GROUPS", None) or {})
     results = B.run_bench(iter_scenes(plan, args.frames, args.oracle_tracker), methods, total=len(plan),
-                          progress=not args.no_progress, groups=getattr(_synth(), "FAMILY_GROUPS", None))
+                          progress=not args.no_progress, groups=groups,
+                          change_families=groups.get(CHANGE_GROUP, ()))
     seconds = time.perf_counter() - t0
     tracker = "oracle tracker" if args.oracle_tracker else "noisy tracker"
     kinds = {"mono": "monocular depth", "camera": "depth camera (rows @camera)",

@@ -66,6 +66,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--still-weight", type=float, default=0.0,
                    help="weight of the held-still loss: each step also runs one of its windows with every track held "
                         "at its first position (nothing moves, the target is no depth change; +1/chain of the cost)")
+    p.add_argument("--accel-weight", type=float, default=0.0,
+                   help="weight of the acceleration loss: L1 of the second difference in time of the log-ratio "
+                        "error, over the chained span with --chain > 1 (the bench's temporal coherence; default 0)")
     p.add_argument("--lk-cache", metavar="DIR", default="",
                    help="rendered training scenes (python -m seurat_ros.model.lk_data --out DIR): with --lk-fraction, "
                         "their windows take the lifter's own Lucas-Kanade supporting grid on the images")
@@ -158,8 +161,8 @@ def run(args) -> int:
         raise SeuratError("--device cuda: no CUDA device available")
     if not 0.0 <= args.ema < 1.0:
         raise SeuratError(f"--ema must be in [0, 1), got {args.ema}")
-    if args.still_weight < 0 or args.chain_weight < 0:
-        raise SeuratError("--still-weight and --chain-weight must be non-negative")
+    if args.still_weight < 0 or args.chain_weight < 0 or args.accel_weight < 0:
+        raise SeuratError("--still-weight, --chain-weight and --accel-weight must be non-negative")
     if not 0.0 <= args.lk_fraction <= 1.0 or (args.lk_fraction > 0) != bool(args.lk_cache):
         raise SeuratError("--lk-fraction (in [0, 1]) and --lk-cache go together")
     if not 0.0 <= args.reverse_prob <= 1.0:
@@ -200,7 +203,8 @@ def run(args) -> int:
                        ckpt_every=args.ckpt_every, val_every=args.val_every, val_scenes=args.val_scenes,
                        keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
                        time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema,
-                       chain_weight=args.chain_weight, chain_anchor=args.chain_anchor, still_weight=args.still_weight)
+                       chain_weight=args.chain_weight, chain_anchor=args.chain_anchor, still_weight=args.still_weight,
+                       accel_weight=args.accel_weight)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress, init=Path(args.init) if args.init else None,

@@ -80,12 +80,12 @@ def change_bins(scene: Scene) -> np.ndarray:
     return out
 
 
-def score_by_change(scene: Scene, depth: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:
+def score_by_change(scene: Scene, depth: np.ndarray, bins: np.ndarray) -> dict[str, dict[str, dict[str, float]]]:
     """{change bin label: {"per_trajectory": metrics}} of one method on one scene's tracks, split by
-    their true depth change (bins with no track are left out)."""
+    their true depth change (`bins`: `change_bins(scene)`; bins with no track are left out)."""
     xyz, vis = prediction_of(scene, depth)
     gt_vis = np.asarray(scene.query_gt.vis, bool)
-    bins, start = change_bins(scene), track_start(scene)
+    start = track_start(scene)
     out = {}
     for i in range(len(CHANGE_EDGES) - 1):
         sel = bins == i
@@ -115,12 +115,13 @@ def run_bench(
     per: dict[str, dict[str, list[dict[str, dict[str, float]]]]] = {m: {} for m in methods}
     bar = tqdm(scenes, total=total, desc="bench", unit="scene", disable=not progress)
     for scene in bar:
+        bins = change_bins(scene) if scene.family in change_families else None   # once per scene
         for name, fn in methods.items():
             bar.set_postfix_str(f"{scene.family}/{name}")
             depth = fn(scene)
             per[name].setdefault(scene.family, []).append(score_depth(scene, depth))
-            if scene.family in change_families:
-                for label, scores in score_by_change(scene, depth).items():
+            if bins is not None:
+                for label, scores in score_by_change(scene, depth, bins).items():
                     per[name].setdefault(label, []).append(scores)
     results: dict = {}
     for name, fams in per.items():

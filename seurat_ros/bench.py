@@ -6,6 +6,8 @@
                                    their true depth change (`change_bins`)
 - `format_tables(results)`         the text tables (one per family and the average)
 - `summary_rows(results, family)`  the headline numbers per method (the bench columns)
+- `paired_rows(results, a, b)`     method a against method b scene by scene (mean difference of
+                                   per-trajectory APD, its standard error, wins), per family
 
 A method is `Scene -> (T, N) depth` (`seurat_ros.model.baselines.METHODS`); its 3D tracks are
 `lift(tracker uv, depth, K)` and its visibility is the tracker's, for every method alike.
@@ -109,27 +111,27 @@ def run_bench(
     scaling only, the mean over scenes that have tracks in the bin).
 
     Returns results[method][family, "group: NAME" or "all"][scaling] = mean metrics, plus
-    results[method][...]["_scenes"] = number of scenes. Scenes are consumed one at a time
-    (nothing is kept but the scores).
+    results[method][...]["_scenes"] = number of scenes and ["_apd_traj"] = [[scene, APD], ...]
+    (per-trajectory APD of each scene by its index in `scenes`: `paired_rows`). Scenes are
+    consumed one at a time (nothing is kept but the scores).
     """
-    per: dict[str, dict[str, list[dict[str, dict[str, float]]]]] = {m: {} for m in methods}
+    per: dict[str, dict[str, list[tuple[int, dict[str, dict[str, float]]]]]] = {m: {} for m in methods}
     bar = tqdm(scenes, total=total, desc="bench", unit="scene", disable=not progress)
-    for scene in bar:
+    for i, scene in enumerate(bar):
         bins = change_bins(scene) if scene.family in change_families else None   # once per scene
         for name, fn in methods.items():
             bar.set_postfix_str(f"{scene.family}/{name}")
             depth = fn(scene)
-            per[name].setdefault(scene.family, []).append(score_depth(scene, depth))
+            per[name].setdefault(scene.family, []).append((i, score_depth(scene, depth)))
             if bins is not None:
                 for label, scores in score_by_change(scene, depth, bins).items():
-                    per[name].setdefault(label, []).append(scores)
+                    per[name].setdefault(label, []).append((i, scores))
     results: dict = {}
     for name, fams in per.items():
         results[name] = {}
-        all_rows: list[dict[str, dict[str, float]]] = []
+        all_rows: list[tuple[int, dict[str, dict[str, float]]]] = []
         for fam, rows in sorted(fams.items()):
-            results[name][fam] = _mean_by_scaling(rows)
-            results[name][fam]["_scenes"] = len(rows)
+            results[name][fam] = _cell(rows)
             if fam.startswith(CHANGE_PREFIX):
                 results[name][fam]["_families"] = list(change_families)
             else:
@@ -137,16 +139,21 @@ def run_bench(
         for g, members in (groups or {}).items():
             rows = [r for f in members for r in fams.get(f, [])]
             if rows:
-                results[name][GROUP_PREFIX + g] = {**_mean_by_scaling(rows), "_scenes": len(rows)}
-        results[name]["all"] = _mean_by_scaling(all_rows)
-        results[name]["all"]["_scenes"] = len(all_rows)
+                results[name][GROUP_PREFIX + g] = _cell(rows)
+        results[name]["all"] = _cell(all_rows)
     return results
 
 
-def _mean_by_scaling(rows: list[dict[str, dict[str, float]]]) -> dict:
+def _cell(rows: list[tuple[int, dict[str, dict[str, float]]]]) -> dict:
+    """One results cell from (scene index, {scaling: metrics}) rows: the mean metrics per
+    scaling, the number of scenes and each scene's per-trajectory APD."""
     if not rows:
-        return {}
-    return {s: M.mean_metrics([r[s] for r in rows]) for s in rows[0]}
+        return {"_scenes": 0, "_apd_traj": []}
+    scores = [r for _, r in rows]
+    out: dict = {s: M.mean_metrics([r[s] for r in scores]) for s in scores[0]}
+    out["_scenes"] = len(rows)
+    out["_apd_traj"] = [[int(i), float(r.get("per_trajectory", {}).get("apd", np.nan))] for i, r in rows]
+    return out
 
 
 def families_of(results: Mapping) -> list[str]:
@@ -208,6 +215,44 @@ def format_tables(results: Mapping) -> str:
                  f"{fam.replace(GROUP_PREFIX, 'group ')}" if fam.startswith(GROUP_PREFIX) else f"family {fam}")
         blocks.append(format_table(summary_rows(results, fam), f"== {label} ({n} scenes) =="))
     return "\n\n".join(blocks)
+
+
+# ----------------------------------------------------------------------------------------------
+# paired comparison of two rows
+
+
+def paired_rows(results: Mapping, a: str, b: str) -> list[dict]:
+    """Row `a` against row `b` scene by scene: for every family, group, "all" and change bin that
+    both have, the mean over their common scenes of the difference of per-trajectory APD (a - b),
+    its standard error (the scenes' differences, ddof 1; NaN with one scene), and on how many
+    scenes a scored higher. Both rows see the same scenes, so the scene-to-scene spread that
+    dominates one row's mean (one hard scene, a few easy ones) cancels: a difference several
+    standard errors from 0 is one the test split agrees on."""
+    rows = []
+    for fam in families_of(results):
+        pa = dict((int(i), v) for i, v in results.get(a, {}).get(fam, {}).get("_apd_traj", []))
+        pb = dict((int(i), v) for i, v in results.get(b, {}).get(fam, {}).get("_apd_traj", []))
+        common = sorted(i for i in set(pa) & set(pb) if np.isfinite(pa[i]) and np.isfinite(pb[i]))
+        if not common:
+            continue
+        d = np.array([pa[i] - pb[i] for i in common])
+        se = float(np.std(d, ddof=1) / np.sqrt(d.size)) if d.size > 1 else float("nan")
+        rows.append({"family": fam, "scenes": int(d.size), "mean_a": float(np.mean([pa[i] for i in common])),
+                     "mean_b": float(np.mean([pb[i] for i in common])), "difference": float(d.mean()),
+                     "standard_error": se, "wins": int((d > 0).sum()), "losses": int((d < 0).sum())})
+    return rows
+
+
+def format_paired(rows: Sequence[Mapping], a: str, b: str) -> str:
+    """The paired table (per-trajectory APD in %; difference ± standard error)."""
+    lines = [f"== paired: {a} against {b}, scene by scene; per-trajectory APD, difference +- standard error ==",
+             f"{'family':<28}{'scenes':>7}{a[:16]:>17}{b[:16]:>17}{'difference':>18}{'wins':>8}"]
+    for r in rows:
+        se = r["standard_error"]
+        diff = f"{100 * r['difference']:+.1f}" + (f" +- {100 * se:.1f}" if np.isfinite(se) else "")
+        lines.append(f"{r['family'].replace(GROUP_PREFIX, 'group '):<28}{r['scenes']:>7}{100 * r['mean_a']:>17.1f}"
+                     f"{100 * r['mean_b']:>17.1f}{diff:>18}{r['wins']:>5}/{r['scenes']:<2}")
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------------------------

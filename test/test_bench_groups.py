@@ -80,3 +80,27 @@ def test_held_out_rows_put_the_two_runs_side_by_side_per_family():
     # a family only one row was scored on is left out
     del results["ex"]["dolly"]
     assert "dolly" not in {r["family"] for r in B.held_out_rows(results, "ex", "all", ("studio",))}
+
+
+def test_paired_rows_compare_two_methods_scene_by_scene():
+    scenes = [_with_mono(toy_scene(s), f) for s, f in ((0, "a"), (1, "a"), (2, "a"), (3, "b"))]
+    methods = {"oracle": METHODS["oracle"], "constant": METHODS["constant"]}
+    res = B.run_bench(scenes, methods, progress=False, groups={"ab": ("a", "b")})
+    per = {n: [B.score_depth(s, METHODS[n](s))["per_trajectory"]["apd"] for s in scenes] for n in methods}
+    assert [v for _, v in res["oracle"]["a"]["_apd_traj"]] == per["oracle"][:3]
+    assert [i for i, _ in res["constant"]["all"]["_apd_traj"]] == [0, 1, 2, 3]
+    rows = {r["family"]: r for r in B.paired_rows(res, "oracle", "constant")}
+    assert list(rows) == ["a", "b", "group: ab", "all"]
+    d = np.array(per["oracle"]) - np.array(per["constant"])
+    np.testing.assert_allclose(rows["a"]["difference"], d[:3].mean(), rtol=1e-9)
+    np.testing.assert_allclose(rows["a"]["standard_error"], d[:3].std(ddof=1) / np.sqrt(3), rtol=1e-9)
+    assert rows["all"]["scenes"] == 4 and rows["all"]["wins"] == int((d > 0).sum()) and rows["all"]["wins"] >= 3
+    assert np.isnan(rows["b"]["standard_error"])                    # one scene: no spread to measure
+    # the other way round: the opposite difference, the wins become losses
+    back = {r["family"]: r for r in B.paired_rows(res, "constant", "oracle")}
+    np.testing.assert_allclose(back["all"]["difference"], -rows["all"]["difference"])
+    assert back["all"]["losses"] == rows["all"]["wins"]
+    text = B.format_paired(list(rows.values()), "oracle", "constant")
+    assert "== paired: oracle against constant" in text and "group ab" in text
+    assert f"{100 * d.mean():+.1f} +- {100 * d.std(ddof=1) / 2:.1f}" in text
+    assert B.paired_rows(res, "oracle", "missing") == []

@@ -369,3 +369,21 @@ def test_bench_held_out_study_reads_the_families_from_the_checkpoint(tmp_path, c
     assert "trained on every family" in capsys.readouterr().err
     assert main(args + ["--held-out", "x=nope"]) == 1
     assert "not benched" in capsys.readouterr().err
+
+
+def test_bench_paired_compares_two_rows_scene_by_scene(tmp_path, capsys):
+    """`--paired A=B` prints and stores A's per-trajectory APD against B's, scene by scene."""
+    js = tmp_path / "b.json"
+    args = ["bench", "--scenes", "2", "--family", "static", "--frames", "6", "--depth", "mono", "--method", "oracle",
+            "--method", "constant", "--json", str(js), "--png", "", "--no-progress"]
+    assert main(args + ["--paired", "oracle=constant"]) == 0, capsys.readouterr().err
+    assert "== paired: oracle against constant" in capsys.readouterr().out
+    doc = json.loads(js.read_text())
+    rows = {r["family"]: r for r in doc["paired"]["oracle=constant"]}
+    assert rows["static"]["scenes"] == 2 and rows["static"]["difference"] > 0
+    cells = doc["results"]
+    assert rows["all"]["difference"] == pytest.approx(cells["oracle"]["all"]["per_trajectory"]["apd"]
+                                                      - cells["constant"]["all"]["per_trajectory"]["apd"])
+    for bad, msg in (("oracle", "expected A=B"), ("oracle=oracle", "expected A=B"), ("oracle=nope", "not benched")):
+        assert main(args + ["--paired", bad]) == 1
+        assert msg in capsys.readouterr().err

@@ -57,6 +57,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="leave-family-out study: compare --extra row OUT, whose checkpoint was trained without some "
                         "families (seurat train --exclude-family), with row IN, trained alike on every family, on "
                         "each family side by side (repeatable)")
+    p.add_argument("--paired", action="append", default=[], metavar="A=B",
+                   help="compare row A with row B scene by scene: per family, the mean difference of their "
+                        "per-trajectory APD, its standard error and on how many scenes A scored higher (repeatable; "
+                        "e.g. accel_node=seurat_node)")
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="device of the model (default cpu)")
     p.add_argument("--json", default="out/bench.json", metavar="FILE", help="results as JSON (default %(default)s)")
     p.add_argument("--png", default="out/bench.png", metavar="FILE", help="bar chart (default %(default)s)")
@@ -292,6 +296,7 @@ def run(args: argparse.Namespace) -> int:
     missing = [n for o, i, _ in pairs for n in (o, i) if n not in methods]
     if missing:
         raise SeuratError(f"--held-out: row {missing[0]!r} is not benched (add it with --method / --extra)")
+    paired = paired_specs(args.paired, methods)
     groups = dict(getattr(_synth(), "FAMILY_GROUPS", None) or {})
     results = B.run_bench(iter_scenes(plan, args.frames, args.oracle_tracker), methods, total=len(plan),
                           progress=not args.no_progress, groups=groups,
@@ -326,6 +331,15 @@ def run(args: argparse.Namespace) -> int:
             doc.setdefault("held_out", {})[out_row] = {"in_family_row": in_row, "families": list(fams_out),
                                                       "rows": rows}
             write_json(args.json, doc)
+    for a, b in paired:
+        rows = B.paired_rows(results, a, b)
+        print("\n" + B.format_paired(rows, a, b))
+        if args.json:
+            import json
+
+            doc = json.loads(Path(args.json).read_text())
+            doc.setdefault("paired", {})[f"{a}={b}"] = rows
+            write_json(args.json, doc)
     if args.static_drift > 0:
         drift = static_drift_rows(args)
         print("\n== static drift: static points of static-camera test scenes (node configuration) ==")
@@ -338,6 +352,20 @@ def run(args: argparse.Namespace) -> int:
             doc["static_drift"] = {n: vars(d) for n, d in drift.items()}
             write_json(args.json, doc)
     return 0
+
+
+def paired_specs(specs: list[str], methods: dict) -> list[tuple[str, str]]:
+    """(A, B) of every --paired A=B, both rows of this bench."""
+    out = []
+    for spec in specs:
+        a, sep, b = spec.partition("=")
+        if not sep or not a or not b or a == b:
+            raise SeuratError(f"--paired {spec!r}: expected A=B, two different rows")
+        for n in (a, b):
+            if n not in methods:
+                raise SeuratError(f"--paired {spec!r}: row {n!r} is not benched (add it with --method / --extra)")
+        out.append((a, b))
+    return out
 
 
 def held_out_pairs(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, ...]]]:

@@ -228,10 +228,12 @@ def paired_rows(results: Mapping, a: str, b: str) -> list[dict]:
     scenes a scored higher. Both rows see the same scenes, so the scene-to-scene spread that
     dominates one row's mean (one hard scene, a few easy ones) cancels: a difference several
     standard errors from 0 is one the test split agrees on."""
+    def per_scene(row: str, fam: str) -> dict[int, float]:
+        return {int(i): v for i, v in results.get(row, {}).get(fam, {}).get("_apd_traj", [])}
+
     rows = []
     for fam in families_of(results):
-        pa = dict((int(i), v) for i, v in results.get(a, {}).get(fam, {}).get("_apd_traj", []))
-        pb = dict((int(i), v) for i, v in results.get(b, {}).get(fam, {}).get("_apd_traj", []))
+        pa, pb = per_scene(a, fam), per_scene(b, fam)
         common = sorted(i for i in set(pa) & set(pb) if np.isfinite(pa[i]) and np.isfinite(pb[i]))
         if not common:
             continue

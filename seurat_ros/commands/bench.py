@@ -321,37 +321,38 @@ def run(args: argparse.Namespace) -> int:
         plot_bar_chart(args.png, B.summary_rows(results, "all"), cols, title=f"seurat bench ({len(plan)} scenes, {tracker})",
                        higher_is_better={c[0]: c[3] for c in B.COLUMNS})
         print(f"wrote {args.png}")
+    held = {}
     for out_row, in_row, fams_out in pairs:
         rows = B.held_out_rows(results, out_row, in_row, fams_out)
         print("\n" + B.format_held_out(rows, out_row, in_row, fams_out))
-        if args.json:
-            import json
-
-            doc = json.loads(Path(args.json).read_text())
-            doc.setdefault("held_out", {})[out_row] = {"in_family_row": in_row, "families": list(fams_out),
-                                                      "rows": rows}
-            write_json(args.json, doc)
+        held[out_row] = {"in_family_row": in_row, "families": list(fams_out), "rows": rows}
+    compared = {}
     for a, b in paired:
-        rows = B.paired_rows(results, a, b)
+        compared[f"{a}={b}"] = rows = B.paired_rows(results, a, b)
         print("\n" + B.format_paired(rows, a, b))
-        if args.json:
-            import json
-
-            doc = json.loads(Path(args.json).read_text())
-            doc.setdefault("paired", {})[f"{a}={b}"] = rows
-            write_json(args.json, doc)
+    sections = {k: v for k, v in (("held_out", held), ("paired", compared)) if v}
+    if args.json and sections:
+        extend_json(args.json, sections)
     if args.static_drift > 0:
         drift = static_drift_rows(args)
         print("\n== static drift: static points of static-camera test scenes (node configuration) ==")
         for name, d in drift.items():
             print(f"{name}: {d.row()}")
         if args.json:
-            import json
-
-            doc = json.loads(Path(args.json).read_text())
-            doc["static_drift"] = {n: vars(d) for n, d in drift.items()}
-            write_json(args.json, doc)
+            extend_json(args.json, {"static_drift": {n: vars(d) for n, d in drift.items()}})
     return 0
+
+
+def extend_json(path: str, sections: dict) -> None:
+    """Add `sections` to the bench JSON already written at `path` (the tables come first, so a
+    long static-drift run that fails leaves them)."""
+    import json
+
+    from seurat_ros.commands.eval import write_json
+
+    doc = json.loads(Path(path).read_text())
+    doc.update(sections)
+    write_json(path, doc)
 
 
 def paired_specs(specs: list[str], methods: dict) -> list[tuple[str, str]]:

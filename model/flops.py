@@ -29,9 +29,12 @@ def linear_flops(tokens: int, fan_in: int, fan_out: int) -> int:
     return 2 * tokens * fan_in * fan_out
 
 
-def block_flops(cfg: "ModelConfig", seqs: int, lq: int, lk: int | None = None, kv: bool = True) -> dict[str, int]:
+def block_flops(cfg: "ModelConfig", seqs: int, lq: int, lk: int | None = None, kv: bool = True,
+                extra: int = 0) -> dict[str, int]:
     """Matmul FLOPs of one transformer block on `seqs` sequences of lq tokens (self-attention when
-    lk is None; else cross-attention to lk context tokens; kv=False: context keys/values given)."""
+    lk is None; else cross-attention to lk context tokens; kv=False: context keys/values given);
+    extra: channels over all heads that QK^T and AV carry beside the C of the tokens (the
+    motion-similarity term's, `network_blocks.Attention`)."""
     c = cfg.hidden
     hid = int(c * cfg.mlp_ratio)
     tq = seqs * lq
@@ -40,7 +43,7 @@ def block_flops(cfg: "ModelConfig", seqs: int, lq: int, lk: int | None = None, k
     if kv:
         lin += linear_flops(seqs * lk_, c, 2 * c)                         # k, v
     mlp = linear_flops(tq, c, hid) + linear_flops(tq, hid, c)
-    attn = 2 * (2 * seqs * lq * lk_ * c)                                  # QK^T and AV over all heads
+    attn = 2 * (2 * seqs * lq * lk_ * (c + extra))                        # QK^T and AV over all heads
     return {"linear": lin + mlp, "attention": attn}
 
 
@@ -51,6 +54,7 @@ def window_flops(cfg: "ModelConfig", n: int, m: int, w: int, iters: int | None =
         raise ValueError(f"path {path!r} is not one of {PATHS}")
     it = cfg.iters if iters is None else int(iters)
     c, L = cfg.hidden, cfg.layers
+    motion = cfg.heads * (2 * w + 1) if cfg.motion_bias else 0          # spatial and cross attention
     out: dict[str, int] = {}
 
     def add(key: str, v: int) -> None:
@@ -61,7 +65,7 @@ def window_flops(cfg: "ModelConfig", n: int, m: int, w: int, iters: int | None =
         for part, v in block_flops(cfg, seqs_t, len_t).items():
             add(f"{prefix}/temporal_{part}", v)
         lk, kv = (m, False) if kind == "cross" else (None, True)
-        for part, v in block_flops(cfg, seqs_s, len_s, lk=lk, kv=kv).items():
+        for part, v in block_flops(cfg, seqs_s, len_s, lk=lk, kv=kv, extra=motion).items():
             add(f"{prefix}/{kind}_{part}", v)
 
     # `TrackEmbedding`: fc1 without the log-ratio column once per window, fc2 every iteration

@@ -13,6 +13,9 @@ window, C hidden channels, H heads.
   (frame 0 is exactly 0) and, as an auxiliary task, the position of occluded points.
 * Iterative refinement: the current log-ratio estimate is embedded with the tracks and the
   network predicts a correction; `iters` iterations (paper: 4).
+* Optional (`ModelConfig.motion_bias`): spatial and cross attention favour tracks whose own
+  motion in the window (the camera's image motion, `camera_flow`, removed) resembles theirs
+  (`network_blocks.Attention`).
 
 One computation for training and inference: the supporting branch does not depend on the
 queries (they read it, never the reverse), so `SeuratNet.forward` is the composition
@@ -47,7 +50,7 @@ from seurat_ros.errors import CheckpointError
 from seurat_ros.model.network_blocks import Block, Heads, cross, frame_context, spatial, temporal
 from seurat_ros.model.network_features import (  # noqa: F401 - re-exported: the network's public names
     DISP0_BASE, DISPPREV_BASE, POS_BASE, EmbeddingBase, TrackEmbedding, denormalise_positions, feature_order,
-    fourier, fourier_freqs, grouped_features, normalise_positions, time_encoding, track_features)
+    camera_flow, fourier, fourier_freqs, grouped_features, motion_code, normalise_positions, time_encoding, track_features)
 from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
 
 #: the checkpoint shipped with the package, in a source checkout (`default_weights()` also finds an install's)
@@ -68,6 +71,7 @@ class ModelConfig:
     two_branch: bool = True      # False: one encoder over query+support tokens (Table 5 ablation)
     dropout: float = 0.0
     still_reference: bool = False  # output f(window) - f(window held still): no motion, no depth change
+    motion_bias: bool = False    # spatial and cross attention favour tracks that move alike, the camera's motion removed
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -113,7 +117,7 @@ PRESETS: dict[str, ModelConfig] = {
 class SupportCache:
     """What the query branch reads from the supporting branch of one window (`encode_support`)."""
 
-    kv: list[list[tuple[torch.Tensor, torch.Tensor]]]   # [iter][layer] (k, v) of h_s^{l-1}, each (B*W, H, M, D)
+    kv: list[list[tuple[torch.Tensor, torch.Tensor]]]   # [iter][layer] (k, v) of h_s^{l-1}, each (B*W, H, M, D [+ E + 1])
     image_hw: torch.Tensor                               # (B, 2) float32 (h, w)
     window: int                                          # W
     iters: int
@@ -121,6 +125,7 @@ class SupportCache:
     log_ratio_iters: list[torch.Tensor] = field(default_factory=list)  # [iter] (B, M, W) (outputs=True)
     pos_iters: list[torch.Tensor] = field(default_factory=list)        # [iter] (B, M, W, 2) normalised (outputs=True)
     still: bool = False                                  # batch rows B..2B-1 are the window held still
+    flow: torch.Tensor | None = None                     # (B', W, 3, 2) the camera's image motion (motion_bias)
 
     @property
     def batch(self) -> int:
@@ -162,14 +167,17 @@ class SupportEncoder(nn.Module):
         self.layers = cfg.layers
         self.embed = TrackEmbedding(cfg)
         self.time = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, False, cfg.dropout) for _ in range(cfg.layers)])
-        self.space = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, False, cfg.dropout) for _ in range(cfg.layers)])
+        self.space = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, False, cfg.dropout, cfg.motion_bias)
+                                    for _ in range(cfg.layers)])
         self.heads = Heads(c)
 
     def forward(self, p: torch.Tensor, vis: torch.Tensor, iters: int, outputs: bool = True,
                 tokens: bool = True, extra: torch.Tensor | None = None, fused: bool = False,
+                motion: torch.Tensor | None = None,
                 ) -> tuple[list[list[torch.Tensor]], list[torch.Tensor], list[torch.Tensor]]:
         """p (B, M, W, 2) normalised positions, vis (B, M, W) float32; extra: added to the
-        embedding (broadcast to (B, M, W, C)).
+        embedding (broadcast to (B, M, W, C)); motion: the tracks' motion codes (B, M, E), read
+        by the spatial attention of a model with `motion_bias`.
 
         Returns ([iter][layer] the tokens h^{l-1} each layer reads (B, M, W, C), when `tokens`;
         [iter] log ratios (B, M, W) and [iter] positions (B, M, W, 2), when `outputs`). Without
@@ -192,7 +200,7 @@ class SupportEncoder(nn.Module):
                     seen.append(h)                                               # h^{l-1}
                 if not tail and l == self.layers - 1:
                     break
-                h = spatial(self.space[l], temporal(self.time[l], h, fused), fused)
+                h = spatial(self.space[l], temporal(self.time[l], h, fused), fused, motion)
             layer_in.append(seen)
             if tail:
                 dr, dp = self.heads(h, positions=outputs)
@@ -211,14 +219,18 @@ class QueryDecoder(nn.Module):
         super().__init__()
         c = cfg.hidden
         self.layers = cfg.layers
+        self.motion = cfg.motion_bias
         self.embed = TrackEmbedding(cfg)
         self.time = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, False, cfg.dropout) for _ in range(cfg.layers)])
-        self.cross = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, True, cfg.dropout) for _ in range(cfg.layers)])
+        self.cross = nn.ModuleList([Block(c, cfg.heads, cfg.mlp_ratio, True, cfg.dropout, cfg.motion_bias)
+                                    for _ in range(cfg.layers)])
         self.heads = Heads(c)
 
-    def context(self, layer_in: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """[layer] supporting tokens h_s^{l-1} (B, M, W, C) -> [layer] cross keys/values (B*W, H, M, D)."""
-        return [frame_context(self.cross[l], hs) for l, hs in enumerate(layer_in)]
+    def context(self, layer_in: list[torch.Tensor], motion: torch.Tensor | None = None,
+                ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """[layer] supporting tokens h_s^{l-1} (B, M, W, C), their motion codes (B, M, E) ->
+        [layer] cross keys and values (B*W, H, M, D [+ E + 1]) (`Attention`)."""
+        return [frame_context(self.cross[l], hs, motion) for l, hs in enumerate(layer_in)]
 
     def forward(self, p: torch.Tensor, vis: torch.Tensor, cache: SupportCache, positions: bool = False,
                 ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -226,13 +238,14 @@ class QueryDecoder(nn.Module):
         (B, N, W), [iter] positions (B, N, W, 2) when `positions`)."""
         nf = _not_first(p.shape[2], p.device)
         pre = self.embed.prepare(p, vis)
+        mot = motion_code(p, cache.flow) if self.motion else None                # (B, N, E)
         lr: torch.Tensor | None = None
         lrs: list[torch.Tensor] = []
         pos: list[torch.Tensor] = []
         for it in range(cache.iters):
             h = self.embed(pre, None if lr is None else lr.detach())             # (B, N, W, C)
             for l in range(self.layers):
-                h = cross(self.cross[l], temporal(self.time[l], h, cache.fused), cache.kv[it][l], cache.fused)
+                h = cross(self.cross[l], temporal(self.time[l], h, cache.fused), cache.kv[it][l], cache.fused, mot)
             dr, dp = self.heads(h, positions=positions)
             lr = dr.float() * nf if lr is None else lr.detach() + dr.float() * nf
             lrs.append(lr)
@@ -288,11 +301,13 @@ class SeuratNet(nn.Module):
         if still:
             s_uv, s_vis, image_hw = with_still(s_uv, s_vis, image_hw)
         ps = normalise_positions(s_uv, image_hw)                                 # (B', M, W, 2)
-        layer_in, lrs, pos = self.support(ps, s_vis, iters, outputs=outputs, fused=fused)
-        kv = [self.query.context(seen) for seen in layer_in]
+        flow = camera_flow(ps, s_vis) if self.cfg.motion_bias else None          # (B', W, 3, 2)
+        mot = None if flow is None else motion_code(ps, flow)                    # (B', M, E)
+        layer_in, lrs, pos = self.support(ps, s_vis, iters, outputs=outputs, fused=fused, motion=mot)
+        kv = [self.query.context(seen, mot) for seen in layer_in]
         if still:
             lrs, pos = minus_still(lrs, pos, b)
-        return SupportCache(kv, image_hw, s_uv.shape[2], iters, bool(fused), lrs, pos, still)
+        return SupportCache(kv, image_hw, s_uv.shape[2], iters, bool(fused), lrs, pos, still, flow)
 
     def decode_queries(self, cache: SupportCache, q_uv: torch.Tensor, q_vis: torch.Tensor,
                        positions: bool = False) -> dict[str, Any]:
@@ -355,7 +370,9 @@ class SeuratNet(nn.Module):
             uv, vis, hw = with_still(uv, vis, image_hw)
         p = normalise_positions(uv, hw)
         types = torch.cat([self.type_embed[0].expand(n, -1), self.type_embed[1].expand(m, -1)])  # (N+M, C)
-        _, lrs, pos = self.support(p, vis, iters, tokens=False, extra=types[None, :, None, :], fused=fused)
+        mot = motion_code(p, camera_flow(p[:, n:], vis[:, n:])) if self.cfg.motion_bias else None
+        _, lrs, pos = self.support(p, vis, iters, tokens=False, extra=types[None, :, None, :], fused=fused,
+                                   motion=mot)
         if still:
             lrs, pos = minus_still(lrs, pos, b)
         return _outputs([x[:, :n] for x in lrs], [x[:, n:] for x in lrs], [x[:, :n] for x in pos],

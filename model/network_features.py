@@ -60,6 +60,65 @@ def denormalise_positions(p: torch.Tensor, image_hw: torch.Tensor) -> torch.Tens
     return p * s + wh / 2 - 0.5
 
 
+#: motion codes (`motion_code`): displacements in units of MOTION_SIGMA (normalised image
+#: coordinates, ~2.5 px on a 256 px side), softly clipped at MOTION_CLIP of them
+MOTION_SIGMA, MOTION_CLIP = 0.01, 4.0
+#: `camera_flow`: reweighted least-squares iterations, ridge towards "nothing moves"
+FLOW_ITERS, FLOW_RIDGE = 4, 1e-4
+
+
+def camera_flow(p: torch.Tensor, vis: torch.Tensor) -> torch.Tensor:
+    """The image motion that the camera gives a window's supporting tracks, as one affine map per
+    frame from the frame-0 positions: p (B, M, W, 2) normalised positions, vis (B, M, W) ->
+    A (B, W, 3, 2), p_t ~ [p_0, 1] A_t.
+
+    Robust to things that move by themselves: iteratively reweighted least squares with Cauchy
+    weights (scale `MOTION_SIGMA`), started from "nothing moves" (A_t = identity), so a static
+    camera keeps its identity map even where a person covers half the grid. Tracks count where
+    they are visible in frame 0 and frame t; a ridge (`FLOW_RIDGE`) towards the identity keeps a
+    frame with few visible tracks well posed. Computed in float32."""
+    p, vis = p.float(), vis.float()
+    b, m, w, _ = p.shape
+    x0 = torch.cat([p[:, :, 0], torch.ones_like(p[:, :, 0, :1])], dim=-1)         # (B, M, 3)
+    y = p.transpose(1, 2)                                                        # (B, W, M, 2)
+    seen = (vis[:, :, :1] * vis).transpose(1, 2)                                 # (B, W, M)
+    eye = torch.eye(3, 2, device=p.device, dtype=p.dtype)                        # the identity map
+    a = eye.expand(b, w, 3, 2)
+    for _ in range(FLOW_ITERS):
+        r = (y - apply_affine(x0, a)).square().sum(-1) / MOTION_SIGMA ** 2       # (B, W, M)
+        wt = seen / (1.0 + r)                                                    # Cauchy weights
+        xw = x0[:, None] * wt[..., None]                                         # (B, W, M, 3)
+        # normal equations as broadcast sums (M x 3 x 3 products, not matmuls: tiny, and not counted as FLOPs)
+        lhs = (xw[..., :, None] * x0[:, None, :, None, :]).sum(2) + FLOW_RIDGE * torch.eye(3, device=p.device)
+        rhs = (xw[..., :, None] * y[..., None, :]).sum(2) + FLOW_RIDGE * eye     # (B, W, 3, 2)
+        a = torch.linalg.solve(lhs, rhs)                                         # (B, W, 3, 2)
+    return a
+
+
+def apply_affine(x0: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """Frame-0 positions [p_0, 1] x0 (B, K, 3), maps a (B, W, 3, 2) -> (B, W, K, 2), [p_0, 1] A_t."""
+    return (x0[:, None, :, :, None] * a[:, :, None]).sum(-2)
+
+
+def motion_code(p: torch.Tensor, flow: torch.Tensor | None = None) -> torch.Tensor:
+    """A track's motion in its window, for the attention's motion-similarity term: p (B, K, W, 2)
+    normalised positions, flow (B, W, 3, 2) the camera's (`camera_flow`; None: a still camera)
+    -> (B, K, E = 2W): the track's displacement from where the camera alone would have taken its
+    frame-0 position, in units of `MOTION_SIGMA`, softly clipped (c tanh(x / c), c =
+    `MOTION_CLIP`) and scaled by 1/sqrt(W), so that ||u_a - u_b||^2 is the mean over the
+    window's frames of the squared difference of two tracks' own motions (both axes). Tracks that
+    move with the camera, e.g. the background and a query on it, are close; the absolute
+    position does not enter."""
+    b, k, w, _ = p.shape
+    if flow is None:
+        d = p - p[:, :, :1]                                                      # (B, K, W, 2)
+    else:
+        x0 = torch.cat([p[:, :, 0], torch.ones_like(p[:, :, 0, :1])], dim=-1).float()   # (B, K, 3)
+        d = p.float() - apply_affine(x0, flow).transpose(1, 2)                   # (B, K, W, 2)
+    u = MOTION_CLIP * torch.tanh(d / (MOTION_SIGMA * MOTION_CLIP)) * (w ** -0.5)
+    return u.reshape(b, k, 2 * w)
+
+
 def track_features(p: torch.Tensor, vis: torch.Tensor, log_ratio: torch.Tensor, cfg: "ModelConfig") -> torch.Tensor:
     """Per-frame input features of tracks, the reference layout (the network computes the same
     values with `grouped_features`, columns in `feature_order`).

@@ -78,7 +78,8 @@ def trained_families(path: Path) -> tuple[str, ...]:
 def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig, grow: bool = False) -> list[str]:
     """Load the weights of checkpoint `path` (a run's best/last/step file or exported weights)
     into `model`; ValueError when its architecture differs from `mcfg` (iterations and
-    `still_reference` aside).
+    `still_reference` aside). A checkpoint without `motion_bias` may start a model with it: its
+    motion terms start at 0, so the model computes what the checkpoint did.
 
     grow: the checkpoint may have fewer `layers` than `mcfg`. Its layers fill the first ones of
     every branch and each added layer starts as the identity (`make_identity`), so the grown model
@@ -97,6 +98,8 @@ def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig, grow: bool = F
     free = ("iters", "still_reference")   # not the architecture: the same weights run either way
     if grow:
         free += ("layers",)
+    if mcfg.motion_bias:
+        free += ("motion_bias",)          # its terms start at 0: the checkpoint's function
     try:
         theirs_cfg = ModelConfig.from_dict(dict(ck["config"]))
     except (TypeError, ValueError) as exc:
@@ -109,6 +112,8 @@ def init_weights(model: nn.Module, path: Path, mcfg: ModelConfig, grow: bool = F
     if grow and theirs_cfg.layers > mcfg.layers:
         raise ValueError(f"--grow: {path} has {theirs_cfg.layers} layers, more than the {mcfg.layers} requested")
     state = {k.removeprefix("module."): v for k, v in ck["model"].items()}
+    if mcfg.motion_bias and not theirs_cfg.motion_bias:
+        state.update({k: v for k, v in model.state_dict().items() if k.endswith(".attn.motion")})   # zeros
     if not grow or theirs_cfg.layers == mcfg.layers:
         model.load_state_dict(state)
         return []
@@ -201,6 +206,15 @@ def _lk_line(d: dict[str, Any]) -> str:
             "the rendered images (`model/lk_data.py`)")
 
 
+def _motion_text(m: dict[str, Any], t: dict[str, Any]) -> str:
+    """The model card's sentence on the motion-similarity term (`ModelConfig.motion_bias`)."""
+    if not m.get("motion_bias"):
+        return ""
+    return (" Spatial and cross attention subtract alpha ||u_q - u_k||^2 from their logits, u a track's displacements "
+            "in the window from the camera's image motion (one robust affine map per frame fitted to the supporting "
+            f"tracks); alpha is learned per layer and head, starting at {t.get('motion_init', 0.0)}.")
+
+
 def _anchor_text(t: dict[str, Any]) -> str:
     """The chained loss's link frame, for the model card ("" for Eq. 9's frame S)."""
     a = int(t.get("chain_anchor", 0))
@@ -257,7 +271,7 @@ Two-branch trajectory transformer (`two_branch={m['two_branch']}`): hidden {m['h
 {m['heads']} heads, MLP ratio {m['mlp_ratio']}, {m['iters']} refinement iterations, trained on windows of W={m['window']} frames.
 Supporting branch: temporal attention over the window's frames then spatial attention across supporting points.
 Query branch: temporal attention then cross-attention from each query token (frame t) to the supporting tokens of frame t
-of the previous layer (Eq. 6); queries never attend to each other. Heads regress the log depth ratio of every frame to
+of the previous layer (Eq. 6); queries never attend to each other.{_motion_text(m, t)} Heads regress the log depth ratio of every frame to
 frame 0 of the window (frame 0 is exactly 0) and the positions of occluded points (auxiliary). Each iteration embeds the
 current log-ratio estimate and predicts a correction (detached between iterations, as in CoTracker).
 

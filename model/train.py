@@ -29,6 +29,7 @@ import torch.nn as nn
 from seurat_ros.model.data import DataConfig, WindowStream, collate, fixed_windows
 from seurat_ros.model.losses import ratio_l1, still_loss, window_loss
 from seurat_ros.model.network import ModelConfig, SeuratNet, held_still
+from seurat_ros.model.network_blocks import set_motion_strength
 from seurat_ros.model.run_files import (append_jsonl, init_weights, load_checkpoint, plot_curve, save_checkpoint,
                                        set_rng_state, unwrap)
 
@@ -60,6 +61,7 @@ class TrainConfig:
     chain_anchor: int = 0          # the chained-ratio loss links windows through their frame S + a (0: Eq. 9)
     still_weight: float = 0.0      # weight of the held-still loss: one window per step held still, target 0
     accel_weight: float = 0.0      # weight of the acceleration loss (second difference of the chained ratio's error)
+    motion_init: float = 0.0       # alpha of the motion-similarity terms at the start of a fresh run (motion_bias)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -325,10 +327,13 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
         step = int(ck["step"])
         best = float(ck["extra"].get("best", math.inf))
         set_rng_state(ck["rng"])
-    elif init is not None:
-        added = init_weights(model, Path(init), mcfg, grow=grow)
-        if added and main_proc:
-            print(f"--grow: {len(added)} blocks added to {init} as the identity ({', '.join(added)})")
+    else:
+        if init is not None:
+            added = init_weights(model, Path(init), mcfg, grow=grow)
+            if added and main_proc:
+                print(f"--grow: {len(added)} blocks added to {init} as the identity ({', '.join(added)})")
+        if tcfg.motion_init:
+            set_motion_strength(model, tcfg.motion_init)
     ema = Ema(model, tcfg.ema) if tcfg.ema > 0 else None
     if resume and last.exists() and ema is not None and "ema" in ck:
         ema.load_state_dict(ck["ema"])

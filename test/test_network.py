@@ -366,3 +366,157 @@ def test_grow_adds_identity_layers_that_keep_the_output_and_train(tmp_path, two_
     torch.save({"model": grown.state_dict(), "config": deeper.to_dict()}, tmp_path / "three.pt")
     with pytest.raises(ValueError, match="more than"):
         init_weights(SeuratNet(net.cfg), tmp_path / "three.pt", net.cfg, grow=True)
+
+
+def _motion_pair(alpha: float = 0.3) -> tuple[SeuratNet, SeuratNet]:
+    """A model and the same weights with the motion-similarity term, its scalars set to `alpha`."""
+    net = _net()
+    mot = SeuratNet(dataclasses.replace(net.cfg, motion_bias=True)).eval()
+    missing, unexpected = mot.load_state_dict(net.state_dict(), strict=False)
+    assert unexpected == [] and sorted(missing) == sorted(
+        [f"support.space.{l}.attn.motion" for l in range(2)] + [f"query.cross.{l}.attn.motion" for l in range(2)])
+    with torch.no_grad():
+        for n, p in mot.named_parameters():
+            if n.endswith(".attn.motion"):
+                p.fill_(alpha)
+    return net, mot
+
+
+def test_motion_term_is_the_similarity_of_the_tracks_motion():
+    from seurat_ros.model.network_blocks import MOTION_GAIN, Attention
+
+    torch.manual_seed(3)
+    att = Attention(32, heads=4, motion=True)
+    with torch.no_grad():
+        att.motion.copy_(torch.tensor([0.0, 0.01, 0.05, -0.02]))
+    x, ctx = torch.randn(3, 5, 32), torch.randn(3, 40, 32)                      # 40 keys: the fused kernel
+    uq, uk = torch.randn(3, 5, 16), torch.randn(3, 40, 16)
+    with torch.no_grad():
+        got = att.core(x, *att.keys_values(ctx, uk), motion=uq)
+        got_short = att.core(x, *att.keys_values(ctx[:, :8], uk[:, :8]), motion=uq)   # the short-sequence path
+        q = att.q(x).view(3, 5, 4, 8).transpose(1, 2)                             # (S, H, Lq, D)
+        k, v = att.kv(ctx).view(3, 40, 2, 4, 8).permute(2, 0, 3, 1, 4)
+
+        def explicit(n: int) -> torch.Tensor:
+            dist = (uq[:, :, None] - uk[:, None, :n]).square().sum(-1)[:, None]     # (S, 1, Lq, n)
+            logit = q @ k[:, :, :n].transpose(-1, -2) / 8 ** 0.5 - MOTION_GAIN * att.motion[None, :, None, None] * dist
+            return (logit.softmax(-1) @ v[:, :, :n]).transpose(1, 2).reshape(3, 5, 32)
+
+        torch.testing.assert_close(got, explicit(40), atol=1e-5, rtol=0)
+        torch.testing.assert_close(got_short, explicit(8), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="motion codes"):
+        att.core(x, *att.keys_values(ctx, uk))
+
+
+def test_motion_term_starts_at_zero_keeps_queries_independent_and_the_cached_path_equal():
+    net, mot = _motion_pair(alpha=0.0)
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=7, m=20)
+    with torch.no_grad():
+        base = net(q_uv, q_vis, s_uv, s_vis, hw)
+        zero = mot(q_uv, q_vis, s_uv, s_vis, hw)
+    torch.testing.assert_close(zero["q_log_ratio"], base["q_log_ratio"], atol=1e-6, rtol=0)
+    torch.testing.assert_close(zero["s_log_ratio"], base["s_log_ratio"], atol=1e-6, rtol=0)
+    _, mot = _motion_pair(alpha=0.3)
+    with torch.no_grad():
+        full = mot(q_uv, q_vis, s_uv, s_vis, hw)
+        cache = mot.encode_support(s_uv, s_vis, hw, fused=True)
+        part = mot.decode_queries(cache, q_uv[:, 2:5], q_vis[:, 2:5])
+        one = mot(q_uv[:, 3:4], q_vis[:, 3:4], s_uv, s_vis, hw)
+    assert (full["q_log_ratio"] - base["q_log_ratio"]).abs().max() > 1e-3        # the term does something
+    torch.testing.assert_close(part["q_log_ratio"], full["q_log_ratio"][:, 2:5], atol=1e-5, rtol=0)
+    torch.testing.assert_close(one["q_log_ratio"], full["q_log_ratio"][:, 3:4], atol=1e-5, rtol=0)
+
+
+def test_motion_term_favours_supports_that_move_like_the_query():
+    # queries held still; half the supports still, half moving: with a large alpha the queries
+    # read the still half alone
+    from seurat_ros.model.network_blocks import cross
+    from seurat_ros.model.network_features import motion_code, normalise_positions
+
+    _, mot = _motion_pair(alpha=5.0)
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=1, n=3, m=20)
+    q_uv = q_uv[:, :, :1].expand_as(q_uv).clone()
+    s_uv[:, :10] = s_uv[:, :10, :1].expand(-1, -1, 8, -1)
+    s_uv[:, 10:] += torch.linspace(0, 40, 8)[:, None]                            # move 40 px in the window
+    s_vis[:] = True
+    with torch.no_grad():
+        k, v = mot.encode_support(s_uv, s_vis, hw).kv[0][0]                     # (W, H, M, D + 2W + 1)
+        pq = normalise_positions(q_uv, hw)
+        h = torch.randn(1, 3, 8, 32)
+        every = cross(mot.query.cross[0], h, (k, v), motion=motion_code(pq))
+        still = cross(mot.query.cross[0], h, (k[:, :, :10], v[:, :, :10]), motion=motion_code(pq))
+        moving = cross(mot.query.cross[0], h, (k[:, :, 10:], v[:, :, 10:]), motion=motion_code(pq))
+    assert k.shape == v.shape == (8, 4, 20, 8 + 17)
+    torch.testing.assert_close(every, still, atol=1e-4, rtol=0)
+    assert (every - moving).abs().max() > 1e-2
+
+
+def test_motion_term_fine_tunes_from_a_checkpoint_without_it(tmp_path):
+    from seurat_ros.model.run_files import init_weights
+
+    net, mot = _motion_pair()
+    cfg = {k: v for k, v in net.cfg.to_dict().items() if k != "motion_bias"}      # an older config: no such key
+    torch.save({"model": net.state_dict(), "config": cfg}, tmp_path / "plain.pt")
+    fresh = SeuratNet(mot.cfg)
+    init_weights(fresh, tmp_path / "plain.pt", mot.cfg)
+    state = fresh.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in net.state_dict().items())
+    assert all(torch.equal(state[k], torch.zeros(4)) for k in state if k.endswith(".attn.motion"))
+    torch.save({"model": mot.state_dict(), "config": mot.cfg.to_dict()}, tmp_path / "mot.pt")
+    with pytest.raises(ValueError, match="another architecture"):        # not back: the terms would be lost
+        init_weights(SeuratNet(net.cfg), tmp_path / "mot.pt", net.cfg)
+    fresh.train()
+    q_uv, q_vis, s_uv, s_vis, hw = _inputs(b=2, n=4, m=18)
+    out = fresh(q_uv, q_vis, s_uv, s_vis, hw)
+    sum(x.abs().mean() for x in out["q_log_ratio_iters"] + out["s_log_ratio_iters"]).backward()
+    grads = {n: p.grad for n, p in fresh.named_parameters() if n.endswith(".attn.motion")}
+    assert all(g is not None and g.abs().sum() > 0 for g in grads.values())    # they learn from 0
+
+
+
+def _camera_window(frac_moving: float, camera: float, m: int = 256, w: int = 8, seed: int = 0):
+    """Tracks of one window (1, M, W, 2) in normalised coordinates: a camera that rotates, zooms and
+    shifts with strength `camera` (0: still), and the first frac_moving of the tracks also moving
+    by themselves. Returns positions and the true affine maps (1, W, 3, 2)."""
+    g = torch.Generator().manual_seed(seed)
+    p0 = torch.rand(1, m, 2, generator=g) - 0.5
+    a = torch.zeros(1, w, 3, 2)
+    for t in range(w):
+        th, s = torch.tensor(0.01 * t * camera), 1 + 0.02 * t * camera
+        a[0, t, :2] = s * torch.stack([torch.stack([th.cos(), th.sin()]), torch.stack([-th.sin(), th.cos()])])
+        a[0, t, 2] = torch.tensor([0.005, -0.003]) * t * camera
+    x0 = torch.cat([p0, torch.ones(1, m, 1)], dim=-1)
+    p = (x0[:, None] @ a).transpose(1, 2).clone()                                   # (1, M, W, 2)
+    k = int(frac_moving * m)
+    p[:, :k] += torch.linspace(0, 0.05, w)[:, None] * torch.tensor([1.0, 0.3])       # their own motion
+    return p + 0.002 * torch.randn(p.shape, generator=g), a, k
+
+
+@pytest.mark.parametrize("frac,camera", [(0.0, 1.0), (0.2, 0.0), (0.2, 3.0), (0.57, 0.0)])
+def test_camera_flow_finds_the_camera_beside_things_that_move(frac, camera):
+    from seurat_ros.model.network_features import camera_flow, motion_code
+
+    p, a, k = _camera_window(frac, camera)
+    vis = torch.ones(p.shape[:3])
+    flow = camera_flow(p, vis)
+    assert flow.shape == (1, 8, 3, 2)
+    assert (flow - a).abs().max() < 0.01                                            # a still camera stays still
+    u = motion_code(p, flow).norm(dim=-1)[0]                                        # (M,)
+    if k:
+        assert u[:k].mean() > 2.5 * u[k:].mean()                                    # movers stand out
+    # tracks hidden in a frame do not count there; a frame without any keeps the identity
+    vis[:, :, 5] = 0
+    flow = camera_flow(p, vis)
+    torch.testing.assert_close(flow[0, 5], torch.eye(3, 2), atol=1e-4, rtol=0)
+    assert (flow[0, 4] - a[0, 4]).abs().max() < 0.01
+
+
+def test_motion_strength_is_set_for_every_term():
+    from seurat_ros.model.network_blocks import MOTION_GAIN, set_motion_strength
+
+    net, mot = _motion_pair(alpha=0.0)
+    set_motion_strength(mot, 0.2)
+    terms = {n: p for n, p in mot.named_parameters() if n.endswith(".attn.motion")}
+    assert len(terms) == 4 and all(torch.allclose(p * MOTION_GAIN, torch.full((4,), 0.2)) for p in terms.values())
+    with pytest.raises(ValueError, match="no motion-similarity terms"):
+        set_motion_strength(net, 0.2)

@@ -127,9 +127,9 @@ def test_one_branch_model_falls_back() -> None:
 
 
 @pytest.mark.parametrize("path", ["forward", "fast"])
-@pytest.mark.parametrize("two_branch", [True, False])
-def test_analytic_flops_equal_flop_counter(path: str, two_branch: bool) -> None:
-    cfg = ModelConfig(hidden=32, layers=2, heads=4, iters=2, mlp_ratio=1.5, two_branch=two_branch)
+@pytest.mark.parametrize("two_branch,motion", [(True, False), (False, False), (True, True), (False, True)])
+def test_analytic_flops_equal_flop_counter(path: str, two_branch: bool, motion: bool) -> None:
+    cfg = ModelConfig(hidden=32, layers=2, heads=4, iters=2, mlp_ratio=1.5, two_branch=two_branch, motion_bias=motion)
     if path == "fast" and not two_branch:
         pytest.skip("the fast path needs two branches")
     net = _net(cfg)

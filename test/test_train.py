@@ -341,6 +341,42 @@ def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
     assert (grown["model"][k] - src_w[k]).abs().max() < 0.5 * (fresh[k] - src_w[k]).abs().max()
 
 
+def test_motion_bias_fine_tunes_from_plain_weights_at_its_initial_strength(tmp_path):
+    """--motion-bias --motion-init A with --init from a run without the term: the run starts from
+    those weights with every alpha at A, trains it, and resumes with it."""
+    from dataclasses import replace
+
+    from seurat_ros.model.network_blocks import MOTION_GAIN
+
+    tc = TrainConfig(steps=1, batch=1, warmup=1, log_every=1, ckpt_every=1, val_every=0, threads=1, ema=0.0)
+    seeds = np.arange(10, 20)
+    train(tmp_path / "src", TINY, DCFG, tc, make_scene=_toy_make, train_seeds=seeds, val_seeds=seeds[:1],
+          progress=False)
+    mot = replace(TINY, motion_bias=True)
+    tm = TrainConfig(**{**tc.to_dict(), "steps": 2, "lr": 0.0, "motion_init": 0.3})   # lr 0: weights kept
+    train(tmp_path / "ft", mot, DCFG, tm, make_scene=_toy_make, train_seeds=seeds, val_seeds=seeds[:1],
+          progress=False, init=tmp_path / "src" / "last.pt")
+    ck = load_checkpoint(tmp_path / "ft" / "last.pt")
+    alphas = [v * MOTION_GAIN for k, v in ck["model"].items() if k.endswith(".attn.motion")]
+    assert ck["config"]["motion_bias"] and len(alphas) == 2 * TINY.layers
+    assert all(torch.allclose(a, torch.full_like(a, 0.3)) for a in alphas)
+    src = load_checkpoint(tmp_path / "src" / "last.pt")["model"]
+    assert all(torch.equal(ck["model"][k], v) for k, v in src.items())
+    s = train(tmp_path / "ft", mot, DCFG, TrainConfig(**{**tm.to_dict(), "steps": 3, "lr": 1e-2}), resume=True,
+              make_scene=_toy_make, train_seeds=seeds, val_seeds=seeds[:1], progress=False)
+    assert s["step"] == 3
+    moved = [v * MOTION_GAIN for k, v in load_checkpoint(tmp_path / "ft" / "last.pt")["model"].items()
+             if k.endswith(".attn.motion")]
+    assert any((a - 0.3).abs().max() > 1e-4 for a in moved)                      # alpha is learned
+
+
+def test_train_cli_motion_init_needs_motion_bias(tmp_path, capsys):
+    from seurat_ros.cli import main
+
+    assert main(["train", "--out", str(tmp_path / "r"), "--motion-init", "0.1", "--steps", "1"]) == 1
+    assert "--motion-init needs --motion-bias" in capsys.readouterr().err
+
+
 def test_train_cli_grow_needs_init(tmp_path, capsys):
     from seurat_ros.cli import main
 

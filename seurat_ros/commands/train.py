@@ -37,6 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--still-reference", action="store_true",
                    help="the model's output is its answer for the window minus its answer for the window held still "
                         "(no motion, no depth change, whatever the weights; twice the cost per window)")
+    p.add_argument("--motion-bias", action="store_true",
+                   help="spatial and cross attention favour tracks whose motion in the window resembles their own "
+                        "(a learned term per layer that starts at 0; with --init from a model without it, the "
+                        "fine-tune starts from that model's function)")
+    p.add_argument("--motion-init", type=float, default=0.0, metavar="ALPHA",
+                   help="with --motion-bias: the terms' strength at the start of a fresh run (default 0)")
     wg = p.add_mutually_exclusive_group()
     wg.add_argument("--window", type=_positive("--window"), default=8)
     wg.add_argument("--whole-sequence", action="store_true",
@@ -126,6 +132,8 @@ def _model_config(args):
         d["layers"] = int(args.layers)
     if args.still_reference:
         d["still_reference"] = True
+    if args.motion_bias:
+        d["motion_bias"] = True
     d["window"] = args.frames if args.whole_sequence else args.window
     try:
         return ModelConfig.from_dict(d)
@@ -178,6 +186,8 @@ def run(args) -> int:
         raise SeuratError(f"--out {out} exists and is not a directory")
     if args.resume and not (out / "last.pt").is_file():
         raise SeuratError(f"--resume: {out / 'last.pt'} does not exist")
+    if args.motion_init and not args.motion_bias:
+        raise SeuratError("--motion-init needs --motion-bias")
     if args.grow and not args.init:
         raise SeuratError("--grow needs --init")
     if not args.resume and (out / "last.pt").exists():
@@ -204,7 +214,7 @@ def run(args) -> int:
                        keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
                        time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema,
                        chain_weight=args.chain_weight, chain_anchor=args.chain_anchor, still_weight=args.still_weight,
-                       accel_weight=args.accel_weight)
+                       accel_weight=args.accel_weight, motion_init=args.motion_init)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress, init=Path(args.init) if args.init else None,

@@ -177,6 +177,15 @@ def set_motion_strength(net: nn.Module, alpha: float) -> None:
         a.fill_(alpha / MOTION_GAIN)
 
 
+def freeze_motion_strength(net: nn.Module) -> None:
+    """Keep every motion-similarity term's alpha where it is during training (no gradient)."""
+    terms = [m.motion for m in net.modules() if isinstance(m, Attention) and m.motion is not None]
+    if not terms:
+        raise ValueError("the model has no motion-similarity terms (ModelConfig.motion_bias)")
+    for a in terms:
+        a.requires_grad_(False)
+
+
 def temporal(block: Block, h: torch.Tensor, fused: bool = False) -> torch.Tensor:
     """Attention over the W frames of each track: h (B, K, W, C) -> (B, K, W, C)."""
     b, k, w, c = h.shape

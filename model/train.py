@@ -29,7 +29,7 @@ import torch.nn as nn
 from seurat_ros.model.data import DataConfig, WindowStream, collate, fixed_windows
 from seurat_ros.model.losses import ratio_l1, still_loss, window_loss
 from seurat_ros.model.network import ModelConfig, SeuratNet, held_still
-from seurat_ros.model.network_blocks import set_motion_strength
+from seurat_ros.model.network_blocks import freeze_motion_strength, set_motion_strength
 from seurat_ros.model.run_files import (append_jsonl, init_weights, load_checkpoint, plot_curve, save_checkpoint,
                                        set_rng_state, unwrap)
 
@@ -62,6 +62,7 @@ class TrainConfig:
     still_weight: float = 0.0      # weight of the held-still loss: one window per step held still, target 0
     accel_weight: float = 0.0      # weight of the acceleration loss (second difference of the chained ratio's error)
     motion_init: float = 0.0       # alpha of the motion-similarity terms at the start of a fresh run (motion_bias)
+    motion_fixed: bool = False     # keep alpha at its value (the rest of the network learns around it)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -334,6 +335,8 @@ def train(out: Path, mcfg: ModelConfig, dcfg: DataConfig, tcfg: TrainConfig, res
                 print(f"--grow: {len(added)} blocks added to {init} as the identity ({', '.join(added)})")
         if tcfg.motion_init:
             set_motion_strength(model, tcfg.motion_init)
+    if tcfg.motion_fixed:
+        freeze_motion_strength(model)
     ema = Ema(model, tcfg.ema) if tcfg.ema > 0 else None
     if resume and last.exists() and ema is not None and "ema" in ck:
         ema.load_state_dict(ck["ema"])

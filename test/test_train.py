@@ -343,7 +343,7 @@ def test_init_starts_a_fresh_run_from_given_weights(tmp_path):
 
 def test_motion_bias_fine_tunes_from_plain_weights_at_its_initial_strength(tmp_path):
     """--motion-bias --motion-init A with --init from a run without the term: the run starts from
-    those weights with every alpha at A, trains it, and resumes with it."""
+    those weights with every alpha at A, trains it, and resumes with it; --motion-fixed keeps it."""
     from dataclasses import replace
 
     from seurat_ros.model.network_blocks import MOTION_GAIN
@@ -368,13 +368,22 @@ def test_motion_bias_fine_tunes_from_plain_weights_at_its_initial_strength(tmp_p
     moved = [v * MOTION_GAIN for k, v in load_checkpoint(tmp_path / "ft" / "last.pt")["model"].items()
              if k.endswith(".attn.motion")]
     assert any((a - 0.3).abs().max() > 1e-4 for a in moved)                      # alpha is learned
+    # --motion-fixed: alpha stays at --motion-init while the rest learns
+    tf = TrainConfig(**{**tm.to_dict(), "steps": 2, "lr": 1e-2, "motion_fixed": True})
+    train(tmp_path / "fixed", mot, DCFG, tf, make_scene=_toy_make, train_seeds=seeds, val_seeds=seeds[:1],
+          progress=False, init=tmp_path / "src" / "last.pt")
+    fixed = load_checkpoint(tmp_path / "fixed" / "last.pt")["model"]
+    assert all(torch.allclose(v * MOTION_GAIN, torch.full_like(v, 0.3)) for k, v in fixed.items()
+               if k.endswith(".attn.motion"))
+    assert not torch.equal(fixed["support.embed.fc1.weight"], src["support.embed.fc1.weight"])
 
 
 def test_train_cli_motion_init_needs_motion_bias(tmp_path, capsys):
     from seurat_ros.cli import main
 
-    assert main(["train", "--out", str(tmp_path / "r"), "--motion-init", "0.1", "--steps", "1"]) == 1
-    assert "--motion-init needs --motion-bias" in capsys.readouterr().err
+    for flag in (["--motion-init", "0.1"], ["--motion-fixed"]):
+        assert main(["train", "--out", str(tmp_path / "r"), *flag, "--steps", "1"]) == 1
+        assert "--motion-init and --motion-fixed need --motion-bias" in capsys.readouterr().err
 
 
 def test_train_cli_grow_needs_init(tmp_path, capsys):

@@ -43,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "fine-tune starts from that model's function)")
     p.add_argument("--motion-init", type=float, default=0.0, metavar="ALPHA",
                    help="with --motion-bias: the terms' strength at the start of a fresh run (default 0)")
+    p.add_argument("--motion-fixed", action="store_true",
+                   help="with --motion-bias: alpha stays at --motion-init, the rest of the network learns around it")
     wg = p.add_mutually_exclusive_group()
     wg.add_argument("--window", type=_positive("--window"), default=8)
     wg.add_argument("--whole-sequence", action="store_true",
@@ -186,8 +188,8 @@ def run(args) -> int:
         raise SeuratError(f"--out {out} exists and is not a directory")
     if args.resume and not (out / "last.pt").is_file():
         raise SeuratError(f"--resume: {out / 'last.pt'} does not exist")
-    if args.motion_init and not args.motion_bias:
-        raise SeuratError("--motion-init needs --motion-bias")
+    if (args.motion_init or args.motion_fixed) and not args.motion_bias:
+        raise SeuratError("--motion-init and --motion-fixed need --motion-bias")
     if args.grow and not args.init:
         raise SeuratError("--grow needs --init")
     if not args.resume and (out / "last.pt").exists():
@@ -214,7 +216,8 @@ def run(args) -> int:
                        keep_steps=keep, threads=args.threads, workers=max(0, args.workers),
                        time_budget_s=max(0.0, args.time_budget) * 60.0, ema=args.ema,
                        chain_weight=args.chain_weight, chain_anchor=args.chain_anchor, still_weight=args.still_weight,
-                       accel_weight=args.accel_weight, motion_init=args.motion_init)
+                       accel_weight=args.accel_weight, motion_init=args.motion_init,
+                       motion_fixed=args.motion_fixed)
     try:
         summary = train(out, mcfg, dcfg, tcfg, resume=args.resume, device=args.device,
                         progress=not args.no_progress, init=Path(args.init) if args.init else None,

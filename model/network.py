@@ -455,7 +455,8 @@ def load_model(path: str | Path | None = None, device: str = "cpu") -> tuple[Seu
 
     The file holds only tensors and plain python types: {"model": state_dict, "config": dict, ...};
     it is read with `torch.load(weights_only=True)`. State dicts with the key names of earlier
-    versions (`embed_s.0.weight`, `q_cross.1.attn.kv.bias`, ...) load too (`upgrade_key`). The
+    versions (`embed_s.0.weight`, `q_cross.1.attn.kv.bias`, ...) load too (`upgrade_key`), and
+    tensors stored in bfloat16 (`model/ablations/motion/`) load into the float32 parameters. The
     model is returned in eval mode. FileNotFoundError when the file is missing; `CheckpointError`
     (a SeuratError and a ValueError) when it cannot be loaded.
     """

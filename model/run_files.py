@@ -212,7 +212,9 @@ def _motion_text(m: dict[str, Any], t: dict[str, Any]) -> str:
         return ""
     return (" Spatial and cross attention subtract alpha ||u_q - u_k||^2 from their logits, u a track's displacements "
             "in the window from the camera's image motion (one robust affine map per frame fitted to the supporting "
-            f"tracks); alpha is learned per layer and head, starting at {t.get('motion_init', 0.0)}.")
+            "tracks); " + (f"alpha is fixed at {t.get('motion_init', 0.0)} in every layer and head (the rest of the "
+                           "network learned around it)." if t.get("motion_fixed") else
+                           f"alpha is learned per layer and head, starting at {t.get('motion_init', 0.0)}."))
 
 
 def _anchor_text(t: dict[str, Any]) -> str:

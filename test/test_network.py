@@ -239,6 +239,23 @@ def old_key_names(state: dict) -> dict:
     return {down(k): v for k, v in state.items()}
 
 
+def test_weights_stored_in_bfloat16_load_as_float32():
+    """An ablation stored in bfloat16 (half the bytes in git) loads into float32 parameters holding
+    exactly the stored values, and its motion terms hold the alpha it was trained with."""
+    from seurat_ros.model.network_blocks import MOTION_GAIN
+
+    path = REPO / "model/ablations/motion/seurat.pt"
+    ck = torch.load(path, weights_only=True)
+    assert {v.dtype for v in ck["model"].values() if v.is_floating_point()} == {torch.bfloat16}
+    net, cfg = load_model(path)
+    assert cfg.motion_bias
+    state = net.state_dict()
+    assert all(v.dtype == torch.float32 and torch.equal(v, ck["model"][k].float())
+               for k, v in state.items() if v.is_floating_point())
+    alphas = torch.cat([v for k, v in state.items() if k.endswith(".attn.motion")]) * MOTION_GAIN
+    assert alphas.numel() == 2 * cfg.layers and torch.allclose(alphas, torch.full_like(alphas, 0.1), atol=1e-3)
+
+
 @pytest.mark.parametrize("rel", ["model/ablations/room_world/seurat.pt", "model/weights/seurat.pt",
                                  "model/checkpoints/varied/last.pt"])
 def test_checkpoints_with_the_old_key_names_load(rel, tmp_path):

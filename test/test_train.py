@@ -376,6 +376,13 @@ def test_motion_bias_fine_tunes_from_plain_weights_at_its_initial_strength(tmp_p
     assert all(torch.allclose(v * MOTION_GAIN, torch.full_like(v, 0.3)) for k, v in fixed.items()
                if k.endswith(".attn.motion"))
     assert not torch.equal(fixed["support.embed.fc1.weight"], src["support.embed.fc1.weight"])
+    # the model cards say which: learned from 0.3, or fixed at 0.3
+    from seurat_ros.model.run_files import export_weights
+
+    export_weights(tmp_path / "ft", tmp_path / "ft_out", which="last.pt")
+    export_weights(tmp_path / "fixed", tmp_path / "fixed_out", which="last.pt")
+    assert "learned per layer and head, starting at 0.3" in (tmp_path / "ft_out" / "MODEL_CARD.md").read_text()
+    assert "fixed at 0.3 in every layer" in (tmp_path / "fixed_out" / "MODEL_CARD.md").read_text()
 
 
 def test_train_cli_motion_init_needs_motion_bias(tmp_path, capsys):

@@ -208,9 +208,10 @@ def test_forward_is_encode_support_then_decode_queries():
     assert torch.equal(out["q_log_ratio"], q["q_log_ratio"]) and torch.equal(out["q_uv"], q["q_uv"])
     assert torch.equal(out["s_log_ratio"], cache.log_ratio_iters[-1])
     assert len(cache.kv) == 3 and len(cache.kv[0]) == 2 and cache.kv[0][0][0].shape == (2 * 8, 4, 20, 8)
-    torch.testing.assert_close(part["q_log_ratio"], out["q_log_ratio"][:, 2:5], atol=1e-6, rtol=0)
+    # float32 matmuls of other batch shapes round differently on some CPUs (1.3e-6 on an AMD EPYC)
+    torch.testing.assert_close(part["q_log_ratio"], out["q_log_ratio"][:, 2:5], atol=1e-5, rtol=0)
     assert lean.log_ratio_iters == [] and "q_pos_iters" not in q_lean
-    torch.testing.assert_close(q_lean["q_log_ratio"], out["q_log_ratio"], atol=1e-6, rtol=0)
+    torch.testing.assert_close(q_lean["q_log_ratio"], out["q_log_ratio"], atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="two-branch"):
         _net(two_branch=False).encode_support(s_uv, s_vis, hw)
 
@@ -431,8 +432,8 @@ def test_motion_term_starts_at_zero_keeps_queries_independent_and_the_cached_pat
     with torch.no_grad():
         base = net(q_uv, q_vis, s_uv, s_vis, hw)
         zero = mot(q_uv, q_vis, s_uv, s_vis, hw)
-    torch.testing.assert_close(zero["q_log_ratio"], base["q_log_ratio"], atol=1e-6, rtol=0)
-    torch.testing.assert_close(zero["s_log_ratio"], base["s_log_ratio"], atol=1e-6, rtol=0)
+    torch.testing.assert_close(zero["q_log_ratio"], base["q_log_ratio"], atol=1e-5, rtol=0)
+    torch.testing.assert_close(zero["s_log_ratio"], base["s_log_ratio"], atol=1e-5, rtol=0)
     _, mot = _motion_pair(alpha=0.3)
     with torch.no_grad():
         full = mot(q_uv, q_vis, s_uv, s_vis, hw)

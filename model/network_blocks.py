@@ -166,23 +166,25 @@ def make_identity(block: Block) -> None:
             lin.bias.zero_()
 
 
-@torch.no_grad()
-def set_motion_strength(net: nn.Module, alpha: float) -> None:
-    """Set alpha of every motion-similarity term of `net` (each head's a = alpha / MOTION_GAIN);
-    ValueError when it has none (a model without `ModelConfig.motion_bias`)."""
+def motion_terms(net: nn.Module) -> list[nn.Parameter]:
+    """The per-head parameters a of every motion-similarity term of `net`; ValueError when it has
+    none (a model without `ModelConfig.motion_bias`)."""
     terms = [m.motion for m in net.modules() if isinstance(m, Attention) and m.motion is not None]
     if not terms:
         raise ValueError("the model has no motion-similarity terms (ModelConfig.motion_bias)")
-    for a in terms:
+    return terms
+
+
+@torch.no_grad()
+def set_motion_strength(net: nn.Module, alpha: float) -> None:
+    """Set alpha of every motion-similarity term of `net` (each head's a = alpha / MOTION_GAIN)."""
+    for a in motion_terms(net):
         a.fill_(alpha / MOTION_GAIN)
 
 
 def freeze_motion_strength(net: nn.Module) -> None:
     """Keep every motion-similarity term's alpha where it is during training (no gradient)."""
-    terms = [m.motion for m in net.modules() if isinstance(m, Attention) and m.motion is not None]
-    if not terms:
-        raise ValueError("the model has no motion-similarity terms (ModelConfig.motion_bias)")
-    for a in terms:
+    for a in motion_terms(net):
         a.requires_grad_(False)
 
 

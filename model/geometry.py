@@ -18,7 +18,11 @@ from typing import Any
 import numpy as np
 
 #: `sample_depth` hole rules (see there)
-HOLE_RULES = ("skip", "strict")
+HOLE_RULES = ("surface", "skip", "strict")
+#: the "surface" rule's depth step: neighbours whose log depth differs from the nearest one's by
+#: more are another surface (a 16 % step; one surface seen obliquely - a road 50 m ahead from a
+#: car's camera - steps ~10 % from pixel to pixel)
+SURFACE_LOG_STEP = 0.15
 
 
 def inside_image(uv: np.ndarray, height: int, width: int, *, far_edge: bool = True) -> np.ndarray:
@@ -64,7 +68,7 @@ def project_points(xyz: np.ndarray, K: np.ndarray) -> np.ndarray:
         return uvw[..., :2] / xyz[..., 2:3]
 
 
-def sample_depth(depth: np.ndarray, uv: np.ndarray, holes: str = "skip") -> tuple[np.ndarray, np.ndarray]:
+def sample_depth(depth: np.ndarray, uv: np.ndarray, holes: str = "surface") -> tuple[np.ndarray, np.ndarray]:
     """Bilinear samples of a depth map (H, W) at uv (N, 2) pixels -> (values (N,) float64, valid (N,) bool).
 
     A position inside the pixel area [-0.5, W - 0.5] x [-0.5, H - 0.5] (far edges included) is
@@ -75,9 +79,15 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray, holes: str = "skip") -> tupl
     A hole is a depth pixel that is not finite or not > 0 (NaN, Inf, 0, negative). `holes` picks
     what a sample near a hole gives:
 
-    - "skip" (the lifter's depth samples): holes among the neighbours with a positive weight are
+    - "skip": holes among the neighbours with a positive weight are
       left out and the weights of the others renormalised to sum 1; NaN (invalid) only when every
       neighbour with a positive weight is a hole. Zero-weight neighbours never matter.
+    - "surface" (the lifter's depth samples): the sample is the point's own surface, that of the
+      nearest neighbour (the largest weight; NaN, invalid, when it is a hole). Neighbours that
+      are holes or lie on another surface (log depth more than `SURFACE_LOG_STEP` from the
+      nearest one's) are left out and the weights of the others renormalised. A depth camera's
+      pixels at a discontinuity ("flying pixels", a shadow next to the near side) would
+      otherwise give a far point the near surface's depth, or a mix of both.
     - "strict" (the per-frame baselines and `seurat plot`'s per-frame lift): NaN (invalid) when
       any of the 4 neighbours is a hole, zero-weight neighbours included; otherwise the plain
       bilinear value (1-b)((1-a) d00 + a d01) + b((1-a) d10 + a d11).
@@ -109,6 +119,21 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray, holes: str = "skip") -> tupl
             good &= (c00 > 0) & (c01 > 0) & (c10 > 0) & (c11 > 0)
         valid = inside & good
         return np.where(valid, val, np.nan), valid
+    if holes == "surface":
+        vals = np.stack([depth[vv, uu].astype(np.float64) for vv, uu, _ in taps], axis=1)   # (N, 4)
+        wts = np.stack([wt for _, _, wt in taps], axis=1)                                    # (N, 4)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ok = np.isfinite(vals) & (vals > 0)
+            logd = np.log(np.where(ok, vals, 1.0))
+        rows = np.arange(uv.shape[0])
+        near = np.argmax(wts, axis=1)
+        same = ok & (np.abs(logd - logd[rows, near][:, None]) <= SURFACE_LOG_STEP)
+        w_use = np.where(same, wts, 0.0)
+        den = w_use.sum(axis=1)
+        valid = inside & ok[rows, near] & (den > 1e-12)
+        num = (w_use * np.where(ok, vals, 0.0)).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(valid, num / np.where(valid, den, 1.0), np.nan), valid
     num = np.zeros(uv.shape[0])
     den = np.zeros(uv.shape[0])
     for vv, uu, wt in taps:
@@ -123,9 +148,9 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray, holes: str = "skip") -> tupl
 
 
 def bilinear_sample(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """The lifter's depth samples: `sample_depth(depth, uv, "skip")` values as (N,) float32 (NaN
-    outside the image or where every neighbour with a positive weight is a hole)."""
-    return sample_depth(depth, uv, "skip")[0].astype(np.float32)
+    """The lifter's depth samples: `sample_depth(depth, uv, "surface")` values as (N,) float32 (NaN
+    outside the image or where the nearest pixel is a hole)."""
+    return sample_depth(depth, uv, "surface")[0].astype(np.float32)
 
 
 def frame_tracks(tracks: Any, t: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -12,13 +12,12 @@ from seurat_ros.model.depth_sources import DepthCameraModel, depth_camera, scene
 from seurat_ros.model.lifting.fusion import (
     FUSION_FILE,
     CausalFusion,
-    FitSample,
     FusionParams,
-    fit_fusion_params,
     fuse_tracks,
     load_presets,
     lookahead_init,
 )
+from seurat_ros.model.lifting.fusion_fitting import FitSample, fit_fusion_params
 
 def scalar_filter(**kw) -> FusionParams:
     """The scalar filter these tests were written for: no publish-ahead, no adaptive noise, the
@@ -192,8 +191,27 @@ def test_fit_recovers_known_noise_levels():
     assert sv[1] == pytest.approx(0.1 ** 2, rel=0.15) and sv[16] == pytest.approx(sv[1], rel=0.1)
 
 
+def test_fit_finds_no_flicker_where_the_frame_median_only_has_its_own_noise():
+    """A source without flicker (a depth camera): the frames' medians still vary by pi/2 Var / n.
+    That is not flicker; fitted as flicker, the global-scale step would take a drift that all
+    tracks' ratios share (a model that underestimates a fast approach) for flicker and remove it
+    from the samples that should correct it."""
+    data = []
+    for s in range(6):
+        d, r, vis, src = world(seed=20 + s, t=24, n=60, flicker=0.0, noise=0.05, ratio_noise=0.004)
+        data.append(FitSample(r, vis, src, d))
+    p, _ = fit_fusion_params(data, lag=1)
+    naive = np.pi / 2 * 0.05 ** 2 / 60                     # what the medians' spread alone gives
+    assert p.flicker < 0.2 * naive
+    data = []
+    for s in range(6):                                     # a real flicker is still found
+        d, r, vis, src = world(seed=30 + s, t=24, n=60, flicker=0.02, noise=0.05, ratio_noise=0.004)
+        data.append(FitSample(r, vis, src, d))
+    assert fit_fusion_params(data, lag=1)[0].flicker == pytest.approx(0.02 ** 2, rel=0.4)
+
+
 def test_depth_noise_vs_depth_recovers_a_camera_like_model():
-    from seurat_ros.model.lifting.fusion import depth_noise_vs_depth
+    from seurat_ros.model.lifting.fusion_fitting import depth_noise_vs_depth
 
     rng = np.random.default_rng(5)
     d = rng.uniform(1.0, 20.0, 200_000)

@@ -64,7 +64,7 @@ def _ramp() -> np.ndarray:
     return (1.0 + np.arange(W)[None, :] * 0.5 + np.arange(H)[:, None] * 0.25).astype(np.float32)
 
 
-@pytest.mark.parametrize("holes", G.HOLE_RULES)
+@pytest.mark.parametrize("holes", ["skip", "strict"])    # "surface": the ramp's steps are other surfaces
 def test_both_rules_agree_without_holes_exact_on_a_ramp_clamped_at_borders(holes):
     img = _ramp()
     uv = np.array([[1.25, 2.5], [0.0, 0.0], [W - 1.0, H - 1.0], [-0.5, 1.0], [W - 0.5, H - 0.5],
@@ -113,14 +113,45 @@ def test_strict_rule_checks_the_left_neighbour_on_the_last_centre():
     assert G.sample_depth(d, uv, "skip")[0][0] == 1.0
 
 
-def test_bilinear_sample_is_the_skip_rule_in_float32():
+def test_bilinear_sample_is_the_surface_rule_in_float32():
     rng = np.random.default_rng(3)
     d = rng.uniform(0.5, 4.0, (6, 7))
     d[rng.random(d.shape) < 0.2] = np.nan
     uv = np.stack([rng.uniform(-1, 7, 200), rng.uniform(-1, 6, 200)], -1)
     got = G.bilinear_sample(d, uv)
     assert got.dtype == np.float32
-    np.testing.assert_array_equal(got, G.sample_depth(d, uv, "skip")[0].astype(np.float32))
+    np.testing.assert_array_equal(got, G.sample_depth(d, uv, "surface")[0].astype(np.float32))
+    assert np.isfinite(got).sum() > 50                       # not NaN everywhere
+
+
+def test_surface_rule_keeps_to_the_nearest_pixels_surface():
+    """A far background (a hole: beyond a depth camera's range) next to a near object: a point on
+    the background must not take the object's depth (a "flying pixel"), a point on the object
+    keeps it, and within one surface the rule is the bilinear value."""
+    d = np.full((4, 4), 10.0)
+    d[:, 2:] = np.nan                                        # the background: holes
+    d[0, 0] = 10.5                                           # one surface: within SURFACE_LOG_STEP
+    uv = np.array([[1.6, 1.0],      # on the background, the object 0.6 px left: NaN
+                   [1.4, 1.0],      # on the object, a hole weighted 0.4: the object's depth
+                   [0.5, 0.0],      # one surface: plain bilinear
+                   [2.2, 2.0]])     # every neighbour a hole: NaN
+    val, ok = G.sample_depth(d, uv, "surface")
+    assert ok.tolist() == [False, True, True, False]
+    np.testing.assert_allclose(val[1:3], [10.0, 10.25])
+    skip, _ = G.sample_depth(d, uv, "skip")
+    assert skip[0] == 10.0 and np.isnan(skip[3])             # "skip" gives the background the object's depth
+
+
+def test_surface_rule_leaves_out_neighbours_on_another_surface():
+    d = np.full((3, 3), 2.0)
+    d[:, 2] = 8.0                                            # a step of log 4 = 1.39 > SURFACE_LOG_STEP
+    uv = np.array([[1.3, 1.0], [1.7, 1.0], [1.5, 1.0]])
+    val, ok = G.sample_depth(d, uv, "surface")
+    assert ok.all()
+    np.testing.assert_allclose(val[:2], [2.0, 8.0])          # each its nearest pixel's surface, not a mix
+    assert val[2] in (2.0, 8.0)                              # a tie: one of the two, never 5
+    d[:, 2] = 2.0 * np.exp(0.9 * G.SURFACE_LOG_STEP)         # a gentle slope: one surface
+    np.testing.assert_allclose(G.sample_depth(d, uv[:1], "surface")[0], 0.7 * 2.0 + 0.3 * d[0, 2])
 
 
 def test_single_pixel_maps_and_bad_arguments():

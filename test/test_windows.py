@@ -370,14 +370,14 @@ def test_bilinear_sample_exact_on_affine_and_nan_aware():
     # outside / non-finite -> NaN; the half-pixel border clamps
     out = bilinear_sample(depth, np.array([[-0.7, 5], [W_IMG - 0.4, 5], [np.nan, 1], [-0.5, 0]]))
     assert np.isnan(out[:3]).all() and np.isclose(out[3], depth[0, 0])
-    # a NaN neighbour is left out, weights renormalised
+    # a NaN neighbour is left out, weights renormalised; NaN when it is the nearest pixel
     d = np.ones((4, 4), np.float32)
     d[1, 1] = np.nan
-    d[1, 2] = 3.0
-    val = bilinear_sample(d, np.array([[1.5, 1.0], [1.0, 1.0], [1.25, 1.0]]))
-    assert np.isclose(val[0], 3.0)          # only (1,2) is valid among the weighted ones
+    d[1, 2] = 1.1
+    val = bilinear_sample(d, np.array([[1.75, 1.0], [1.0, 1.0], [1.25, 1.0]]))
+    assert np.isclose(val[0], 1.1)          # only (1,2) is valid among the weighted ones
     assert np.isnan(val[1])                 # exactly on the invalid pixel
-    assert np.isclose(val[2], 3.0)
+    assert np.isnan(val[2])                 # the invalid pixel is the nearest
     assert np.isnan(bilinear_sample(np.full((3, 3), np.nan, np.float32), np.array([[1.0, 1.0]]))).all()
     with pytest.raises(ValueError):
         bilinear_sample(np.zeros(5), np.zeros((1, 2)))

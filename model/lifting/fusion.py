@@ -42,7 +42,7 @@ frame, in log depth:
    the state by inverse variance for what is published at t; the state is not corrected by
    them (it stays causal and no sample counts twice). No extra latency.
 
-The noise levels are measured on the training world (`fit_fusion_params`, the command
+The noise levels are measured on the training world (`fusion_fitting.fit_fusion_params`, the command
 `python -m seurat_ros.model.lifting.fusion_fit`) for each kind of depth source and shipped in `model/weights/fusion.json`;
 `FusionParams.preset("mono" | "camera")` reads them.
 
@@ -53,11 +53,10 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Iterable, Mapping
+from typing import Mapping
 
 import numpy as np
 
-from seurat_ros.config import DEFAULTS
 from seurat_ros.errors import ConfigError
 
 #: fitted presets (written by `python -m seurat_ros.model.lifting.fusion_fit`)
@@ -66,6 +65,8 @@ FUSION_FILE = Path(__file__).resolve().parent.parent / "weights" / "fusion.json"
 DEPTH_KINDS = ("mono", "camera")
 #: the switches among the fusion parameters
 BOOL_PARAMS = ("lookahead", "publish_ahead", "adaptive")
+#: variance of the median of n normal samples of variance V: MEDIAN_VAR V / n (large n)
+MEDIAN_VAR = np.pi / 2
 #: median of a chi-square variable of one degree of freedom: that of v^2 / S when S is right
 CHI2_1_MEDIAN = 0.4549364
 #: per-frame rate and range of the adaptive factor on the ratio noise
@@ -246,7 +247,7 @@ class CausalFusion:
                 g = float(np.median(z[meas] - x[meas] - b[meas]))
                 # variance of the median of n innovations of variance ~ S
                 s_mean = float(np.mean(pxx[meas] + 2 * pxb[meas] + pbb[meas] + r[meas]))
-                var_g = prm.flicker + 1.5708 * s_mean / n
+                var_g = prm.flicker + MEDIAN_VAR * s_mean / n
                 k = self._pc / (self._pc + var_g)
                 self._c += k * (g - self._c)
                 self._pc *= 1.0 - k
@@ -381,214 +382,6 @@ def fuse_tracks(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, params:
                                               after=True)
         out[i, cols] = fu.step(cols, ratio[i, cols], vis[i, cols], samples[i, cols], init, n0, ahead, a_var)
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# fitting the noise levels on the training world
-
-
-def _robust_var(x: np.ndarray) -> float:
-    """Variance of the Gaussian core of x (MAD-based; the Huber gate handles the tails)."""
-    x = np.asarray(x, dtype=np.float64)
-    x = x[np.isfinite(x)]
-    if x.size < 2:
-        return float("nan")
-    mad = np.median(np.abs(x - np.median(x)))
-    return float((1.4826 * mad) ** 2)
-
-
-@dataclass
-class FitSample:
-    """One scene's inputs to the fit: chained ratios, visibility, source samples and true depth (T, N)."""
-
-    ratio: np.ndarray
-    vis: np.ndarray
-    samples: np.ndarray
-    depth: np.ndarray
-
-
-def semivariogram_fit(lags: np.ndarray, gamma: np.ndarray) -> tuple[float, float, float]:
-    """(white, bias, corr) with gamma(k) ~= white + bias (1 - corr^k): least squares over a grid
-    of corr, non-negative variances."""
-    lags = np.asarray(lags, np.float64)
-    gamma = np.asarray(gamma, np.float64)
-    best = (float("inf"), float(np.mean(gamma)), 0.0, 0.0)
-    for rho in np.linspace(0.0, 0.995, 200):
-        a = np.stack([np.ones_like(lags), 1.0 - rho ** lags], axis=1)
-        coef, *_ = np.linalg.lstsq(a, gamma, rcond=None)
-        coef = np.maximum(coef, 0.0)
-        err = float(np.sum((a @ coef - gamma) ** 2))
-        if err < best[0]:
-            best = (err, float(coef[0]), float(coef[1]), float(rho))
-    return best[1], best[2], best[3]
-
-
-def depth_noise_vs_depth(resid: np.ndarray, depth: np.ndarray, nbins: int = 8) -> tuple[float, float, list]:
-    """(c0, c1, bins): robust variance of the log errors `resid` in `nbins` quantile bins of the
-    sample depth, fitted by non-negative least squares as c0 + c1 depth^2 (weighted by counts).
-    bins: [(median depth, variance, count)]."""
-    ok = np.isfinite(resid) & np.isfinite(depth) & (depth > 0)
-    resid, depth = resid[ok], depth[ok]
-    if resid.size < 10 * nbins:
-        return _robust_var(resid), 0.0, []
-    edges = np.quantile(depth, np.linspace(0.0, 1.0, nbins + 1))
-    idx = np.clip(np.searchsorted(edges, depth, side="right") - 1, 0, nbins - 1)
-    bins = []
-    for b in range(nbins):
-        m = idx == b
-        if m.sum() >= 10:
-            bins.append((float(np.median(depth[m])), _robust_var(resid[m]), int(m.sum())))
-    dz, var, cnt = (np.array(c, np.float64) for c in zip(*bins))
-    a = np.stack([np.ones_like(dz), dz * dz], axis=1) * np.sqrt(cnt)[:, None]
-    coef, *_ = np.linalg.lstsq(a, var * np.sqrt(cnt), rcond=None)
-    if coef[1] < 0 or coef[0] < 0:  # non-negative: one of the two terms alone
-        c0 = float(np.average(var, weights=cnt))
-        c1 = float(np.sum(cnt * var * dz * dz) / np.sum(cnt * dz ** 4))
-        e0 = float(np.sum(cnt * (var - c0) ** 2))
-        e1 = float(np.sum(cnt * (var - c1 * dz * dz) ** 2))
-        coef = np.array([c0, 0.0]) if e0 <= e1 else np.array([0.0, c1])
-    return float(coef[0]), float(coef[1]), bins
-
-
-def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = None, lag: int = 8,
-                      max_lag: int = 16) -> tuple[FusionParams, dict]:
-    """Noise levels measured on scenes with known true depth (robust, MAD-based variances: the
-    Huber gate handles the tails).
-
-    - ratio_noise: the chained ratios' error is correlated within a window, so it is measured
-      over spans of `lag` frames: Var(Δ_lag log r - Δ_lag log d_true) / lag at visible frames;
-      ratio_noise_occluded: the same, scaled by the one-frame variance at occluded frames over
-      the one at visible ones;
-    - common_drift: variance of the per-frame median of the one-frame increment error;
-    - flicker: variance over frames of the source's per-frame median log error (minus the
-      scene's mean: a constant scale is not flicker);
-    - depth_noise: robust variance of a sample's log error after the frame's median is
-      removed. The error's semivariogram along the track, gamma(k) = white + bias (1 - corr^k),
-      k = 1..`max_lag`, is fitted too and returned in stats["source_error"]; the presets keep
-      `depth_bias` 0 (the scalar filter): with the fitted bias state the gain stays near 0.3 (a
-      monocular source's error changes by ~5 % from frame to frame), which shows as jitter
-      (on the training world 2.4x the scalar filter's, 5.8x the offline piecewise median's).
-    Returns (params, stats) with the number of values behind each figure in stats."""
-    base = base if base is not None else FusionParams()
-    inc1_v, inc1_o, incl, common, flick, resid, resid_d = [], [], [], [], [], [], []
-    semi: dict[int, list[np.ndarray]] = {k: [] for k in range(1, max_lag + 1)}
-    for d in data:
-        ratio = np.asarray(d.ratio, np.float64)
-        vis = np.asarray(d.vis, bool)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            lr = np.log(ratio)
-            ld = np.log(np.asarray(d.depth, np.float64))
-            ls = np.log(np.asarray(d.samples, np.float64))
-        e = np.diff(lr, axis=0) - np.diff(ld, axis=0)   # (T-1, N) one-frame increment errors
-        ok = np.isfinite(e)
-        inc1_v.append(e[ok & vis[1:]])
-        inc1_o.append(e[ok & ~vis[1:]])
-        for row, m in zip(e, ok & vis[1:]):
-            if m.sum() >= base.min_tracks:
-                common.append(np.median(row[m]))
-        if lr.shape[0] > lag:
-            el = (lr[lag:] - lr[:-lag]) - (ld[lag:] - ld[:-lag])
-            incl.append(el[np.isfinite(el) & vis[lag:] & vis[:-lag]])
-        err = ls - ld                                    # (T, N) source log error
-        good = vis & np.isfinite(err)
-        g = np.array([np.median(err[t][good[t]]) if good[t].sum() >= base.min_tracks else np.nan
-                      for t in range(err.shape[0])])
-        if np.isfinite(g).sum() >= 2:
-            flick.append(g[np.isfinite(g)] - np.mean(g[np.isfinite(g)]))
-        res = np.where(good & np.isfinite(g)[:, None], err - g[:, None], np.nan)
-        resid.append(res[np.isfinite(res)])
-        resid_d.append(np.asarray(d.samples, np.float64)[np.isfinite(res)])
-        for k in semi:
-            if res.shape[0] > k:
-                dk = res[k:] - res[:-k]
-                semi[k].append(dk[np.isfinite(dk)])
-    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0)  # noqa: E731
-    inc1_v, inc1_o, incl, flick, resid, resid_d = (cat(inc1_v), cat(inc1_o), cat(incl), cat(flick), cat(resid),
-                                                   cat(resid_d))
-    common = np.asarray(common)
-    if inc1_v.size < 10 or resid.size < 10:
-        raise ValueError("too few frames with ratios and samples to fit the fusion's noise levels")
-    q1 = _robust_var(inc1_v)
-    q = _robust_var(incl) / lag if incl.size >= 10 else q1
-    q_occ = q * (_robust_var(inc1_o) / q1) if inc1_o.size >= 10 and q1 > 0 else 2.0 * q
-    lags = np.array([k for k in semi if cat(semi[k]).size >= 10])
-    gam = np.array([_robust_var(cat(semi[k])) / 2.0 for k in lags])
-    if lags.size >= 3:
-        white, bias, corr = semivariogram_fit(lags, gam)
-    else:
-        white, bias, corr = _robust_var(resid), 0.0, 0.0
-    r0, r2, bins = depth_noise_vs_depth(resid, resid_d)
-    params = replace(base, ratio_noise=max(q, 1e-8), ratio_noise_occluded=max(q_occ, q, 1e-8),
-                     depth_noise=max(_robust_var(resid), 1e-8), depth_bias=0.0, depth_bias_corr=0.0,
-                     flicker=float(np.var(flick)) if flick.size >= 2 else 0.0,
-                     common_drift=float(np.var(common)) if common.size >= 2 else 0.0)
-    stats = {"increments_visible": int(inc1_v.size), "increments_occluded": int(inc1_o.size),
-             "frames": int(flick.size), "samples": int(resid.size),
-             "depth_noise_vs_depth": {"at_0m": r0, "per_m2": r2, "bins": bins},
-             "source_error": {"white": white, "bias": bias, "corr": corr,
-                              "semivariogram": {int(k): float(v) for k, v in zip(lags, gam)}}}
-    return params, stats
-
-
-_PIXEL_THRESHOLDS = np.array([1, 2, 4, 8, 16]) / 256.0
-
-
-def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
-    """Quick stand-ins of the bench's depth metrics on one fit scene: (APD-like fraction of
-    visible frames within the relative depth thresholds 1..16 / 256 after per-track anchoring
-    at the track's first visible frame, the same after one median factor per scene, mean
-    |second difference| of the log depth error). A missing depth is never within."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ld = np.log(np.asarray(d.depth, np.float64))
-        x = np.log(np.asarray(depth, np.float64))
-    known = np.isfinite(np.asarray(d.ratio)) & np.asarray(d.vis, bool)
-    if not known.any():
-        return float("nan"), float("nan"), float("nan")
-    first = np.argmax(known, axis=0)
-    n = np.arange(x.shape[1])
-    e_pt = np.nan_to_num((x - x[first, n]) - (ld - ld[first, n]), nan=9.0)
-    off = np.nanmedian(np.where(known & np.isfinite(x), x - ld, np.nan))
-    e_md = np.nan_to_num(x - ld - off, nan=9.0)
-    within = lambda e: float(np.mean([(np.abs(e[known]) < th).mean() for th in _PIXEL_THRESHOLDS]))  # noqa: E731
-    a = (x[2:] - 2 * x[1:-1] + x[:-2]) - (ld[2:] - 2 * ld[1:-1] + ld[:-2])
-    m = known[2:] & known[1:-1] & known[:-2] & np.isfinite(a)
-    return within(e_pt), within(e_md), float(np.mean(np.abs(a[m]))) if m.any() else float("nan")
-
-
-def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = DEFAULTS.window,
-                       stride: int = DEFAULTS.stride,
-                       smoothing=(1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01), ratio_scale=(1.0, 2.0, 4.0),
-                       lookahead=(True, False), publish_ahead=(False, True), adaptive: bool = True,
-                       depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
-    """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:
-    the published level's `smoothing`, a factor on the measured ratio noise (the increments'
-    errors are heavy-tailed: their robust variance understates them), and whether every track
-    starts from the look-ahead, whether the published level weighs the look-ahead's samples, whether
-    the ratio noise adapts to the stream (`adaptive`, tried when `adaptive`); with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
-    `depth_noise_vs_depth`) also whether the sample noise grows with depth (depth_noise c0,
-    depth_noise_z2 c1) or is one variance. Picks the highest mean of the two APD-like scores.
-    Returns (params, one row per candidate)."""
-    rows, best, best_score = [], params, -1.0
-    noise_models = [(params.depth_noise, params.depth_noise_z2)]
-    if depth_model is not None and depth_model.get("per_m2", 0.0) > 0:
-        noise_models.append((max(float(depth_model["at_0m"]), 1e-8), float(depth_model["per_m2"])))
-    # the adaptive filter finds its own factor on the ratio noise: it starts from the measured one
-    noise = [(False, qs) for qs in ratio_scale] + [(True, 1.0)] * bool(adaptive)
-    grid = [(a, qs, ad, la, pa, nm) for a in smoothing for ad, qs in noise for la in lookahead for pa in publish_ahead
-            for nm in noise_models]
-    for a, qs, ad, la, pa, (r0, r2) in grid:
-        p = replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
-                    ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
-                    publish_ahead=bool(pa), adaptive=bool(ad), depth_noise=r0, depth_noise_z2=r2)
-        sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
-                       for d in data])
-        pt, md, tc = np.nanmean(sc, axis=0)
-        rows.append({"smoothing": float(a), "ratio_scale": float(qs), "adaptive": bool(ad), "lookahead": bool(la),
-                     "publish_ahead": bool(pa), "depth_noise": r0, "depth_noise_z2": r2,
-                     "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc)})
-        if (pt + md) / 2 > best_score:
-            best, best_score = p, (pt + md) / 2
-    return best, rows
 
 
 def write_presets(path: str | Path, presets: Mapping[str, FusionParams], meta: Mapping | None = None) -> None:

@@ -5,8 +5,8 @@
 For every training scene (`--scenes` per camera family of the varied world, the "train" split, rendered, noisy
 tracker) the model runs as the node runs it (1 iteration, 16x16 supporting grid, W 8, S 4,
 no metric), and the chained ratios, the depth source sampled at the tracked positions as the
-lifter samples it, and the true depth go to `fusion.fit_fusion_params` (the measured noise
-levels) and `fusion.tune_fusion_params` (the choices they do not settle), once per kind of
+lifter samples it, and the true depth go to `fusion_fitting.fit_fusion_params` (the measured noise
+levels) and `fusion_fitting.tune_fusion_params` (the choices they do not settle), once per kind of
 depth source (`seurat_ros.model.depth_sources.DEPTH_KINDS`).
 """
 from __future__ import annotations
@@ -19,7 +19,8 @@ import time
 import numpy as np
 
 from seurat_ros.config import DEFAULTS
-from seurat_ros.model.lifting.fusion import FUSION_FILE, FitSample, fit_fusion_params, tune_fusion_params, write_presets
+from seurat_ros.model.lifting.fusion import FUSION_FILE, write_presets
+from seurat_ros.model.lifting.fusion_fitting import FitSample, fit_fusion_params, tune_fusion_params
 
 #: the node's configuration (seurat_ros.config defaults)
 NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = (DEFAULTS.iterations, DEFAULTS.support_grid, DEFAULTS.window,

@@ -119,30 +119,25 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray, holes: str = "surface") -> t
             good &= (c00 > 0) & (c01 > 0) & (c10 > 0) & (c11 > 0)
         valid = inside & good
         return np.where(valid, val, np.nan), valid
+    # "skip" and "surface": the bilinear weights of the taps kept, renormalised
+    vals = np.stack([depth[vv, uu].astype(np.float64) for vv, uu, _ in taps], axis=1)   # (N, 4)
+    wts = np.stack([wt for _, _, wt in taps], axis=1)                                    # (N, 4)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok = np.isfinite(vals) & (vals > 0)
+    valid = inside
     if holes == "surface":
-        vals = np.stack([depth[vv, uu].astype(np.float64) for vv, uu, _ in taps], axis=1)   # (N, 4)
-        wts = np.stack([wt for _, _, wt in taps], axis=1)                                    # (N, 4)
         with np.errstate(invalid="ignore", divide="ignore"):
-            ok = np.isfinite(vals) & (vals > 0)
             logd = np.log(np.where(ok, vals, 1.0))
         rows = np.arange(uv.shape[0])
         near = np.argmax(wts, axis=1)
-        same = ok & (np.abs(logd - logd[rows, near][:, None]) <= SURFACE_LOG_STEP)
-        w_use = np.where(same, wts, 0.0)
-        den = w_use.sum(axis=1)
-        valid = inside & ok[rows, near] & (den > 1e-12)
-        num = (w_use * np.where(ok, vals, 0.0)).sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(valid, num / np.where(valid, den, 1.0), np.nan), valid
-    num = np.zeros(uv.shape[0])
-    den = np.zeros(uv.shape[0])
-    for vv, uu, wt in taps:
-        d = depth[vv, uu].astype(np.float64)
-        with np.errstate(invalid="ignore"):
-            ok = np.isfinite(d) & (d > 0) & (wt > 0)
-        num += np.where(ok, wt * np.where(ok, d, 0.0), 0.0)
-        den += np.where(ok, wt, 0.0)
-    valid = inside & (den > 1e-12)
+        keep = ok & (np.abs(logd - logd[rows, near][:, None]) <= SURFACE_LOG_STEP)
+        valid = valid & ok[rows, near]
+    else:
+        keep = ok & (wts > 0)
+    w_use = np.where(keep, wts, 0.0)
+    den = w_use.sum(axis=1)
+    num = (w_use * np.where(ok, vals, 0.0)).sum(axis=1)
+    valid = valid & (den > 1e-12)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(valid, num / np.where(valid, den, 1.0), np.nan), valid
 

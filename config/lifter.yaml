@@ -13,7 +13,7 @@
     chain_anchor: 0
     # supporting grid size (grid x grid tracks; the paper uses 24; 16 costs about two thirds of its model time) [1..128]
     support_grid: 16
-    # refinement iterations of the model at inference; 0: the checkpoint's own (the shipped model is trained with 4; 1 is ~3x faster) [0..16]
+    # refinement iterations of the model at inference; 0: the checkpoint's own (the shipped model is trained with 1; each iteration costs about the same) [0..16]
     iterations: 1
     # torch device for the model [cpu | cuda]
     device: "cpu"

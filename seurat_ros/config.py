@@ -57,10 +57,10 @@ class LifterConfig:
     #: (docs/perf.md; `seurat bench --extra NAME=CKPT,grid=24` compares the accuracy)
     support_grid: int = _param(16, "supporting grid size (grid x grid tracks; the paper uses 24; 16 costs about two "
                                    "thirds of its model time)", (1, 128))
-    #: the shipped model is trained with 4 (a loss on every iteration); the first alone costs about a
-    #: third of the model time of 4 (docs/perf.md; `seurat bench --extra NAME=CKPT,iters=4` compares)
+    #: the shipped model is trained with 1 (earlier models with 4, a loss on every iteration); each
+    #: iteration costs about the same model time (docs/perf.md; `seurat bench --extra NAME=CKPT,iters=4` compares)
     iterations: int = _param(1, "refinement iterations of the model at inference; 0: the checkpoint's own (the "
-                                "shipped model is trained with 4; 1 is ~3x faster)", (0, 16))
+                                "shipped model is trained with 1; each iteration costs about the same)", (0, 16))
     device: str = _param("cpu", "torch device for the model", choices=("cpu", "cuda"))
     precision: str = _param("auto", "model arithmetic: auto (bfloat16 weights on a CPU with AMX/AVX512-BF16, else "
                                     "float32), fp32, bf16 (autocast) or bf16_weights", choices=PRECISION_CHOICES)

@@ -111,35 +111,27 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray, holes: str = "surface") -> t
     u1, v1 = np.minimum(u0 + 1, w - 1), np.minimum(v0 + 1, h - 1)
     a, b = uc - u0, vc - v0
     taps = ((v0, u0, (1 - a) * (1 - b)), (v0, u1, a * (1 - b)), (v1, u0, (1 - a) * b), (v1, u1, a * b))
-    if holes == "strict":
-        c00, c01, c10, c11 = (depth[vv, uu].astype(np.float64) for vv, uu, _ in taps)
-        with np.errstate(invalid="ignore"):  # inf * 0 at a zero-weight hole: masked below
-            val = (1 - b) * ((1 - a) * c00 + a * c01) + b * ((1 - a) * c10 + a * c11)
-            good = np.isfinite(c00) & np.isfinite(c01) & np.isfinite(c10) & np.isfinite(c11)
-            good &= (c00 > 0) & (c01 > 0) & (c10 > 0) & (c11 > 0)
-        valid = inside & good
-        return np.where(valid, val, np.nan), valid
-    # "skip" and "surface": the bilinear weights of the taps kept, renormalised
     vals = np.stack([depth[vv, uu].astype(np.float64) for vv, uu, _ in taps], axis=1)   # (N, 4)
     wts = np.stack([wt for _, _, wt in taps], axis=1)                                    # (N, 4)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ok = np.isfinite(vals) & (vals > 0)
+    ok = np.isfinite(vals) & (vals > 0)                                                  # (N, 4) not a hole
     valid = inside
-    if holes == "surface":
-        with np.errstate(invalid="ignore", divide="ignore"):
-            logd = np.log(np.where(ok, vals, 1.0))
+    if holes == "strict":       # every tap, zero-weight ones included
+        keep = ok
+        valid = valid & ok.all(axis=1)
+    elif holes == "surface":    # the nearest tap's surface
+        logd = np.log(np.where(ok, vals, 1.0))
         rows = np.arange(uv.shape[0])
         near = np.argmax(wts, axis=1)
         keep = ok & (np.abs(logd - logd[rows, near][:, None]) <= SURFACE_LOG_STEP)
         valid = valid & ok[rows, near]
-    else:
+    else:                       # "skip": every tap that is not a hole
         keep = ok & (wts > 0)
+    # the bilinear weights of the taps kept, renormalised (all four kept: the plain bilinear value)
     w_use = np.where(keep, wts, 0.0)
     den = w_use.sum(axis=1)
     num = (w_use * np.where(ok, vals, 0.0)).sum(axis=1)
     valid = valid & (den > 1e-12)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(valid, num / np.where(valid, den, 1.0), np.nan), valid
+    return np.where(valid, num / np.where(valid, den, 1.0), np.nan), valid
 
 
 def bilinear_sample(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:

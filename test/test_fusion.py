@@ -17,7 +17,8 @@ from seurat_ros.model.lifting.fusion import (
     load_presets,
     lookahead_init,
 )
-from seurat_ros.model.lifting.fusion_fitting import FitSample, fit_fusion_params
+from seurat_ros.model.lifting.fusion_fitting import (FitSample, fit_fusion_params, load_fit_samples, save_fit_samples,
+                                                    tune_fusion_params)
 
 def scalar_filter(**kw) -> FusionParams:
     """The scalar filter these tests were written for: no publish-ahead, no adaptive noise, the
@@ -189,6 +190,49 @@ def test_fit_recovers_known_noise_levels():
     # a white source: its error's semivariogram is flat at the variance (no slowly varying part)
     sv = stats["source_error"]["semivariogram"]
     assert sv[1] == pytest.approx(0.1 ** 2, rel=0.15) and sv[16] == pytest.approx(sv[1], rel=0.1)
+
+
+def test_tune_keeps_to_the_tc_bound_and_the_fit_samples_round_trip(tmp_path):
+    """With `max_tc_ratio` the pick is the best of the candidates at most that smooth relative to
+    the source alone, and the smoothest one when no candidate is; the samples cache is exact."""
+    data = []
+    for s in range(3):
+        d, r, vis, src = world(seed=30 + s, t=24, n=120, flicker=0.0, noise=0.03, ratio_noise=0.01, holes=0.05)
+        data.append(FitSample(r, vis, src, d))
+    path = tmp_path / "fit.npz"
+    save_fit_samples(path, {"camera": data})
+    back = load_fit_samples(path)["camera"]
+    assert len(back) == 3 and all(np.array_equal(a.samples, b.samples, equal_nan=True) and
+                                  np.array_equal(a.vis, b.vis) for a, b in zip(data, back))
+    measured, _ = fit_fusion_params(back)
+    grid = dict(smoothing=(1.0, 0.25), ratio_scale=(1.0, 4.0), lookahead=(False,), publish_ahead=(False,),
+                adaptive=False)
+    free, rows = tune_fusion_params(back, measured, **grid)
+    score = lambda r: (r["apd_traj"] + r["apd_median"]) / 2  # noqa: E731
+    best = max(rows, key=score)
+    choice = lambda p: (p.smoothing, round(p.ratio_noise / measured.ratio_noise, 6))  # noqa: E731
+    assert choice(free) == (best["smoothing"], best["ratio_scale"])
+    bound = sorted(r["tc_ratio"] for r in rows)[1]      # two candidates meet it
+    assert best["tc_ratio"] > bound, "the test needs the unbounded pick to be rougher than the bound"
+    held, rows = tune_fusion_params(back, measured, max_tc_ratio=bound, **grid)
+    ok = [r for r in rows if r["tc_ratio"] <= bound]
+    pick = max(ok, key=score)
+    assert len(ok) == 2 and choice(held) == (pick["smoothing"], pick["ratio_scale"])
+    none, rows = tune_fusion_params(back, measured, max_tc_ratio=0.0, **grid)
+    smooth = min(rows, key=lambda r: r["tc_log"])
+    assert choice(none) == (smooth["smoothing"], smooth["ratio_scale"])
+
+
+def test_readme_preset_table_is_the_shipped_presets():
+    """The README's table of the fusion presets is what `fusion_fit` prints for model/weights/fusion.json."""
+    from pathlib import Path
+
+    from seurat_ros.model.lifting.fusion_fit import preset_table_rows
+
+    presets = json.loads(FUSION_FILE.read_text())["presets"]
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+    for row in preset_table_rows(presets):
+        assert row in readme, f"README's preset table lacks {row!r}: paste what fusion_fit printed"
 
 
 def test_fit_finds_no_flicker_where_the_frame_median_only_has_its_own_noise():

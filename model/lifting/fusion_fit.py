@@ -15,16 +15,38 @@ import argparse
 import datetime
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from seurat_ros.config import DEFAULTS
 from seurat_ros.model.lifting.fusion import FUSION_FILE, write_presets
-from seurat_ros.model.lifting.fusion_fitting import FitSample, fit_fusion_params, tune_fusion_params
+from seurat_ros.model.lifting.fusion_fitting import (FitSample, fit_fusion_params, load_fit_samples, save_fit_samples,
+                                                    tune_fusion_params)
 
 #: the node's configuration (seurat_ros.config defaults)
 NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = (DEFAULTS.iterations, DEFAULTS.support_grid, DEFAULTS.window,
                                                         DEFAULTS.stride)
+#: the published clouds' TC at most this fraction of the depth source's own, by kind (README,
+#: "Fusion"): with a depth camera, /points are to be at least twice as smooth as its depth
+MAX_TC_RATIO: dict[str, float] = {"camera": 0.5}
+
+
+def _sci(x: float) -> str:
+    m, e = f"{x:.1e}".split("e")
+    return f"{m}e{int(e)}"
+
+
+def preset_table_rows(presets: dict) -> list[str]:
+    """The README's preset table rows ("Fusion") for {kind: preset dict} (model/weights/fusion.json)."""
+    rows = []
+    for kind, p in presets.items():
+        noise = f"{_sci(p['depth_noise'])} + {_sci(p['depth_noise_z2'])} z²" if p["depth_noise_z2"] else _sci(p["depth_noise"])
+        cells = [f"`{kind}`", _sci(p["ratio_noise"]), _sci(p["ratio_noise_occluded"]), noise,
+                 _sci(p["flicker"]) if p["flicker"] else "0", "every track" if p["lookahead"] else "holes only",
+                 "yes" if p["publish_ahead"] else "no", "yes" if p["adaptive"] else "no", f"{p['smoothing']:g}"]
+        rows.append("| " + " | ".join(cells) + " |")
+    return rows
 
 
 def scene_fit_samples(scene, ratio: np.ndarray, kinds) -> dict[str, FitSample]:
@@ -58,6 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=24, help="frames per scene (default 24)")
     ap.add_argument("--out", default=str(FUSION_FILE), help="fusion JSON to write (default: the shipped one)")
     ap.add_argument("--checkpoint", default=None, help="model weights (default: the shipped ones)")
+    ap.add_argument("--samples", default=None, metavar="NPZ",
+                    help="keep the model's pass over the fit scenes here: read it when the file exists (the "
+                         "other options that shape the pass are then ignored), write it otherwise")
     args = ap.parse_args(argv)
     from tqdm import tqdm
 
@@ -66,22 +91,32 @@ def main(argv: list[str] | None = None) -> int:
     from seurat_ros.model.predict import predict_scene
     from seurat_ros.model.lifting.predictor import WindowPredictor
 
-    pred = WindowPredictor.from_checkpoint(args.checkpoint, iters=NODE_ITERATIONS)
     fams = list(synth.CAMERA_FAMILIES)
     seeds = synth.scene_seeds("train", args.scenes * len(fams))
-    data: dict[str, list[FitSample]] = {k: [] for k in DEPTH_KINDS}
     t0 = time.perf_counter()
-    for i, seed in enumerate(tqdm(seeds, desc="fit-fusion", unit="scene")):
-        cfg = synth.SceneConfig.varied(num_frames=args.frames, family=fams[i % len(fams)], render=True)
-        scene = synth.make_scene(int(seed), cfg)
-        ratio = predict_scene(scene, pred, window=NODE_WINDOW, stride=NODE_STRIDE, metric="none", grid=NODE_GRID)["ratio"]
-        for kind, s in scene_fit_samples(scene, ratio.astype(np.float64), DEPTH_KINDS).items():
-            data[kind].append(s)
+    if args.samples and Path(args.samples).exists():
+        data = load_fit_samples(args.samples)
+        seeds = seeds[:len(data[DEPTH_KINDS[0]])]
+        print(f"read the model's pass over {len(seeds)} fit scenes from {args.samples}")
+    else:
+        pred = WindowPredictor.from_checkpoint(args.checkpoint, iters=NODE_ITERATIONS)
+        data = {k: [] for k in DEPTH_KINDS}
+        for i, seed in enumerate(tqdm(seeds, desc="fit-fusion", unit="scene")):
+            cfg = synth.SceneConfig.varied(num_frames=args.frames, family=fams[i % len(fams)], render=True)
+            scene = synth.make_scene(int(seed), cfg)
+            ratio = predict_scene(scene, pred, window=NODE_WINDOW, stride=NODE_STRIDE, metric="none",
+                                  grid=NODE_GRID)["ratio"]
+            for kind, s in scene_fit_samples(scene, ratio.astype(np.float64), DEPTH_KINDS).items():
+                data[kind].append(s)
+        if args.samples:
+            save_fit_samples(args.samples, data)
     presets, stats = {}, {}
     for kind in DEPTH_KINDS:
         measured, stats[kind] = fit_fusion_params(data[kind])
         presets[kind], rows = tune_fusion_params(data[kind], measured, NODE_WINDOW, NODE_STRIDE,
-                                                 depth_model=stats[kind]["depth_noise_vs_depth"])
+                                                 depth_model=stats[kind]["depth_noise_vs_depth"],
+                                                 max_tc_ratio=MAX_TC_RATIO.get(kind))
+        stats[kind]["max_tc_ratio"] = MAX_TC_RATIO.get(kind)
         stats[kind]["measured"] = {k: v for k, v in measured.__dict__.items()}
         stats[kind]["candidates"] = rows
         for r in rows:
@@ -94,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
                      f"W {NODE_WINDOW}, S {NODE_STRIDE}",
             "counts": stats, "seconds": round(time.perf_counter() - t0, 1)}
     write_presets(args.out, presets, meta)
-    print(f"wrote {args.out}")
+    print(f"wrote {args.out}; the README's preset table:")
+    print("\n".join(preset_table_rows({k: v.__dict__ for k, v in presets.items()})))
     return 0
 
 

@@ -36,6 +36,24 @@ class FitSample:
     depth: np.ndarray
 
 
+def save_fit_samples(path, data: dict[str, list[FitSample]]) -> None:
+    """Write {kind: [FitSample]} to one .npz (the model's pass over the fit scenes, kept so that
+    the choices can be refitted without it)."""
+    arrays = {f"{kind}/{i}/{f}": np.asarray(getattr(d, f)) for kind, ds in data.items() for i, d in enumerate(ds)
+              for f in ("ratio", "vis", "samples", "depth")}
+    np.savez_compressed(path, **arrays)
+
+
+def load_fit_samples(path) -> dict[str, list[FitSample]]:
+    """The {kind: [FitSample]} that `save_fit_samples` wrote (plain arrays, no pickles)."""
+    out: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+    with np.load(path, allow_pickle=False) as z:
+        for key in z.files:
+            kind, i, f = key.split("/")
+            out.setdefault(kind, {}).setdefault(int(i), {})[f] = z[key]
+    return {kind: [FitSample(**ds[i]) for i in sorted(ds)] for kind, ds in out.items()}
+
+
 def semivariogram_fit(lags: np.ndarray, gamma: np.ndarray) -> tuple[float, float, float]:
     """(white, bias, corr) with gamma(k) ~= white + bias (1 - corr^k): least squares over a grid
     of corr, non-negative variances."""
@@ -193,16 +211,21 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
                        stride: int = DEFAULTS.stride,
                        smoothing=(1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01), ratio_scale=(1.0, 2.0, 4.0),
                        lookahead=(True, False), publish_ahead=(False, True), adaptive: bool = True,
-                       depth_model: dict | None = None) -> tuple[FusionParams, list[dict]]:
+                       depth_model: dict | None = None,
+                       max_tc_ratio: float | None = None) -> tuple[FusionParams, list[dict]]:
     """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:
     the published level's `smoothing`, a factor on the measured ratio noise (the increments'
     errors are heavy-tailed: their robust variance understates them), and whether every track
     starts from the look-ahead, whether the published level weighs the look-ahead's samples, whether
     the ratio noise adapts to the stream (`adaptive`, tried when `adaptive`); with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
     `depth_noise_vs_depth`) also whether the sample noise grows with depth (depth_noise c0,
-    depth_noise_z2 c1) or is one variance. Picks the highest mean of the two APD-like scores.
+    depth_noise_z2 c1) or is one variance. Picks the highest mean of the two APD-like scores;
+    with `max_tc_ratio`, among the candidates whose proxy TC is at most that fraction of the
+    depth source's own (the samples published as they are; "tc_ratio" in the rows), and the
+    smoothest candidate when none is.
     Returns (params, one row per candidate)."""
-    rows, best, best_score = [], params, -1.0
+    tc_source = float(np.nanmean([proxy_scores(d.samples, d)[2] for d in data]))
+    rows, best, best_score, feasible = [], params, -1.0, False
     noise_models = [(params.depth_noise, params.depth_noise_z2)]
     if depth_model is not None and depth_model.get("per_m2", 0.0) > 0:
         noise_models.append((max(float(depth_model["at_0m"]), 1e-8), float(depth_model["per_m2"])))
@@ -210,16 +233,21 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
     noise = [(False, qs) for qs in ratio_scale] + [(True, 1.0)] * bool(adaptive)
     grid = [(a, qs, ad, la, pa, nm) for a in smoothing for ad, qs in noise for la in lookahead for pa in publish_ahead
             for nm in noise_models]
-    for a, qs, ad, la, pa, (r0, r2) in grid:
-        p = replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
-                    ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
-                    publish_ahead=bool(pa), adaptive=bool(ad), depth_noise=r0, depth_noise_z2=r2)
+    cands = [replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
+                     ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
+                     publish_ahead=bool(pa), adaptive=bool(ad), depth_noise=r0, depth_noise_z2=r2)
+             for a, qs, ad, la, pa, (r0, r2) in grid]
+    for p, (a, qs, ad, la, pa, (r0, r2)) in zip(cands, grid):
         sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
                        for d in data])
         pt, md, tc = np.nanmean(sc, axis=0)
         rows.append({"smoothing": float(a), "ratio_scale": float(qs), "adaptive": bool(ad), "lookahead": bool(la),
                      "publish_ahead": bool(pa), "depth_noise": r0, "depth_noise_z2": r2,
-                     "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc)})
-        if (pt + md) / 2 > best_score:
-            best, best_score = p, (pt + md) / 2
+                     "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc),
+                     "tc_ratio": float(tc / tc_source)})
+        ok = max_tc_ratio is None or tc <= max_tc_ratio * tc_source
+        if ok and (not feasible or (pt + md) / 2 > best_score):
+            best, best_score, feasible = p, (pt + md) / 2, True
+    if not feasible:  # nothing meets the TC bound: the smoothest candidate
+        best = cands[int(np.argmin([r["tc_log"] for r in rows]))]
     return best, rows

@@ -4,7 +4,7 @@
 - `plot_tracks_3d(path, tracks, color_by)`          3D view of lifted tracks
 - `ratio_colors(ratio, max_ratio)`                  BGR colours of depth ratios (<1 blue, >1 red)
 - `RatioVideoWriter(path, fps, size)`               MP4 of the video with tracks coloured by ratio
-- `plot_bar_chart(path, values, metric_names)`      grouped bars (bench / eval tables)
+- `plot_bar_chart(path, values, metric_names)`      horizontal bars per metric (bench / eval tables)
 - `save_figure(fig, path)`, `save_image(path, bgr)` atomic PNG writers
 
 Files are written next to their final name and renamed into place, so a failed run never leaves a
@@ -254,31 +254,42 @@ class RatioVideoWriter:
 
 def plot_bar_chart(path: str | Path, values: Mapping[str, Mapping[str, float]], metric_names: Sequence[str],
                    title: str | None = None, higher_is_better: Mapping[str, bool] | None = None) -> Path:
-    """Grouped bars: values[method][metric]; one panel per metric, one bar per method."""
+    """Horizontal bars: values[method][metric]; one panel per metric, one bar per method (in the
+    order given, top to bottom; the panels of a row share the method labels). Methods named
+    "...@camera" (the depth-camera rows of the bench) take the second colour."""
     methods = list(values)
     if not methods or not metric_names:
         raise SeuratError("nothing to chart")
     k = len(metric_names)
     ncols = min(k, 4)
     nrows = (k + ncols - 1) // ncols
-    fig = Figure(figsize=(max(3.2 * ncols, 5), 3.2 * nrows), layout="constrained")
-    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False)).ravel()
+    label_in = 0.075 * max(len(m) for m in methods)      # room for the method names, inches
+    panel_h = max(2.4, 0.2 * len(methods) + 0.6)
+    fig = Figure(figsize=(label_in + 2.6 * ncols, panel_h * nrows + 0.4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(nrows, ncols, squeeze=False, sharey=True)).ravel()
     for ax in axes[k:]:
         ax.set_visible(False)
-    colors = [colormaps["tab10"](i % 10) for i in range(len(methods))]
-    for ax, metric in zip(axes, metric_names):
-        ys = np.array([float(values[m].get(metric, np.nan)) for m in methods])
-        ax.bar(np.arange(len(methods)), np.nan_to_num(ys), color=colors)
-        for x, y in enumerate(ys):
-            ax.text(x, 0 if not np.isfinite(y) else y, "n/a" if not np.isfinite(y) else f"{y:.3g}",
-                    ha="center", va="bottom", fontsize=7)
+    palette = colormaps["tab10"]
+    colors = [palette(1) if m.endswith("@camera") else palette(0) for m in methods]
+    y = np.arange(len(methods))
+    for i, (ax, metric) in enumerate(zip(axes, metric_names)):
+        xs = np.array([float(values[m].get(metric, np.nan)) for m in methods])
+        ax.barh(y, np.nan_to_num(xs), color=colors, height=0.75)
+        top = float(np.nanmax(np.abs(xs))) if np.isfinite(xs).any() else 1.0
+        for yi, x in zip(y, xs):
+            ax.text(0 if not np.isfinite(x) else x + 0.01 * top, yi, "n/a" if not np.isfinite(x) else f"{x:.3g}",
+                    ha="left", va="center", fontsize=6)
+        ax.set_xlim(0, 1.22 * top if top > 0 else 1.0)
         arrow = ""
         if higher_is_better and metric in higher_is_better:
             arrow = " ↑" if higher_is_better[metric] else " ↓"
         ax.set_title(metric + arrow, fontsize=9)
-        ax.set_xticks(np.arange(len(methods)), methods, rotation=35, ha="right", fontsize=7)
-        ax.tick_params(axis="y", labelsize=7)
-        ax.grid(axis="y", alpha=0.3)
+        if i % ncols == 0:
+            ax.set_yticks(y, methods, fontsize=7)
+        if i == 0:
+            ax.invert_yaxis()  # the first method on top (the axes share y)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(axis="x", alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)
     return save_figure(fig, path)

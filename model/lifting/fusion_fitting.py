@@ -245,7 +245,7 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
                      "publish_ahead": bool(pa), "depth_noise": r0, "depth_noise_z2": r2,
                      "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc),
                      "tc_ratio": float(tc / tc_source)})
-        ok = max_tc_ratio is None or tc <= max_tc_ratio * tc_source
+        ok = max_tc_ratio is None or tc / tc_source <= max_tc_ratio   # NaN (no triples) never is
         if ok and (not feasible or (pt + md) / 2 > best_score):
             best, best_score, feasible = p, (pt + md) / 2, True
     if not feasible:  # nothing meets the TC bound: the smoothest candidate

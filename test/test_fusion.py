@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -225,8 +226,6 @@ def test_tune_keeps_to_the_tc_bound_and_the_fit_samples_round_trip(tmp_path):
 
 def test_readme_preset_table_is_the_shipped_presets():
     """The README's table of the fusion presets is what `fusion_fit` prints for model/weights/fusion.json."""
-    from pathlib import Path
-
     from seurat_ros.model.lifting.fusion_fit import preset_table_rows
 
     presets = json.loads(FUSION_FILE.read_text())["presets"]

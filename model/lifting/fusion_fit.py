@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import sys
 import time
 from pathlib import Path
@@ -113,10 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     presets, stats = {}, {}
     for kind in DEPTH_KINDS:
         measured, stats[kind] = fit_fusion_params(data[kind])
+        bound = stats[kind]["max_tc_ratio"] = MAX_TC_RATIO.get(kind)
         presets[kind], rows = tune_fusion_params(data[kind], measured, NODE_WINDOW, NODE_STRIDE,
-                                                 depth_model=stats[kind]["depth_noise_vs_depth"],
-                                                 max_tc_ratio=MAX_TC_RATIO.get(kind))
-        stats[kind]["max_tc_ratio"] = MAX_TC_RATIO.get(kind)
+                                                 depth_model=stats[kind]["depth_noise_vs_depth"], max_tc_ratio=bound)
         stats[kind]["measured"] = {k: v for k, v in measured.__dict__.items()}
         stats[kind]["candidates"] = rows
         for r in rows:
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
             "counts": stats, "seconds": round(time.perf_counter() - t0, 1)}
     write_presets(args.out, presets, meta)
     print(f"wrote {args.out}; the README's preset table:")
-    print("\n".join(preset_table_rows({k: v.__dict__ for k, v in presets.items()})))
+    print("\n".join(preset_table_rows(json.loads(Path(args.out).read_text())["presets"])))
     return 0
 
 

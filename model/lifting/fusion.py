@@ -384,7 +384,9 @@ def fuse_tracks(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, params:
     return out
 
 
-def write_presets(path: str | Path, presets: Mapping[str, FusionParams], meta: Mapping | None = None) -> None:
-    """Write {kind: params} (and `meta`: how they were fitted) as a fusion JSON."""
+def write_presets(path: str | Path, presets: Mapping[str, FusionParams], meta: Mapping | None = None) -> dict:
+    """Write {kind: params} (and `meta`: how they were fitted) as a fusion JSON; returns the document
+    written ({"meta": ..., "presets": {kind: {field: value}}})."""
     doc = {"meta": dict(meta or {}), "presets": {k: asdict(v) for k, v in presets.items()}}
     Path(path).write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    return doc

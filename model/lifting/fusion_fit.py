@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import sys
 import time
 from pathlib import Path
@@ -128,9 +127,9 @@ def main(argv: list[str] | None = None) -> int:
             "model": f"{args.checkpoint or 'shipped weights'}, {NODE_ITERATIONS} iteration, grid {NODE_GRID}, "
                      f"W {NODE_WINDOW}, S {NODE_STRIDE}",
             "counts": stats, "seconds": round(time.perf_counter() - t0, 1)}
-    write_presets(args.out, presets, meta)
+    doc = write_presets(args.out, presets, meta)
     print(f"wrote {args.out}; the README's preset table:")
-    print("\n".join(preset_table_rows(json.loads(Path(args.out).read_text())["presets"])))
+    print("\n".join(preset_table_rows(doc["presets"])))
     return 0
 
 

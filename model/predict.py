@@ -142,13 +142,15 @@ _PREDICTORS: dict[tuple, Predictor] = {}
 def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.window, stride: int = DEFAULTS.stride, device: str = "cpu",
                 metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
-                still_reference: bool | None = None, supports: str = "scene", anchor: int = DEFAULTS.chain_anchor):
+                still_reference: bool | None = None, supports: str = "scene", anchor: int = DEFAULTS.chain_anchor,
+                fusion: str | Path | None = None):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
     window" ablation). anchor: the window frame the chain passes through. precision / iters /
-    symmetric / still_reference (None: the checkpoint's) configure the `WindowPredictor`. The
-    checkpoint is loaded on first use and kept."""
+    symmetric / still_reference (None: the checkpoint's) configure the `WindowPredictor`. fusion:
+    a fusion JSON whose preset for the scene's kind of depth source the causal metric uses
+    (default: the shipped presets). The checkpoint is loaded on first use and kept."""
     cache: dict[str, Predictor] = {}
     if predictor is not None:
         cache["p"] = predictor
@@ -163,8 +165,9 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                     checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
                     still_reference=still))
             cache["p"] = _PREDICTORS[key]
+        params = None if fusion is None else FusionParams.preset(str(scene.meta.get("depth_kind", "mono")), fusion)
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,
-                             supports=supports, anchor=anchor)["depth"]
+                             supports=supports, anchor=anchor, fusion=params)["depth"]
 
     return method
 
@@ -207,7 +210,7 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
         ckpt = spec.pop("checkpoint", None)
         if ckpt is None or not Path(ckpt).is_file():
             raise ValueError(f"method {name!r}: checkpoint {ckpt!r} not found")
-        unknown = set(spec) - {"window", "stride", "anchor", "metric", "grid", "supports", *PREDICTOR_OPTIONS}
+        unknown = set(spec) - {"window", "stride", "anchor", "metric", "grid", "supports", "fusion", *PREDICTOR_OPTIONS}
         if unknown:
             raise ValueError(f"method {name!r}: unknown options {sorted(unknown)}")
         register_method(name, make_method(ckpt, device=device, **spec))

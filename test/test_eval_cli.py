@@ -341,6 +341,32 @@ def test_bench_extra_model_rows(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_bench_row_with_its_own_fusion_presets(tmp_path):
+    """`fusion=FILE` of an --extra row: the causal metric uses that file's preset for the scene's
+    kind of depth source; the shipped presets written to a file give the shipped row exactly."""
+    from ros_helpers import tiny_checkpoint
+
+    from seurat_ros.commands.bench import make_bench_scene, parse_extra
+    from seurat_ros.model.lifting.fusion import FusionParams, load_presets, write_presets
+    from seurat_ros.model.predict import make_method
+
+    assert parse_extra(["f=z.pt,metric=causal,fusion=runs/f.json"]) == {
+        "f": {"checkpoint": "z.pt", "metric": "causal", "fusion": "runs/f.json"}}
+    ck = tiny_checkpoint(tmp_path / "tiny.pt")
+    shipped = {k: FusionParams(**v) for k, v in load_presets().items()}
+    same, fast = tmp_path / "same.json", tmp_path / "fast.json"
+    write_presets(same, shipped)
+    write_presets(fast, {**shipped, "mono": FusionParams.preset("mono", same, smoothing=1.0)})
+    scene = make_bench_scene("static", 2000006, 12, oracle_tracker=False)
+    depth = {name: make_method(ck, metric="causal", grid=8, iters=1, fusion=f)(scene)
+             for name, f in (("shipped", None), ("same", same), ("fast", fast))}
+    np.testing.assert_array_equal(depth["same"], depth["shipped"])
+    known = np.isfinite(depth["shipped"])
+    assert known.any() and np.array_equal(known, np.isfinite(depth["fast"]))
+    assert not np.allclose(depth["fast"][known], depth["shipped"][known])
+
+
+@pytest.mark.slow
 def test_bench_held_out_study_reads_the_families_from_the_checkpoint(tmp_path, capsys):
     """`--held-out OUT=IN`: the families OUT's checkpoint was not trained on are held out, and
     the two rows are tabulated side by side per family (the leave-family-out study)."""

@@ -224,6 +224,21 @@ def test_tune_keeps_to_the_tc_bound_and_the_fit_samples_round_trip(tmp_path):
     assert choice(none) == (smooth["smoothing"], smooth["ratio_scale"])
 
 
+def test_each_kind_is_fitted_on_the_first_frames_of_the_clips():
+    """`fusion_fit.first_frames`: a kind's fit reads the clips' first FIT_FRAMES[kind] frames (the
+    ratios are chained from each track's first frame, so that is a shorter clip), and the monocular
+    source's the longer ones."""
+    from seurat_ros.model.lifting.fusion_fit import FIT_FRAMES, first_frames
+
+    d, r, vis, src = world(seed=5, t=30, n=20, flicker=0.0, noise=0.03, ratio_noise=0.01, holes=0.05)
+    whole = FitSample(r, vis, src, d)
+    head = first_frames(whole, 12)
+    for f in ("ratio", "vis", "samples", "depth"):
+        np.testing.assert_array_equal(getattr(head, f), getattr(whole, f)[:12])
+    assert first_frames(whole, 40) is whole and first_frames(whole, None) is whole
+    assert FIT_FRAMES["mono"] > FIT_FRAMES["camera"]
+
+
 def test_readme_preset_table_is_the_shipped_presets():
     """The README's table of the fusion presets is what `fusion_fit` prints for model/weights/fusion.json."""
     from seurat_ros.model.lifting.fusion_fit import preset_table_rows

@@ -27,6 +27,16 @@ from seurat_ros.model.lifting.fusion_fitting import (FitSample, fit_fusion_param
 #: the node's configuration (seurat_ros.config defaults)
 NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = (DEFAULTS.iterations, DEFAULTS.support_grid, DEFAULTS.window,
                                                         DEFAULTS.stride)
+#: frames of each fit clip that a kind's fit reads (the pass runs the longest). The published
+#: level's correction rate trades a level placed by the depth source against the depth change that
+#: the source's slowly varying error writes into every track over time, so the clips must outlast
+#: that error's correlation time: the monocular source's semivariogram still rises at 16 frames
+#: (its fitted AR(1) correlation is 0.995 per frame), and fitted on 24-frame clips its preset
+#: (smoothing 0.01, against 0.001) scored 8.9 APD per track less on static cameras over 96 frames. A depth
+#: camera's error is white (its semivariogram is flat); fitted on 96-frame clips its choices
+#: scored 0.7 lower on 24-frame test clips and 0.3 lower on 96-frame ones than on 24
+#: (model/ablations/README.md, "Fusion fit horizon").
+FIT_FRAMES = {"mono": 96, "camera": 24}
 #: the published clouds' TC at most this fraction of the depth source's own, by kind (README,
 #: "Fusion"): with a depth camera, /points are to be at least twice as smooth as its depth
 MAX_TC_RATIO: dict[str, float] = {"camera": 0.5}
@@ -74,10 +84,19 @@ def scene_fit_samples(scene, ratio: np.ndarray, kinds) -> dict[str, FitSample]:
     return out
 
 
+def first_frames(sample: FitSample, frames: int | None) -> FitSample:
+    """The sample's first `frames` frames (None: all). Ratios are chained from each track's first
+    frame, so a clip's first frames are a shorter clip."""
+    if frames is None or sample.ratio.shape[0] <= frames:
+        return sample
+    return FitSample(*(np.asarray(getattr(sample, f))[:frames] for f in ("ratio", "vis", "samples", "depth")))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m seurat_ros.model.lifting.fusion_fit", description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=2, help="training scenes per camera family (default 2)")
-    ap.add_argument("--frames", type=int, default=24, help="frames per scene (default 24)")
+    ap.add_argument("--frames", type=int, default=max(FIT_FRAMES.values()),
+                    help="frames per scene (default %(default)s); each kind's fit reads at most its FIT_FRAMES of them")
     ap.add_argument("--out", default=str(FUSION_FILE), help="fusion JSON to write (default: the shipped one)")
     ap.add_argument("--checkpoint", default=None, help="model weights (default: the shipped ones)")
     ap.add_argument("--samples", default=None, metavar="NPZ",
@@ -111,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.samples:
             save_fit_samples(args.samples, data)
     presets, stats = {}, {}
+    data = {kind: [first_frames(d, FIT_FRAMES.get(kind)) for d in ds] for kind, ds in data.items()}
     for kind in DEPTH_KINDS:
         measured, stats[kind] = fit_fusion_params(data[kind])
+        stats[kind]["clip_frames"] = int(data[kind][0].ratio.shape[0])
         bound = stats[kind]["max_tc_ratio"] = MAX_TC_RATIO.get(kind)
         presets[kind], rows = tune_fusion_params(data[kind], measured, NODE_WINDOW, NODE_STRIDE,
                                                  depth_model=stats[kind]["depth_noise_vs_depth"], max_tc_ratio=bound)
@@ -123,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{kind}: {presets[kind]}")
     meta = {"fitted": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
             "command": "python -m seurat_ros.model.lifting.fusion_fit " + " ".join(sys.argv[1:] if argv is None else argv),
-            "scenes": len(seeds), "split": "train", "frames": args.frames,
+            "scenes": len(seeds), "split": "train", "frames": {k: stats[k]["clip_frames"] for k in DEPTH_KINDS},
             "model": f"{args.checkpoint or 'shipped weights'}, {NODE_ITERATIONS} iteration, grid {NODE_GRID}, "
                      f"W {NODE_WINDOW}, S {NODE_STRIDE}",
             "counts": stats, "seconds": round(time.perf_counter() - t0, 1)}

@@ -51,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window, "
                         "still_reference=0|1: the held-still reference off/on, supports=lk: the supporting grid "
                         "tracked by Lucas-Kanade on the images, as the node does from /image, anchor=A: the window "
-                        "frame the chain passes through, 0 the paper's) "
+                        "frame the chain passes through, 0 the paper's, fusion=FILE: the causal fusion's presets from "
+                        "this JSON, as `python -m seurat_ros.model.lifting.fusion_fit --out FILE` writes it) "
                         "(repeatable)")
     p.add_argument("--held-out", action="append", default=[], metavar="OUT=IN",
                    help="leave-family-out study: compare --extra row OUT, whose checkpoint was trained without some "
@@ -77,7 +78,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 #: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
-EXTRA_KEYS = ("window", "stride", "anchor", "grid", "metric", "precision", "iters", "symmetric", "still_reference", "supports")
+EXTRA_KEYS = ("window", "stride", "anchor", "grid", "metric", "precision", "iters", "symmetric", "still_reference", "supports",
+              "fusion")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:
@@ -96,7 +98,7 @@ def parse_extra(specs: list[str]) -> dict[str, dict]:
             if not eq or k not in EXTRA_KEYS:
                 raise SeuratError(f"--extra {spec!r}: unknown option {kv!r} ({', '.join(EXTRA_KEYS)})")
             try:
-                entry[k] = v if k in ("metric", "precision", "supports") else int(v)
+                entry[k] = v if k in ("metric", "precision", "supports", "fusion") else int(v)
             except ValueError:
                 raise SeuratError(f"--extra {spec!r}: {k} must be an integer") from None
         out[name] = entry

@@ -33,10 +33,11 @@ def carried(scene, ratio: np.ndarray, bins: np.ndarray, b: int) -> tuple[int, fl
     T, N = ratio.shape
     start = track_start(scene)
     z = np.asarray(scene.query_xyz[..., 2], np.float64)
-    truth = np.log(z / z[start, np.arange(N)][None])                              # (T, N)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):                          # z <= 0 behind the camera
+        truth = np.log(z / z[start, np.arange(N)][None])                          # (T, N)
         pred = np.log(ratio.astype(np.float64))
-    sel = (bins == b)[None] & np.asarray(scene.query_gt.vis, bool) & started_mask(T, start) & np.isfinite(pred)
+    sel = ((bins == b)[None] & np.asarray(scene.query_gt.vis, bool) & started_mask(T, start) & np.isfinite(pred)
+           & np.isfinite(truth))
     g, p = truth[sel], pred[sel]
     if g.size < 10 or not np.any(g):
         return None

@@ -209,7 +209,7 @@ def proxy_scores(depth: np.ndarray, d: FitSample) -> tuple[float, float, float]:
 
 def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int = DEFAULTS.window,
                        stride: int = DEFAULTS.stride,
-                       smoothing=(1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001), ratio_scale=(1.0, 2.0, 4.0, 8.0),
+                       smoothing=(1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001), ratio_scale=(1.0, 2.0, 4.0),
                        lookahead=(True, False), publish_ahead=(False, True), adaptive: bool = True,
                        depth_model: dict | None = None,
                        max_tc_ratio: float | None = None) -> tuple[FusionParams, list[dict]]:

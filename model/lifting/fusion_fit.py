@@ -34,7 +34,7 @@ NODE_ITERATIONS, NODE_GRID, NODE_WINDOW, NODE_STRIDE = (DEFAULTS.iterations, DEF
 #: (its fitted AR(1) correlation is 0.995 per frame), and fitted on 24-frame clips its preset
 #: (smoothing 0.01, against 0.001) scored 8.9 APD per track less on static cameras over 96 frames. A depth
 #: camera's error is white (its semivariogram is flat); fitted on 96-frame clips its choices
-#: scored 0.7 lower on 24-frame test clips and 0.3 lower on 96-frame ones than on 24
+#: scored 0.8 lower on 24-frame test clips and 0.3 lower on 96-frame ones (scene by scene) than on 24
 #: (model/ablations/README.md, "Fusion fit horizon").
 FIT_FRAMES = {"mono": 96, "camera": 24}
 #: the published clouds' TC at most this fraction of the depth source's own, by kind (README,

@@ -14,7 +14,7 @@ import numpy as np
 
 from seurat_ros.config import DEFAULTS, PAPER_SUPPORT_GRID
 from seurat_ros.model.geometry import frame_tracks
-from seurat_ros.model.lifting.fusion import FusionParams
+from seurat_ros.model.lifting.fusion import DEPTH_KINDS, FusionParams
 from seurat_ros.model.scene import Scene
 from seurat_ros.model.shipped import SOURCE_WEIGHTS, default_weights
 from seurat_ros.model.lifting.predictor import Predictor, WindowPredictor, resolve_precision
@@ -155,6 +155,8 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
     if predictor is not None:
         cache["p"] = predictor
     precision = resolve_precision(precision, device)
+    # the file's preset of every kind of depth source, read once (None: the shipped presets)
+    presets = None if fusion is None else {kind: FusionParams.preset(kind, fusion) for kind in DEPTH_KINDS}
 
     def method(scene: Scene) -> np.ndarray:
         if "p" not in cache:
@@ -165,7 +167,7 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                     checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
                     still_reference=still))
             cache["p"] = _PREDICTORS[key]
-        params = None if fusion is None else FusionParams.preset(str(scene.meta.get("depth_kind", "mono")), fusion)
+        params = None if presets is None else presets[str(scene.meta.get("depth_kind", "mono"))]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,
                              supports=supports, anchor=anchor, fusion=params)["depth"]
 

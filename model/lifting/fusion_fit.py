@@ -12,6 +12,7 @@ depth source (`seurat_ros.model.depth_sources.DEPTH_KINDS`).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import sys
 import time
@@ -89,7 +90,7 @@ def first_frames(sample: FitSample, frames: int | None) -> FitSample:
     frame, so a clip's first frames are a shorter clip."""
     if frames is None or sample.ratio.shape[0] <= frames:
         return sample
-    return FitSample(*(np.asarray(getattr(sample, f))[:frames] for f in ("ratio", "vis", "samples", "depth")))
+    return FitSample(**{f.name: np.asarray(getattr(sample, f.name))[:frames] for f in dataclasses.fields(sample)})
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,7 +24,7 @@ from seurat_ros.config import PARAMS
 #: node parameters settable from the command line (their descriptions, defaults and types are the
 #: node's: seurat_ros.config). Empty (the default): the value of `params_file` (whose defaults are the node's)
 ARGS = ("window", "stride", "support_grid", "iterations", "device", "precision", "symmetric", "still_reference",
-        "checkpoint", "metric", "qos_reliability", "points_filter", "intrinsics", "depth_source")
+        "background_reference", "checkpoint", "metric", "qos_reliability", "points_filter", "intrinsics", "depth_source")
 #: the node's topics, each a launch argument that remaps it (default: the name itself)
 TOPICS = ("camera_info", "tracks", "support_tracks", "image", "depth", "depth_ratios", "points", "debug_image")
 #: other launch arguments: name -> (default, description)

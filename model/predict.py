@@ -100,7 +100,7 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.win
 
 
 #: options of a bench row that configure the `WindowPredictor` (the rest configure the lifter)
-PREDICTOR_OPTIONS = ("precision", "iters", "symmetric", "still_reference")
+PREDICTOR_OPTIONS = ("precision", "iters", "symmetric", "still_reference", "background_reference")
 
 
 class CachedPredictor:
@@ -135,7 +135,8 @@ class CachedPredictor:
         return out
 
 
-#: shared predictors of the registered rows: {(checkpoint, device, precision, iters, symmetric): predictor}
+#: shared predictors of the registered rows: {(checkpoint, device, precision, iters, symmetric, still_reference,
+#: background_reference): predictor}
 _PREDICTORS: dict[tuple, Predictor] = {}
 
 
@@ -143,12 +144,13 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                 metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
                 still_reference: bool | None = None, supports: str = "scene", anchor: int = DEFAULTS.chain_anchor,
-                fusion: str | Path | None = None):
+                fusion: str | Path | None = None, background_reference: bool = False):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
     window" ablation). anchor: the window frame the chain passes through. precision / iters /
-    symmetric / still_reference (None: the checkpoint's) configure the `WindowPredictor`. fusion:
+    symmetric / still_reference (None: the checkpoint's) / background_reference configure the
+    `WindowPredictor`. fusion:
     a fusion JSON whose preset for the scene's kind of depth source the causal metric uses
     (default: the shipped presets). The checkpoint is loaded on first use and kept."""
     cache: dict[str, Predictor] = {}
@@ -161,11 +163,11 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
     def method(scene: Scene) -> np.ndarray:
         if "p" not in cache:
             still = None if still_reference is None else bool(still_reference)
-            key = (str(checkpoint), device, precision, iters, bool(symmetric), still)
+            key = (str(checkpoint), device, precision, iters, bool(symmetric), still, bool(background_reference))
             if key not in _PREDICTORS:
                 _PREDICTORS[key] = CachedPredictor(WindowPredictor.from_checkpoint(
                     checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
-                    still_reference=still))
+                    still_reference=still, background_reference=bool(background_reference)))
             cache["p"] = _PREDICTORS[key]
         params = None if presets is None else presets[str(scene.meta.get("depth_kind", "mono"))]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,
@@ -175,7 +177,7 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
 
 
 #: the node's defaults (seurat_ros.config)
-NODE_ITERATIONS, NODE_GRID = DEFAULTS.iterations, DEFAULTS.support_grid
+NODE_ITERATIONS, NODE_GRID, NODE_BACKGROUND = DEFAULTS.iterations, DEFAULTS.support_grid, DEFAULTS.background_reference
 #: bench rows of the node's configuration: {name: metric}. "seurat_node" is what the node
 #: publishes on /points (the causal fusion); "_offline" the paper's piecewise median over whole
 #: visible runs (Eq. 10); "_median" the median scale of the run so far (the earlier node's)
@@ -201,11 +203,12 @@ def register_seurat_methods(extra: dict[str, dict] | None = None, weights: str |
         # the node's configuration (1 iteration, 16x16 grid), its three metric estimators
         for name, metric in NODE_ROWS.items():
             register_method(name, make_method(w, device=device, metric=metric, grid=NODE_GRID, iters=NODE_ITERATIONS,
-                                              precision="auto"))
+                                              precision="auto", background_reference=NODE_BACKGROUND))
             names.append(name)
         # what a user who publishes /image and no /support_tracks gets: the pipeline's LK grid
         register_method("seurat_node_lk", make_method(w, device=device, metric="causal", grid=NODE_GRID,
-                                                      iters=NODE_ITERATIONS, precision="auto", supports="lk"))
+                                                      iters=NODE_ITERATIONS, precision="auto", supports="lk",
+                                                      background_reference=NODE_BACKGROUND))
         names.append("seurat_node_lk")
     for name, spec in (extra or {}).items():
         spec = dict(spec)

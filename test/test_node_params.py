@@ -126,7 +126,8 @@ def _run_dynamic(g, lp, scene, stamps, debug) -> None:
             "window": 8, "queue_size": 64, "points_filter": "all", "max_tracks": 4096}
         # accepted, and in effect for the frames that follow
         assert set_parameters(g, "/lifter", {"points_filter": "visible", "symmetric": True, "still_reference": "on",
-                                             "diagnostics_period": 0.1}) == [(True, "")] * 4
+                                             "background_reference": False, "diagnostics_period": 0.1}) == \
+            [(True, "")] * 5
         _publish(g, scene, range(8), image=True)
         counts = [ma.read_tracks(dict(rh.scene_frame_messages(ma.ROSBAGS, scene, t))["tracks"]).ids.size
                   for t in range(scene.num_frames)]
@@ -148,7 +149,8 @@ def _run_dynamic(g, lp, scene, stamps, debug) -> None:
         diag = g.last_diag()
         # frames 8.. had more tracks than the new max_tracks: skipped, counted; frames 0-7 came out
         assert int(diag["skipped/too_many_tracks"]) == scene.num_frames - 8
-        for text in ("points_filter=visible", "symmetric=True", "still_reference=on", "diagnostics_period=0.1",
+        for text in ("points_filter=visible", "symmetric=True", "still_reference=on", "background_reference=False",
+                     "diagnostics_period=0.1",
                      "max_tracks="):
             assert "parameters set: " + text in log, log
         assert rh.wait_for(lambda: len(g.points.arrays) == len(g.ratios.arrays), 10)

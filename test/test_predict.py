@@ -191,6 +191,92 @@ def test_window_predictor_still_reference_subtracts_the_window_held_still():
     assert p.still_reference
 
 
+def _still_camera_window(rng, n=6, m=64, w=8, jitter=0.5):
+    """A still camera's window: supports on a grid with tracker jitter, visible throughout; queries
+    likewise, the last two occluded in the middle frames."""
+    g = np.stack(np.meshgrid(np.linspace(8, W_IMG - 8, 8), np.linspace(8, H - 8, m // 8)), -1).reshape(-1, 2)
+    s_uv = (g[:, None] + rng.normal(0, jitter, (m, w, 2))).astype(np.float32)
+    q0 = np.stack([rng.uniform(10, W_IMG - 10, n), rng.uniform(10, H - 10, n)], -1)
+    q_uv = (q0[:, None] + rng.normal(0, jitter, (n, w, 2))).astype(np.float32)
+    q_vis = np.ones((n, w), bool)
+    q_vis[-2:, 3:6] = False
+    return q_uv, q_vis, s_uv, np.ones((m, w), bool)
+
+
+def test_still_background_finds_a_still_camera_only():
+    from seurat_ros.model.lifting import predictor as P
+
+    rng = np.random.default_rng(5)
+    _q, _qv, s_uv, s_vis = _still_camera_window(rng, m=64)
+    still = P.still_background(s_uv, s_vis, H, W_IMG)
+    assert still is not None and still.size == 64 and np.all(np.diff(still) > 0)
+    # a quarter of the supports moving by themselves (people walking by) leaves it a still camera
+    walk = s_uv.copy()
+    walk[::4] += np.linspace(0, 12, 8)[None, :, None].astype(np.float32)
+    assert P.still_background(walk, s_vis, H, W_IMG).tolist() == [i for i in range(64) if i % 4]
+    # the camera shakes: every support moves together by ~3 px (2.3 % of the image)
+    shake = s_uv + np.array([0, 3, -2, 1, 3, -3, 0, 2], np.float32)[None, :, None]
+    assert P.still_background(shake, s_vis, H, W_IMG) is None
+    # the camera zooms by 1.5 % over the window: corners move ~1 px, every support under 3 px
+    zoom = (s_uv - [W_IMG / 2, H / 2]) * np.linspace(1, 1.015, 8)[None, :, None] + [W_IMG / 2, H / 2]
+    assert P.still_background(zoom.astype(np.float32), s_vis, H, W_IMG) is not None
+    zoom = (s_uv - [W_IMG / 2, H / 2]) * np.linspace(1, 1.04, 8)[None, :, None] + [W_IMG / 2, H / 2]
+    assert P.still_background(zoom.astype(np.float32), s_vis, H, W_IMG) is None
+    # too few supports seen in every frame
+    gaps = s_vis.copy()
+    gaps[P.BACKGROUND_MIN - 1:, 4] = False
+    assert P.still_background(s_uv, gaps, H, W_IMG) is None
+    # at most BACKGROUND_MAX, evenly spaced
+    many = np.repeat(s_uv, 3, axis=0)
+    got = P.still_background(many, np.ones(many.shape[:2], bool), H, W_IMG)
+    assert got.size == P.BACKGROUND_MAX and got[0] == 0 and got[-1] == many.shape[0] - 1
+
+
+def test_background_offsets_are_the_median_of_the_nearest_still_supports():
+    from seurat_ros.model.lifting.predictor import background_offsets
+
+    b_uv0 = np.array([[0, 0], [1, 0], [2, 0], [10, 0], [11, 0], [12, 0]], np.float32)
+    b_lr = np.array([[0, 1], [0, 2], [0, 9], [0, -1], [0, -2], [0, -7]], np.float32)
+    got = background_offsets(np.array([[0.5, 0], [11.2, 0]], np.float32), b_uv0, b_lr, k=3)
+    np.testing.assert_array_equal(got, [[0, 2], [0, -2]])
+    assert background_offsets(np.zeros((1, 2), np.float32), b_uv0, b_lr, k=99)[0, 1] == 0  # k > K: all six
+
+
+def test_window_predictor_background_reference():
+    """Under a still camera each query has the depth change the network gives its still
+    neighbours subtracted (an occluded one: its own answer held still); queries stay independent;
+    a moving camera's window is untouched."""
+    from seurat_ros.model.lifting.predictor import background_offsets, still_background
+
+    rng = np.random.default_rng(3)
+    net = _tiny_net()
+    plain = WindowPredictor(net)
+    p = WindowPredictor(net, background_reference=True, chunk=4)
+    q_uv, q_vis, s_uv, s_vis = _still_camera_window(rng)
+    got = p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    assert p.background_windows == 1 and got.shape == (6, 8) and np.all(got[:, 0] == 0)
+    raw = plain.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    still = still_background(s_uv, s_vis, H, W_IMG)                 # the supports that stay put
+    sup = plain.predict(s_uv[still], s_vis[still], s_uv, s_vis, H, W_IMG)
+    want = raw[:4] - background_offsets(q_uv[:4, 0], s_uv[still, 0], sup)
+    np.testing.assert_allclose(got[:4], want, atol=1e-5)
+    held = np.repeat(q_uv[4:, :1], 8, axis=1)
+    want_occ = raw[4:] - plain.predict(held, q_vis[4:], s_uv, s_vis, H, W_IMG)
+    np.testing.assert_allclose(got[4:], want_occ, atol=1e-5)
+    assert np.abs(p.predict(held, q_vis[4:], s_uv, s_vis, H, W_IMG)).max() < 1e-6   # an occluded point held still
+    # queries are independent: each alone gets what it got among the others
+    for i in (0, 5):
+        np.testing.assert_allclose(p.predict(q_uv[i:i + 1], q_vis[i:i + 1], s_uv, s_vis, H, W_IMG), got[i:i + 1],
+                                   atol=1e-5)
+    # a moving camera (every support drifts 4 px/frame): nothing changes
+    pan = s_uv + (4.0 * np.arange(8, dtype=np.float32))[None, :, None]
+    np.testing.assert_array_equal(p.predict(q_uv, q_vis, pan, s_vis, H, W_IMG),
+                                  WindowPredictor(net, chunk=4).predict(q_uv, q_vis, pan, s_vis, H, W_IMG))
+    assert p.background_windows == 4
+    with_sym = WindowPredictor(net, background_reference=True, symmetric=True)
+    assert np.isfinite(with_sym.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)).all()
+
+
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 

@@ -97,12 +97,13 @@ def test_replay_equals_the_streaming_lifter_run_directly(data, capsys):
     got = rh.read_output_bag(out)["/depth_ratios"]
     scene = data["scene"]
     # replay's defaults are the node's (seurat_ros.config): precision "auto", 1 refinement iteration,
-    # a 16 x 16 supporting grid
+    # a 16 x 16 supporting grid, the background reference on
     from seurat_ros.config import DEFAULTS
 
-    assert (DEFAULTS.precision, DEFAULTS.iterations, DEFAULTS.support_grid) == ("auto", 1, 16)
+    assert (DEFAULTS.precision, DEFAULTS.iterations, DEFAULTS.support_grid, DEFAULTS.background_reference) == \
+        ("auto", 1, 16, True)
     predictor = WindowPredictor.from_checkpoint(str(data["ckpt"]), precision=resolve_precision("auto"),
-                                                iters=DEFAULTS.iterations)
+                                                iters=DEFAULTS.iterations, background_reference=True)
     lifter = StreamingLifter(predictor, 8, 4, DEFAULTS.support_grid, "causal")
     direct = []
     for t in range(scene.num_frames):

@@ -119,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
         seeds = seeds[:len(data[DEPTH_KINDS[0]])]
         print(f"read the model's pass over {len(seeds)} fit scenes from {args.samples}")
     else:
-        pred = WindowPredictor.from_checkpoint(args.checkpoint, iters=NODE_ITERATIONS)
+        pred = WindowPredictor.from_checkpoint(args.checkpoint, iters=NODE_ITERATIONS,
+                                               background_reference=DEFAULTS.background_reference)
         data = {k: [] for k in DEPTH_KINDS}
         for i, seed in enumerate(tqdm(seeds, desc="fit-fusion", unit="scene")):
             cfg = synth.SceneConfig.varied(num_frames=args.frames, family=fams[i % len(fams)], render=True)

@@ -77,6 +77,63 @@ class Precision(enum.StrEnum):
             raise ValueError(f"precision {precision!r} is not one of {', '.join(p.value for p in cls)}") from None
 
 
+#: `background_reference`: a window is a still camera's when the camera's image motion
+#: (`camera_flow`, the robust affine fit to the supporting tracks) moves no corner of the image by
+#: more than BACKGROUND_FLOW of the image's longer side, or BACKGROUND_FLOW_PX pixels if that is
+#: more (the fit's own noise), in any frame (a still camera: ~0.1-0.5 %, a shaking one 2-10 %, on
+#: the bench), and at least BACKGROUND_FRACTION of the supports visible in every frame are still:
+#: within BACKGROUND_STILL_PX pixels of their frame-0 position in every frame (a few times the
+#: jitter of a tracker, ~0.6 px). The reference needs at least BACKGROUND_MIN still supports,
+#: decodes at most BACKGROUND_MAX of them (evenly spaced in the grid's order) and gives each query
+#: visible throughout the median of its BACKGROUND_NEIGHBOURS nearest (in the window's first frame)
+BACKGROUND_FLOW, BACKGROUND_FLOW_PX, BACKGROUND_FRACTION, BACKGROUND_STILL_PX = 0.01, 2.0, 0.4, 3.0
+BACKGROUND_MIN, BACKGROUND_MAX, BACKGROUND_NEIGHBOURS = 16, 128, 8
+
+
+def corner_motion(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: int) -> float:
+    """The largest displacement (px) of an image corner under the camera's image motion
+    (`camera_flow`) over a window: s_uv (M, W, 2) px, s_vis (M, W)."""
+    import torch
+
+    from seurat_ros.model.network_features import apply_affine, camera_flow, normalise_positions
+
+    hw = torch.tensor([[float(height), float(width)]])
+    p = normalise_positions(torch.from_numpy(np.ascontiguousarray(s_uv, np.float32))[None], hw)   # (1, M, W, 2)
+    a = camera_flow(p, torch.from_numpy(np.ascontiguousarray(s_vis, bool))[None])                  # (1, W, 3, 2)
+    side = float(max(height, width))
+    cx, cy = 0.5 * width / side, 0.5 * height / side
+    corners = torch.tensor([[-cx, -cy], [cx, -cy], [-cx, cy], [cx, cy]])                         # (4, 2)
+    x0 = torch.cat([corners, torch.ones(4, 1)], dim=-1)[None]                                    # (1, 4, 3)
+    moved = apply_affine(x0, a)[0] - corners                                                     # (W, 4, 2)
+    return float(moved.norm(dim=-1).max()) * side
+
+
+def still_background(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: int) -> np.ndarray | None:
+    """Indices of a window's still supporting tracks, s_uv (M, W, 2) px, s_vis (M, W), when the
+    window is a still camera's (see `BACKGROUND_FLOW`), else None. At most `BACKGROUND_MAX`,
+    evenly spaced."""
+    seen = s_vis.all(axis=1)                                                    # (M,)
+    moved = np.abs(s_uv - s_uv[:, :1]).max(axis=(1, 2))                          # (M,) px, Chebyshev
+    still = np.flatnonzero(seen & (moved <= BACKGROUND_STILL_PX))
+    if still.size < max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.sum()):
+        return None
+    if corner_motion(s_uv, s_vis, height, width) > max(BACKGROUND_FLOW * max(height, width), BACKGROUND_FLOW_PX):
+        return None
+    if still.size > BACKGROUND_MAX:
+        still = still[np.linspace(0, still.size - 1, BACKGROUND_MAX).round().astype(np.int64)]
+    return still
+
+
+def background_offsets(q_uv0: np.ndarray, b_uv0: np.ndarray, b_lr: np.ndarray,
+                       k: int = BACKGROUND_NEIGHBOURS) -> np.ndarray:
+    """Each query's reference: the median log ratios of its k nearest still supports.
+    q_uv0 (N, 2), b_uv0 (K, 2) first-frame positions, b_lr (K, W) the supports' log ratios -> (N, W)."""
+    k = min(int(k), b_uv0.shape[0])
+    d2 = np.square(q_uv0[:, None, :] - b_uv0[None]).sum(-1)                     # (N, K)
+    near = np.argpartition(d2, k - 1, axis=1)[:, :k]                            # (N, k)
+    return np.median(b_lr[near], axis=1)                                         # (N, W)
+
+
 def resolve_precision(precision: "str | Precision", device: str = "cpu") -> Precision:
     """AUTO -> bfloat16 weights on a CPU with native bfloat16 (fastest; docs/perf.md), float32
     otherwise (CUDA included); any other name is checked and returned as its member."""
@@ -105,7 +162,17 @@ class WindowPredictor:
     (default: as the checkpoint was trained, `ModelConfig.still_reference`) subtracts the model's
     output for the same window with every track held at its frame-0 position
     (`SeuratNet.encode_support(still=True)`): where nothing moves, no depth change (twice the
-    cost, in one batch).
+    cost, in one batch). `background_reference` removes the depth change the network gives a still
+    camera's background: in a window whose supporting tracks show no camera motion
+    (`still_background`), a point that stays put in the image keeps its depth, so what the network
+    answers for one is its error there. The still supports are decoded as queries too, and each
+    query visible in every frame of the window has subtracted, frame by frame, the median log
+    ratios of its nearest still supports (`background_offsets`; they carry the same tracker noise);
+    a query occluded in some frame has subtracted the answer for itself held at its frame-0
+    position with the same visibility (the network's guess for an occluded still point). The
+    references use only the supports and the query itself, so each query stays independent of
+    the others.
+    Counted in `background_windows`.
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
     The predictor changes no process-wide state: entry points call `keep_freed_memory()`.
     """
@@ -116,7 +183,7 @@ class WindowPredictor:
     def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None,
                  chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
                  precision: "str | Precision | None" = None, symmetric: bool = False,
-                 still_reference: bool | None = None):
+                 still_reference: bool | None = None, background_reference: bool = False):
         import torch
 
         if int(chunk) < 1:
@@ -125,6 +192,8 @@ class WindowPredictor:
             precision = Precision.BF16_WEIGHTS if pure_bf16 else (Precision.BF16 if bf16 else Precision.FP32)
         precision = resolve_precision(precision, device)
         self.symmetric = bool(symmetric)
+        self.background_reference = bool(background_reference)
+        self.background_windows = 0
         self.fast = bool(fast) and bool(getattr(net.cfg, "two_branch", False))
         if precision is Precision.BF16_WEIGHTS and not self.fast:
             precision = Precision.FP32  # the plain forward keeps float32 weights
@@ -187,6 +256,24 @@ class WindowPredictor:
         if n == 0:
             return np.zeros((0, w), np.float32)
         self.calls += 1
+        still = still_background(s_uv, s_vis, height, width) if self.background_reference else None
+        if still is None:
+            return self._estimate(q_uv, q_vis, s_uv, s_vis, height, width).astype(np.float32)
+        self.background_windows += 1
+        # K still supports, then each query not visible in every frame held at its frame-0 position
+        # (same visibility), ride along as more queries of the same window (queries are independent)
+        gaps = np.flatnonzero(~q_vis.all(axis=1))                                      # (G,)
+        held = np.ascontiguousarray(np.broadcast_to(q_uv[gaps, :1], (gaps.size, w, 2)))
+        k = still.size
+        out = self._estimate(np.concatenate([q_uv, s_uv[still], held]),
+                             np.concatenate([q_vis, s_vis[still], q_vis[gaps]]), s_uv, s_vis, height, width)
+        ref = background_offsets(q_uv[:, 0], s_uv[still, 0], out[n:n + k])             # (N, W)
+        ref[gaps] = out[n + k:]
+        return (out[:n] - ref).astype(np.float32)
+
+    def _estimate(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
+                  height: int, width: int) -> np.ndarray:
+        """(N, W) log ratios to frame 0 of the window (time-symmetric with `symmetric`)."""
         out = self._predict(q_uv, q_vis, s_uv, s_vis, height, width)
         if self.symmetric:
             # the reversed window's log ratios r'_k = log d(W-1-k) / d(W-1), so that
@@ -199,7 +286,7 @@ class WindowPredictor:
                 rev = self._predict(flip(q_uv[both]), flip(q_vis[both]), flip(s_uv), flip(s_vis),
                                     height, width)[:, ::-1]
                 out[both] = 0.5 * (out[both] + (rev - rev[:, :1]))
-        return (out - out[:, :1]).astype(np.float32)
+        return out - out[:, :1]
 
     def _predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
                  height: int, width: int) -> np.ndarray:

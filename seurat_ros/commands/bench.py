@@ -49,7 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "seurat_causal=model/weights/seurat.pt,metric=causal, "
                         "seurat_bf16=model/weights/seurat.pt,precision=bf16_weights (precision fp32 | bf16 | "
                         "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window, "
-                        "still_reference=0|1: the held-still reference off/on, supports=lk: the supporting grid "
+                        "still_reference=0|1: the held-still reference off/on, background_reference=0|1: the still camera's "
+                        "background reference off/on, supports=lk: the supporting grid "
                         "tracked by Lucas-Kanade on the images, as the node does from /image, anchor=A: the window "
                         "frame the chain passes through, 0 the paper's, fusion=FILE: the causal fusion's presets from "
                         "this JSON, as `python -m seurat_ros.model.lifting.fusion_fit --out FILE` writes it) "
@@ -78,8 +79,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 #: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
-EXTRA_KEYS = ("window", "stride", "anchor", "grid", "metric", "precision", "iters", "symmetric", "still_reference", "supports",
-              "fusion")
+EXTRA_KEYS = ("window", "stride", "anchor", "grid", "metric", "precision", "iters", "symmetric", "still_reference",
+              "background_reference", "supports", "fusion")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:
@@ -392,8 +393,9 @@ def held_out_pairs(args: argparse.Namespace) -> list[tuple[str, str, tuple[str, 
 def static_drift_rows(args: argparse.Namespace) -> dict:
     """{row: Drift} of the shipped (or --checkpoint) weights in the node's configuration
     (`seurat_ros.drift.synthetic_static_drift`): as configured, time-symmetric, with the held-still
-    reference switched the other way from the checkpoint's, and chained through window frame 2
-    (`chain_anchor`; frame 0 where the node's default is 2)."""
+    reference switched the other way from the checkpoint's, with the background reference switched
+    the other way from the node's, and chained through window frame 2 (`chain_anchor`; frame 0
+    where the node's default is 2)."""
     from seurat_ros.model.predict import predict_scene
     from seurat_ros.model.shipped import default_weights
     from seurat_ros.model.lifting.predictor import WindowPredictor
@@ -402,16 +404,19 @@ def static_drift_rows(args: argparse.Namespace) -> dict:
 
     ck = args.checkpoint or str(default_weights())
     rows = {}
-    node = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations)
+    bg = DEFAULTS.background_reference
+    node = WindowPredictor.from_checkpoint(ck, device=args.device, iters=DEFAULTS.iterations, background_reference=bg)
     trained_still = node.still_reference              # as the checkpoint was trained; the third row flips it
     other_anchor = 2 if DEFAULTS.chain_anchor != 2 else 0
     # suffix: (the predictor's options beyond the node's, chain anchor)
     variants = {"": ({}, DEFAULTS.chain_anchor), "_symmetric": ({"symmetric": True}, DEFAULTS.chain_anchor),
                 "_still_reference_" + ("off" if trained_still else "on"):
                     ({"still_reference": not trained_still}, DEFAULTS.chain_anchor),
+                "_background_reference_" + ("off" if bg else "on"): ({"background_reference": not bg}, DEFAULTS.chain_anchor),
                 f"_chain_anchor_{other_anchor}": ({}, other_anchor)}
     for suffix, (kw, anchor) in variants.items():
-        p = WindowPredictor(node.net, device=args.device, iters=DEFAULTS.iterations, **kw) if kw else node
+        p = (WindowPredictor(node.net, device=args.device, iters=DEFAULTS.iterations, **{"background_reference": bg, **kw})
+             if kw else node)
         fn = lambda sc, p=p, a=anchor: predict_scene(sc, p, metric="none", grid=DEFAULTS.support_grid,  # noqa: E731
                                                      anchor=a)["ratio"]
         rows["seurat_node" + suffix] = synthetic_static_drift(fn, args.static_drift, progress=not args.no_progress)

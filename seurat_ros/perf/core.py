@@ -152,6 +152,20 @@ def synthetic_window(n: int, m: int, w: int, height: int, width: int, seed: int 
     return q_uv, q_vis, s_uv, s_vis
 
 
+def still_camera_window(n: int, m: int, w: int, height: int, width: int, seed: int = 0
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A still camera's window: the tracks of `synthetic_window` held at their first position with
+    0.6 px of jitter (so the node's `background_reference` decodes its still supports, and every
+    query occluded in some frame held still, as extra queries: its most expensive window)."""
+    q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, w, height, width, seed)
+    rng = np.random.default_rng(seed + 1)
+
+    def still(uv: np.ndarray) -> np.ndarray:
+        return (uv[:, :1] + rng.normal(0.0, 0.6, uv.shape)).astype(np.float32)
+
+    return still(q_uv), q_vis, still(s_uv), np.ones_like(s_vis)
+
+
 def load_average() -> list[float]:
     try:
         return [round(x, 2) for x in os.getloadavg()]
@@ -248,18 +262,22 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
     return ModelUnderTest(net, cfg, "random init (preset cpu; no shipped weights)", path)
 
 
-def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: int) -> Any:
+def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: int,
+                   background_reference: bool = DEFAULTS.background_reference) -> Any:
+    """The predictor of a latency row, with the node's `background_reference` (it costs nothing on
+    the windows of `synthetic_window`, which no still camera made)."""
     from seurat_ros.model.lifting.predictor import WindowPredictor
 
     bf16 = dtype == "bfloat16"
+    kw = {"background_reference": background_reference}
     if kind == "shipped":
-        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters, fast=False)
+        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters, fast=False, **kw)
     if kind == "fast":
-        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters, chunk=chunk)
+        return WindowPredictor(net, device="cpu", bf16=bf16, iters=iters, chunk=chunk, **kw)
     if kind == "fast_pure":
         if not bf16:
             raise SeuratError("fast_pure runs in bfloat16 only")
-        return WindowPredictor(net, device="cpu", iters=iters, chunk=chunk, pure_bf16=True)
+        return WindowPredictor(net, device="cpu", iters=iters, chunk=chunk, pure_bf16=True, **kw)
     raise SeuratError(f"unknown predictor {kind!r}")
 
 

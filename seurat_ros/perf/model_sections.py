@@ -11,7 +11,7 @@ from typing import Any, Callable
 import numpy as np
 
 from seurat_ros.model.flops import counted_flops, window_flops
-from seurat_ros.perf.core import ModelUnderTest, PerfOptions, _repeats, _sweep_rows, default_variant, make_predictor, percentile_stats, synthetic_window, time_calls, time_round_robin, variants
+from seurat_ros.perf.core import ModelUnderTest, PerfOptions, _repeats, _sweep_rows, default_variant, make_predictor, percentile_stats, still_camera_window, synthetic_window, time_calls, time_round_robin, variants
 
 def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> dict[str, Any]:
     """Per-window latency rows for every (predictor, dtype, N), the support-only cost of the fast
@@ -37,6 +37,14 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
         for n in opt.queries:
             fns[("paper",) + ref_variant + (n,)] = lambda pred=pred, win=ref_windows[n]: pred.predict(*win, h, w_img)
             reps[("paper",) + ref_variant + (n,)] = _repeats(opt, n)
+    # the node's default configuration on a still camera's windows (background_reference at work)
+    still_variant = ref_variant if ref_variant in variants(opt) else None
+    if still_variant is not None:
+        still_windows = {n: still_camera_window(n, m, opt.window, h, w_img, seed=n) for n in opt.queries}
+        pred = make_predictor(still_variant[0], mut.net, still_variant[1], opt.iters, opt.chunk)
+        for n in opt.queries:
+            fns[("still",) + still_variant + (n,)] = lambda pred=pred, win=still_windows[n]: pred.predict(*win, h, w_img)
+            reps[("still",) + still_variant + (n,)] = _repeats(opt, n)
     for dtype in opt.dtypes:
         if "fast" in opt.predictors and mut.cfg.two_branch:
             _q, _qv, s_uv, s_vis = synthetic_window(1, m, opt.window, h, w_img, seed=1)
@@ -68,7 +76,12 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     if ref_grid is not None:
         paper_rows, fits[f"{ref_variant[0]}/{ref_variant[1]} at {ref_grid}^2"] = _sweep_rows(
             timed, ("paper",) + ref_variant, *ref_variant, ref_grid * ref_grid, opt)
-    return {"rows": rows, "paper_grid_rows": paper_rows, "paper_grid": ref_grid, "fit": fits, "support_only": support,
+    still_rows: list[dict[str, Any]] = []
+    if still_variant is not None:
+        still_rows, fits[f"{still_variant[0]}/{still_variant[1]}, still camera"] = _sweep_rows(
+            timed, ("still",) + still_variant, *still_variant, m, opt)
+    return {"rows": rows, "paper_grid_rows": paper_rows, "paper_grid": ref_grid, "still_camera_rows": still_rows,
+            "fit": fits, "support_only": support,
             "iters": opt.iters or mut.cfg.iters, "chunk_fast": opt.chunk}
 
 

@@ -71,6 +71,12 @@ def targets(res: dict[str, Any]) -> list[Target]:
             if r is not None:
                 out.append(Target(f"node default at the paper's {math.isqrt(r['support'])}^2 grid: window latency, {n} "
                                   f"queries (median ms)", r["median_ms"], limit, "<="))
+        still = res.get("latency", {}).get("still_camera_rows", [])
+        for n, limit in LATENCY_LIMITS_MS:
+            r = _best(still, "median_ms", min, queries=n)
+            if r is not None:
+                out.append(Target(f"node default on a still camera's window (background reference): window latency, "
+                                  f"{n} queries (median ms)", r["median_ms"], limit, "<="))
     for dtype in DTYPES:
         r = _best(eff, "fraction_of_matmul", max, dtype=dtype)
         if r is not None:
@@ -121,6 +127,10 @@ def format_table(res: dict[str, Any]) -> str:
             L.append(f"  the node's default configuration at the paper's {lat['paper_grid']}^2 grid "
                      f"({lat['paper_grid'] ** 2} supporting tracks):")
             L.extend(row_line(r) for r in lat["paper_grid_rows"])
+        if lat.get("still_camera_rows"):
+            L.append("  the node's default configuration on a still camera's window (background_reference decodes the "
+                     "still supports and the occluded queries too):")
+            L.extend(row_line(r) for r in lat["still_camera_rows"])
         for k, f in lat["fit"].items():
             L.append(f"  fit {k:<18} fixed {_fmt(f['fixed_ms'])} ms + {_fmt(f['per_query_us'], '.2f')} us/query")
         for d, s in lat.get("support_only", {}).items():

@@ -1,5 +1,5 @@
 """Accuracy regression guard of the shipped weights: per-trajectory APD of the node's
-configuration (`/points`: 1 iteration, 16x16 grid, causal fusion, float32) on a few held-out
+configuration (`/points`: 1 iteration, 16x16 grid, background reference, causal fusion, float32) on a few held-out
 bench scenes equals the recorded figures (`test/data/accuracy_reference.json`).
 
 A change of the weights, the lifting core, the fusion or the synthetic world moves these
@@ -44,7 +44,8 @@ def measure() -> dict[str, float]:
 
     torch.set_num_threads(1)
     node = make_method(WEIGHTS, metric="causal", grid=DEFAULTS.support_grid, iters=DEFAULTS.iterations,
-                       precision="fp32", window=DEFAULTS.window, stride=DEFAULTS.stride)
+                       precision="fp32", window=DEFAULTS.window, stride=DEFAULTS.stride,
+                       background_reference=DEFAULTS.background_reference)
     out = {}
     for family, seed in SCENES:
         scene = make_bench_scene(family, seed, FRAMES, oracle_tracker=False)

@@ -232,6 +232,27 @@ def test_still_background_finds_a_still_camera_only():
     assert got.size == P.BACKGROUND_MAX and got[0] == 0 and got[-1] == many.shape[0] - 1
 
 
+def test_still_tracks_allow_for_a_noisy_trackers_jitter():
+    from seurat_ros.model.lifting import predictor as P
+
+    rng = np.random.default_rng(6)
+    for jitter in (0.3, 1.2):
+        _q, _qv, s_uv, s_vis = _still_camera_window(rng, m=256, jitter=jitter)
+        assert abs(P.jitter_px(s_uv) - jitter) < 0.15 * jitter        # second differences see the jitter
+        walk = s_uv.copy()
+        walk[::4] += np.linspace(0, 12, 8)[None, :, None].astype(np.float32)   # a quarter walks by
+        assert abs(P.jitter_px(walk) - jitter) < 0.2 * jitter         # smooth motion does not inflate it
+        still = P.still_tracks(walk, s_vis.all(1))
+        assert not still[::4].any()                                    # walkers never still
+        # at 1.2 px of jitter most still points stray more than 3 px from frame 0 in some frame; at
+        # 4 x the jitter most of them are found
+        fixed = np.abs(walk - walk[:, :1]).max(axis=(1, 2)) <= P.BACKGROUND_STILL_PX
+        assert still.reshape(-1, 4)[:, 1:].mean() > (0.85 if jitter > 1 else 0.98)
+        assert still.sum() >= fixed.sum() and (jitter < 1 or still.sum() > 1.5 * fixed.sum())
+        assert P.still_background(s_uv, s_vis, H, W_IMG) is not None   # a still camera
+    assert P.jitter_px(np.zeros((0, 8, 2), np.float32)) == 0.0
+
+
 def test_background_offsets_are_the_median_of_the_nearest_still_supports():
     from seurat_ros.model.lifting.predictor import background_offsets
 

@@ -78,34 +78,61 @@ class Precision(enum.StrEnum):
 
 
 #: `background_reference`: a window is a still camera's when the camera's image motion
-#: (`camera_flow`, the robust affine fit to the supporting tracks) moves no corner of the image by
-#: more than BACKGROUND_FLOW of the image's longer side, or BACKGROUND_FLOW_PX pixels if that is
-#: more (the fit's own noise), in any frame (a still camera: ~0.1-0.5 %, a shaking one 2-10 %, on
-#: the bench), and at least BACKGROUND_FRACTION of the supports visible in every frame are still:
+#: (`camera_flow`, the robust affine fit to the supporting tracks) moves the supports visible in
+#: every frame (the BACKGROUND_FLOW_QUANTILE of them: `camera_motion`) by no more than
+#: BACKGROUND_FLOW of the image's longer side, or BACKGROUND_FLOW_PX pixels if that is more (the
+#: fit's own noise), in any frame (a still camera: ~0.1-0.5 %, a shaking one 2-10 %, on the
+#: bench), and at least BACKGROUND_FRACTION of the supports visible in every frame are still:
 #: within BACKGROUND_STILL_PX pixels of their frame-0 position in every frame (a few times the
-#: jitter of a tracker, ~0.6 px). The reference needs at least BACKGROUND_MIN still supports,
-#: decodes at most BACKGROUND_MAX of them (evenly spaced in the grid's order) and gives each query
-#: visible throughout the median of its BACKGROUND_NEIGHBOURS nearest (in the window's first frame)
-BACKGROUND_FLOW, BACKGROUND_FLOW_PX, BACKGROUND_FRACTION, BACKGROUND_STILL_PX = 0.01, 2.0, 0.4, 3.0
-BACKGROUND_MIN, BACKGROUND_MAX, BACKGROUND_NEIGHBOURS = 16, 128, 8
+#: jitter of a good tracker, ~0.6 px), or BACKGROUND_STILL_SIGMA times the window's measured jitter
+#: if that is more (`still_tracks`; a noisy tracker's jitter reaches 1-1.5 px). The reference needs
+#: at least BACKGROUND_MIN still supports, decodes at most BACKGROUND_MAX of them (evenly spaced in
+#: the grid's order) and gives each query visible throughout the median log ratios of its
+#: BACKGROUND_NEIGHBOURS nearest still supports (by position in the window's first frame).
+BACKGROUND_FLOW, BACKGROUND_FLOW_PX, BACKGROUND_FLOW_QUANTILE = 0.01, 2.0, 0.9
+BACKGROUND_FRACTION, BACKGROUND_STILL_PX = 0.4, 3.0
+BACKGROUND_MIN, BACKGROUND_MAX, BACKGROUND_NEIGHBOURS, BACKGROUND_STILL_SIGMA = 16, 128, 8, 4.0
 
 
-def corner_motion(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: int) -> float:
-    """The largest displacement (px) of an image corner under the camera's image motion
-    (`camera_flow`) over a window: s_uv (M, W, 2) px, s_vis (M, W)."""
+def camera_motion(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: int, at: np.ndarray) -> float:
+    """How far (px) the camera's image motion (`camera_flow`, fitted to every support of the
+    window: s_uv (M, W, 2) px, s_vis (M, W)) takes the tracks `at` (M,) bool over the window: the
+    BACKGROUND_FLOW_QUANTILE of their largest displacement from their frame-0 position. Measured
+    where the tracks are, not extrapolated to the image's corners, where a fit to supports that
+    cover part of the image (the rest hidden by what moves in front) is least sure."""
     import torch
 
     from seurat_ros.model.network_features import apply_affine, camera_flow, normalise_positions
 
+    if not at.any():
+        return float("inf")
     hw = torch.tensor([[float(height), float(width)]])
     p = normalise_positions(torch.from_numpy(np.ascontiguousarray(s_uv, np.float32))[None], hw)   # (1, M, W, 2)
     a = camera_flow(p, torch.from_numpy(np.ascontiguousarray(s_vis, bool))[None])                  # (1, W, 3, 2)
-    side = float(max(height, width))
-    cx, cy = 0.5 * width / side, 0.5 * height / side
-    corners = torch.tensor([[-cx, -cy], [cx, -cy], [-cx, cy], [cx, cy]])                         # (4, 2)
-    x0 = torch.cat([corners, torch.ones(4, 1)], dim=-1)[None]                                    # (1, 4, 3)
-    moved = apply_affine(x0, a)[0] - corners                                                     # (W, 4, 2)
-    return float(moved.norm(dim=-1).max()) * side
+    p0 = p[0, torch.from_numpy(np.asarray(at, bool)), 0]                                         # (K, 2)
+    x0 = torch.cat([p0, torch.ones(p0.shape[0], 1)], dim=-1)[None]                               # (1, K, 3)
+    moved = (apply_affine(x0, a)[0] - p0).norm(dim=-1).amax(dim=0)                               # (K,)
+    return float(torch.quantile(moved, BACKGROUND_FLOW_QUANTILE)) * float(max(height, width))
+
+
+def jitter_px(uv: np.ndarray) -> float:
+    """A robust estimate of the per-frame position noise (px, per coordinate) of tracks uv (M, W, 2)
+    from their second differences, less the frame's median over the tracks (a shaking camera's,
+    common to all): white noise of sigma s gives second differences of sigma s * sqrt(6), smooth
+    motion almost none, and the median ignores the few tracks that jump."""
+    if uv.shape[0] == 0 or uv.shape[1] < 3:
+        return 0.0
+    d2 = uv[:, 2:] - 2.0 * uv[:, 1:-1] + uv[:, :-2]                                 # (M, W-2, 2)
+    d2 = d2 - np.median(d2, axis=0, keepdims=True)
+    return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0))
+
+
+def still_tracks(s_uv: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """(M,) bool: the tracks s_uv (M, W, 2) px that stay within BACKGROUND_STILL_PX of their
+    frame-0 position in every frame, or BACKGROUND_STILL_SIGMA times the jitter of the tracks
+    `seen` (M,) in every frame (`jitter_px`) if that is more: a noisy tracker's still points."""
+    limit = max(BACKGROUND_STILL_PX, BACKGROUND_STILL_SIGMA * jitter_px(s_uv[seen]))
+    return np.abs(s_uv - s_uv[:, :1]).max(axis=(1, 2)) <= limit                    # Chebyshev, px
 
 
 def still_background(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: int) -> np.ndarray | None:
@@ -113,11 +140,10 @@ def still_background(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: in
     window is a still camera's (see `BACKGROUND_FLOW`), else None. At most `BACKGROUND_MAX`,
     evenly spaced."""
     seen = s_vis.all(axis=1)                                                    # (M,)
-    moved = np.abs(s_uv - s_uv[:, :1]).max(axis=(1, 2))                          # (M,) px, Chebyshev
-    still = np.flatnonzero(seen & (moved <= BACKGROUND_STILL_PX))
+    still = np.flatnonzero(seen & still_tracks(s_uv, seen))
     if still.size < max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.sum()):
         return None
-    if corner_motion(s_uv, s_vis, height, width) > max(BACKGROUND_FLOW * max(height, width), BACKGROUND_FLOW_PX):
+    if camera_motion(s_uv, s_vis, height, width, seen) > max(BACKGROUND_FLOW * max(height, width), BACKGROUND_FLOW_PX):
         return None
     if still.size > BACKGROUND_MAX:
         still = still[np.linspace(0, still.size - 1, BACKGROUND_MAX).round().astype(np.int64)]

@@ -100,7 +100,8 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.win
 
 
 #: options of a bench row that configure the `WindowPredictor` (the rest configure the lifter)
-PREDICTOR_OPTIONS = ("precision", "iters", "symmetric", "still_reference", "background_reference")
+PREDICTOR_OPTIONS = ("precision", "iters", "symmetric", "still_reference", "background_reference",
+                     "background_homography")
 
 
 class CachedPredictor:
@@ -136,7 +137,7 @@ class CachedPredictor:
 
 
 #: shared predictors of the registered rows: {(checkpoint, device, precision, iters, symmetric, still_reference,
-#: background_reference): predictor}
+#: background_reference, background_homography): predictor}
 _PREDICTORS: dict[tuple, Predictor] = {}
 
 
@@ -144,12 +145,14 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                 metric: str = "offline", grid: int = PAPER_SUPPORT_GRID, predictor: Predictor | None = None,
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
                 still_reference: bool | None = None, supports: str = "scene", anchor: int = DEFAULTS.chain_anchor,
-                fusion: str | Path | None = None, background_reference: bool = False):
+                fusion: str | Path | None = None, background_reference: bool = False,
+                background_homography: bool = True):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
     window" ablation). anchor: the window frame the chain passes through. precision / iters /
-    symmetric / still_reference (None: the checkpoint's) / background_reference configure the
+    symmetric / still_reference (None: the checkpoint's) / background_reference /
+    background_homography configure the
     `WindowPredictor`. fusion:
     a fusion JSON whose preset for the scene's kind of depth source the causal metric uses
     (default: the shipped presets). The checkpoint is loaded on first use and kept."""
@@ -163,11 +166,13 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
     def method(scene: Scene) -> np.ndarray:
         if "p" not in cache:
             still = None if still_reference is None else bool(still_reference)
-            key = (str(checkpoint), device, precision, iters, bool(symmetric), still, bool(background_reference))
+            key = (str(checkpoint), device, precision, iters, bool(symmetric), still, bool(background_reference),
+                   bool(background_homography))
             if key not in _PREDICTORS:
                 _PREDICTORS[key] = CachedPredictor(WindowPredictor.from_checkpoint(
                     checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
-                    still_reference=still, background_reference=bool(background_reference)))
+                    still_reference=still, background_reference=bool(background_reference),
+                    background_homography=bool(background_homography)))
             cache["p"] = _PREDICTORS[key]
         params = None if presets is None else presets[str(scene.meta.get("depth_kind", "mono"))]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,

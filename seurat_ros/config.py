@@ -74,13 +74,16 @@ class LifterConfig:
                                           "twice the model time", choices=STILL_REFERENCE_CHOICES, dynamic=True)
     #: in a window whose supporting tracks show no camera motion, subtract from each query the depth
     #: change the model gives the still supports near it (or, for a query occluded in the window,
-    #: itself held still): a still camera's background keeps its depth; windows of a moving camera
-    #: are untouched (`WindowPredictor`; on pstudio the static points' drift drops ~40-fold,
+    #: itself held still): a still camera's background keeps its depth; under a camera that only
+    #: turns (one homography maps the supports, a rotation's), subtract the model's error on the
+    #: supports the homographies map, whose depth ratios are geometry; windows of a camera that
+    #: travels are untouched (`WindowPredictor`; on pstudio the static points' drift drops ~40-fold,
     #: docs/real_clips.md)
-    background_reference: bool = _param(True, "under a still camera, subtract the depth change the model gives the "
-                                              "supports that stay put near each track (the background keeps its "
-                                              "depth); decodes up to 128 of them, and each track occluded in the "
-                                              "window held still, as extra queries", dynamic=True)
+    background_reference: bool = _param(True, "under a still or only turning camera, subtract the model's error on "
+                                              "the background near each track (still: no depth change; turning: the "
+                                              "homography's); decodes up to 128 supports, and each track occluded in "
+                                              "the window as the background would move it, as extra queries",
+                                              dynamic=True)
     threads: int = _param(0, "torch CPU threads; 0: torch's default", (0, 256))
     checkpoint: str = _param("", "model checkpoint path; empty: the weights shipped in the package")
     metric: str = _param("causal", "metric depth from `depth`: causal (the ratios fused frame by frame with the "

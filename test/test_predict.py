@@ -289,13 +289,100 @@ def test_window_predictor_background_reference():
     for i in (0, 5):
         np.testing.assert_allclose(p.predict(q_uv[i:i + 1], q_vis[i:i + 1], s_uv, s_vis, H, W_IMG), got[i:i + 1],
                                    atol=1e-5)
-    # a moving camera (every support drifts 4 px/frame): nothing changes
-    pan = s_uv + (4.0 * np.arange(8, dtype=np.float32))[None, :, None]
+    # a moving camera (the supports drift by 2, 4 or 6 px/frame, by their depth): nothing changes
+    speed = np.array([2.0, 4.0, 6.0], np.float32)[np.arange(s_uv.shape[0]) % 3]
+    pan = s_uv + (speed[:, None] * np.arange(8, dtype=np.float32))[:, :, None]
     np.testing.assert_array_equal(p.predict(q_uv, q_vis, pan, s_vis, H, W_IMG),
                                   WindowPredictor(net, chunk=4).predict(q_uv, q_vis, pan, s_vis, H, W_IMG))
     assert p.background_windows == 4
     with_sym = WindowPredictor(net, background_reference=True, symmetric=True)
     assert np.isfinite(with_sym.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)).all()
+
+
+def _turning_camera_window(rng, m=256, n=6, w=8, jitter=0.3, yaw=0.01, move=(0.0, 0.0, 0.0)):
+    """A camera that turns by `yaw` (and pitches by half that) rad per frame and moves by `move`
+    m per frame, over a scene 2-10 m deep: (q_uv, q_vis, s_uv, s_vis) px, the supports' true log
+    depth ratios (m, w); the last two queries occluded in the middle frames."""
+    f = 100.0
+    k = np.array([[f, 0, W_IMG / 2], [0, f, H / 2], [0, 0, 1]])
+    uv0 = np.stack([rng.uniform(5, W_IMG - 5, m + n), rng.uniform(5, H - 5, m + n)], -1)
+    z = rng.uniform(2.0, 10.0, m + n)
+    xyz = (np.linalg.inv(k) @ np.c_[uv0, np.ones(m + n)].T).T * z[:, None]                  # (P, 3)
+    uv, lr = [], []
+    for t in range(w):
+        a, b = yaw * t, 0.5 * yaw * t
+        ry = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+        c = (rx @ ry @ (xyz - t * np.asarray(move)).T).T
+        p = (k @ c.T).T
+        uv.append(p[:, :2] / p[:, 2:])
+        lr.append(np.log(c[:, 2] / z))
+    uv = (np.stack(uv, 1) + rng.normal(0, jitter, (m + n, w, 2))).astype(np.float32)
+    q_vis = np.ones((n, w), bool)
+    q_vis[-2:, 3:6] = False
+    return uv[m:], q_vis, uv[:m], np.ones((m, w), bool), np.stack(lr, 1)[:m]
+
+
+def test_homography_background_finds_a_turning_camera_and_its_depth_ratios():
+    from seurat_ros.model.lifting import predictor as P
+
+    rng = np.random.default_rng(8)
+    _q, _qv, s_uv, s_vis, lr = _turning_camera_window(rng)
+    assert P.still_background(s_uv, s_vis, H, W_IMG) is None                 # the camera moves the image
+    got = P.homography_background(s_uv, s_vis)
+    assert got is not None
+    idx, geo, hs = got
+    assert idx.size == P.BACKGROUND_MAX and hs.shape == (8, 3, 3) and geo.shape == (idx.size, 8)
+    np.testing.assert_allclose(np.linalg.det(hs), 1.0, atol=1e-9)
+    # the geometry's depth ratios are the true ones (a turn of 4 degrees changes them by up to 5 %):
+    # exactly without tracker jitter, within the homographies' fit to 0.3 px of it with
+    exact = P.homography_background(*_turning_camera_window(np.random.default_rng(8), jitter=0.0)[2:4])
+    assert np.abs(exact[1] - lr[exact[0]]).max() < 1e-6
+    err = np.abs(geo - lr[idx])
+    assert np.abs(lr).max() > 0.03 and np.median(err) < 1e-3 and err.max() < 0.15 * np.abs(lr).max()
+    # a quarter of the supports moving by themselves are left out
+    walk = s_uv.copy()
+    walk[::4] += np.linspace(0, 12, 8)[None, :, None].astype(np.float32)
+    idx, _geo, _hs = P.homography_background(walk, s_vis)
+    assert not np.isin(idx, np.arange(0, 256, 4)).any()
+    # a camera that also moves, 5 cm a frame (forward, or sideways: parallax), is not a turning one
+    for move in ((0.0, 0.0, 0.05), (0.05, 0.0, 0.0)):
+        _q, _qv, s_uv, s_vis, _lr = _turning_camera_window(rng, move=move)
+        assert P.homography_background(s_uv, s_vis) is None
+    # too few supports seen in every frame
+    gaps = s_vis.copy()
+    gaps[P.BACKGROUND_MIN - 1:, 4] = False
+    assert P.homography_background(s_uv, gaps) is None
+
+
+def test_window_predictor_background_reference_under_a_turning_camera():
+    """Each query has subtracted the network's error on the background (its answer for the
+    supports the homographies map less their geometric depth ratio); an occluded query its own
+    answer as the background would carry it, less that one's geometry; queries stay independent."""
+    from seurat_ros.model.lifting.predictor import background_offsets, homography_background, map_through
+
+    rng = np.random.default_rng(9)
+    net = _tiny_net()
+    plain = WindowPredictor(net)
+    p = WindowPredictor(net, background_reference=True, chunk=4)
+    q_uv, q_vis, s_uv, s_vis, _lr = _turning_camera_window(rng, m=64)
+    got = p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    assert p.background_windows == p.homography_windows == 1 and np.all(got[:, 0] == 0)
+    raw = plain.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    idx, geo, hs = homography_background(s_uv, s_vis)
+    sup = plain.predict(s_uv[idx], s_vis[idx], s_uv, s_vis, H, W_IMG)
+    np.testing.assert_allclose(got[:4], raw[:4] - background_offsets(q_uv[:4, 0], s_uv[idx, 0], sup - geo), atol=1e-5)
+    carried, carried_lr = map_through(hs, q_uv[4:, 0].astype(np.float64))
+    held = plain.predict(carried.astype(np.float32), q_vis[4:], s_uv, s_vis, H, W_IMG)
+    np.testing.assert_allclose(got[4:], raw[4:] - (held - carried_lr), atol=1e-5)
+    for i in (0, 5):
+        np.testing.assert_allclose(p.predict(q_uv[i:i + 1], q_vis[i:i + 1], s_uv, s_vis, H, W_IMG), got[i:i + 1],
+                                   atol=1e-5)
+    # its turning-camera part off: the window is a moving camera's, untouched
+    off = WindowPredictor(net, background_reference=True, background_homography=False, chunk=4)
+    np.testing.assert_array_equal(off.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG),
+                                  WindowPredictor(net, chunk=4).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG))
+    assert off.background_windows == 0
 
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]

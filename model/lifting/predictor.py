@@ -150,6 +150,77 @@ def still_background(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: in
     return still
 
 
+#: `background_reference` under a camera that turns: where one homography maps the supports seen in
+#: every frame of the window from frame 0 (BACKGROUND_FRACTION of them, within the still-track limit
+#: of `still_tracks` in every frame) and, scaled to determinant 1, has eigenvalues of modulus within
+#: BACKGROUND_HOMOGRAPHY_TOL of 1 in every frame, those supports' depth ratios are geometry:
+#: z_t / z_0 = (H_t [u_0, 1])_3. A rotation (H = K R K^-1) gives eigenvalues of modulus 1; a
+#: translation t seen on a plane at distance d adds about |t| / d, which is also the error it
+#: leaves in those ratios: the tolerance bounds it at ~1 %, about the model's own error there.
+BACKGROUND_HOMOGRAPHY_TOL = 0.01
+#: RANSAC iterations of each homography: enough to find a BACKGROUND_FRACTION inlier set with
+#: 99.5 % confidence (log 0.005 / log(1 - 0.4^4) = 204), and a bound on a rejected window's cost
+BACKGROUND_RANSAC_ITERS = 256
+
+
+def fit_homography(p0: np.ndarray, p1: np.ndarray) -> np.ndarray | None:
+    """The homography (3, 3) taking points p0 (K, 2) to p1 (K, 2) px (RANSAC, then least squares on
+    its inliers), scaled to determinant 1; None if there is none with a positive determinant."""
+    import cv2
+
+    h, _ = cv2.findHomography(np.ascontiguousarray(p0, np.float64), np.ascontiguousarray(p1, np.float64),
+                              cv2.RANSAC, BACKGROUND_STILL_PX, maxIters=BACKGROUND_RANSAC_ITERS)
+    det = np.linalg.det(h) if h is not None else np.nan
+    if not np.isfinite(det) or det <= 0:
+        return None
+    return h / np.cbrt(det)
+
+
+def is_rotation(h: np.ndarray) -> bool:
+    """Whether a determinant-1 homography is a rotation's (K R K^-1): eigenvalues of modulus 1,
+    within BACKGROUND_HOMOGRAPHY_TOL."""
+    return bool(np.abs(np.abs(np.linalg.eigvals(h)) - 1.0).max() <= BACKGROUND_HOMOGRAPHY_TOL)
+
+
+def map_through(hs: np.ndarray, uv0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points uv0 (K, 2) px carried by homographies hs (W, 3, 3): (uv (K, W, 2) px, the log of
+    the third coordinate (K, W), the log depth ratio to frame 0 of a point the homography maps)."""
+    x = np.concatenate([uv0, np.ones((uv0.shape[0], 1))], axis=1) @ np.transpose(hs, (0, 2, 1))   # (W, K, 3)
+    z = x[..., 2]
+    uv = x[..., :2] / np.where(np.abs(z) > 1e-9, z, 1e-9)[..., None]
+    return np.transpose(uv, (1, 0, 2)), np.log(np.maximum(np.abs(z), 1e-9)).T
+
+
+def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Under a turning camera (see BACKGROUND_HOMOGRAPHY_TOL): (indices (K,) of the supports the
+    window's homographies map, at most `BACKGROUND_MAX` evenly spaced; their log depth ratios
+    (K, W) to frame 0; the homographies (W, 3, 3) from frame 0); else None. s_uv (M, W, 2) px,
+    s_vis (M, W). The last frame is tried first: most windows of a travelling camera end there."""
+    seen = np.flatnonzero(s_vis.all(axis=1))
+    need = max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.size)
+    if seen.size < need:
+        return None
+    uv = np.asarray(s_uv[seen], np.float64)                                    # (K0, W, 2)
+    limit = max(BACKGROUND_STILL_PX, BACKGROUND_STILL_SIGMA * jitter_px(uv))
+    w = uv.shape[1]
+    hs = np.zeros((w, 3, 3))
+    hs[0] = np.eye(3)
+    for t in (w - 1, *range(1, w - 1)):
+        h = fit_homography(uv[:, 0], uv[:, t])
+        if h is None or not is_rotation(h):
+            return None
+        hs[t] = h
+        if t == w - 1 and (np.abs(map_through(h[None], uv[:, 0])[0][:, 0] - uv[:, t]).max(axis=1) <= limit).sum() < need:
+            return None
+    mapped, log_ratio = map_through(hs, uv[:, 0])
+    inl = np.flatnonzero(np.abs(mapped - uv).max(axis=(1, 2)) <= limit)       # Chebyshev, px
+    if inl.size < need:
+        return None
+    if inl.size > BACKGROUND_MAX:
+        inl = inl[np.linspace(0, inl.size - 1, BACKGROUND_MAX).round().astype(np.int64)]
+    return seen[inl], log_ratio[inl].astype(np.float32), hs
+
+
 def background_offsets(q_uv0: np.ndarray, b_uv0: np.ndarray, b_lr: np.ndarray,
                        k: int = BACKGROUND_NEIGHBOURS) -> np.ndarray:
     """Each query's reference: the median log ratios of its k nearest still supports.
@@ -197,8 +268,11 @@ class WindowPredictor:
     a query occluded in some frame has subtracted the answer for itself held at its frame-0
     position with the same visibility (the network's guess for an occluded still point). The
     references use only the supports and the query itself, so each query stays independent of
-    the others.
-    Counted in `background_windows`.
+    the others. With `background_homography` (default) the same holds under a camera that turns
+    (`homography_background`): the supports that the window's homographies map are the
+    background, their depth ratios are known from the homographies, and what the network answers
+    beyond those is its error; an occluded query is carried by the homographies instead of held.
+    Counted in `background_windows` (of them under a turning camera: `homography_windows`).
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
     The predictor changes no process-wide state: entry points call `keep_freed_memory()`.
     """
@@ -209,7 +283,8 @@ class WindowPredictor:
     def __init__(self, net, device: str = "cpu", bf16: bool = False, iters: int | None = None,
                  chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
                  precision: "str | Precision | None" = None, symmetric: bool = False,
-                 still_reference: bool | None = None, background_reference: bool = False):
+                 still_reference: bool | None = None, background_reference: bool = False,
+                 background_homography: bool = True):
         import torch
 
         if int(chunk) < 1:
@@ -219,7 +294,8 @@ class WindowPredictor:
         precision = resolve_precision(precision, device)
         self.symmetric = bool(symmetric)
         self.background_reference = bool(background_reference)
-        self.background_windows = 0
+        self.background_homography = bool(background_homography)
+        self.background_windows = self.homography_windows = 0
         self.fast = bool(fast) and bool(getattr(net.cfg, "two_branch", False))
         if precision is Precision.BF16_WEIGHTS and not self.fast:
             precision = Precision.FP32  # the plain forward keeps float32 weights
@@ -283,18 +359,31 @@ class WindowPredictor:
             return np.zeros((0, w), np.float32)
         self.calls += 1
         still = still_background(s_uv, s_vis, height, width) if self.background_reference else None
+        hs = geo = None
+        if still is None and self.background_reference and self.background_homography:
+            turn = homography_background(s_uv, s_vis)
+            if turn is not None:
+                still, geo, hs = turn
+                self.homography_windows += 1
         if still is None:
             return self._estimate(q_uv, q_vis, s_uv, s_vis, height, width).astype(np.float32)
         self.background_windows += 1
-        # K still supports, then each query not visible in every frame held at its frame-0 position
-        # (same visibility), ride along as more queries of the same window (queries are independent)
+        # K background supports, then each query not visible in every frame as the background would
+        # move it (held at its frame-0 position; under a turning camera carried by the homographies),
+        # same visibility, ride along as more queries of the same window (queries are independent)
         gaps = np.flatnonzero(~q_vis.all(axis=1))                                      # (G,)
-        held = np.ascontiguousarray(np.broadcast_to(q_uv[gaps, :1], (gaps.size, w, 2)))
+        if hs is None:
+            held = np.ascontiguousarray(np.broadcast_to(q_uv[gaps, :1], (gaps.size, w, 2)))
+            geo = held_geo = np.float32(0.0)
+        else:
+            held, held_geo = map_through(hs, q_uv[gaps, 0].astype(np.float64))
+            held = held.astype(np.float32)
         k = still.size
         out = self._estimate(np.concatenate([q_uv, s_uv[still], held]),
                              np.concatenate([q_vis, s_vis[still], q_vis[gaps]]), s_uv, s_vis, height, width)
-        ref = background_offsets(q_uv[:, 0], s_uv[still, 0], out[n:n + k])             # (N, W)
-        ref[gaps] = out[n + k:]
+        # the network's error on the background: its answer less the geometry's (0 under a still camera)
+        ref = background_offsets(q_uv[:, 0], s_uv[still, 0], out[n:n + k] - geo)       # (N, W)
+        ref[gaps] = out[n + k:] - held_geo
         return (out[:n] - ref).astype(np.float32)
 
     def _estimate(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,

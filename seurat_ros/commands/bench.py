@@ -49,8 +49,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "seurat_causal=model/weights/seurat.pt,metric=causal, "
                         "seurat_bf16=model/weights/seurat.pt,precision=bf16_weights (precision fp32 | bf16 | "
                         "bf16_weights; also iters=K, symmetric=1: average with the time-reversed window, "
-                        "still_reference=0|1: the held-still reference off/on, background_reference=0|1: the still camera's "
-                        "background reference off/on, supports=lk: the supporting grid "
+                        "still_reference=0|1: the held-still reference off/on, background_reference=0|1: the "
+                        "background reference (still or turning camera) off/on, background_homography=0|1: its turning-"
+                        "camera part off/on, supports=lk: the supporting grid "
                         "tracked by Lucas-Kanade on the images, as the node does from /image, anchor=A: the window "
                         "frame the chain passes through, 0 the paper's, fusion=FILE: the causal fusion's presets from "
                         "this JSON, as `python -m seurat_ros.model.lifting.fusion_fit --out FILE` writes it) "
@@ -80,7 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 #: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
 EXTRA_KEYS = ("window", "stride", "anchor", "grid", "metric", "precision", "iters", "symmetric", "still_reference",
-              "background_reference", "supports", "fusion")
+              "background_reference", "background_homography", "supports", "fusion")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:

@@ -349,10 +349,13 @@ def test_homography_background_finds_a_turning_camera_and_its_depth_ratios():
     for move in ((0.0, 0.0, 0.05), (0.05, 0.0, 0.0)):
         _q, _qv, s_uv, s_vis, _lr = _turning_camera_window(rng, move=move)
         assert P.homography_background(s_uv, s_vis) is None
-    # too few supports seen in every frame
+    # too few supports seen in every frame, or with finite positions
     gaps = s_vis.copy()
     gaps[P.BACKGROUND_MIN - 1:, 4] = False
     assert P.homography_background(s_uv, gaps) is None
+    _q, _qv, s_uv, s_vis, _lr = _turning_camera_window(rng)
+    s_uv[P.BACKGROUND_MIN - 1:, 4] = np.nan
+    assert P.homography_background(s_uv, s_vis) is None
 
 
 def test_window_predictor_background_reference_under_a_turning_camera():

@@ -177,8 +177,8 @@ def fit_homography(p0: np.ndarray, p1: np.ndarray) -> np.ndarray | None:
 
 
 def is_rotation(h: np.ndarray) -> bool:
-    """Whether a determinant-1 homography is a rotation's (K R K^-1): eigenvalues of modulus 1,
-    within BACKGROUND_HOMOGRAPHY_TOL."""
+    """Whether a determinant-1 homography is a rotation's (K R K^-1), or a plane's passed parallel
+    to it: eigenvalues of modulus 1, within BACKGROUND_HOMOGRAPHY_TOL."""
     return bool(np.abs(np.abs(np.linalg.eigvals(h)) - 1.0).max() <= BACKGROUND_HOMOGRAPHY_TOL)
 
 
@@ -195,8 +195,8 @@ def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarr
     """Under a turning camera (see BACKGROUND_HOMOGRAPHY_TOL): (indices (K,) of the supports the
     window's homographies map, at most `BACKGROUND_MAX` evenly spaced; their log depth ratios
     (K, W) to frame 0; the homographies (W, 3, 3) from frame 0); else None. s_uv (M, W, 2) px,
-    s_vis (M, W). The last frame is tried first: most windows of a travelling camera end there."""
-    seen = np.flatnonzero(s_vis.all(axis=1))
+    s_vis (M, W). The last frame is tried first: most windows of a travelling camera fail there."""
+    seen = np.flatnonzero(s_vis.all(axis=1) & np.isfinite(s_uv).all(axis=(1, 2)))
     need = max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.size)
     if seen.size < need:
         return None

@@ -163,13 +163,17 @@ BACKGROUND_HOMOGRAPHY_TOL = 0.01
 BACKGROUND_RANSAC_ITERS = 256
 
 
-def fit_homography(p0: np.ndarray, p1: np.ndarray) -> np.ndarray | None:
-    """The homography (3, 3) taking points p0 (K, 2) to p1 (K, 2) px (RANSAC, then least squares on
-    its inliers), scaled to determinant 1; None if there is none with a positive determinant."""
+def fit_homography(p0: np.ndarray, p1: np.ndarray, robust: bool = True) -> np.ndarray | None:
+    """The homography (3, 3) taking points p0 (K, 2) to p1 (K, 2) px (robust: RANSAC, then least
+    squares on its inliers; else least squares on all), scaled to determinant 1; None if there is
+    none with a positive determinant."""
     import cv2
 
-    h, _ = cv2.findHomography(np.ascontiguousarray(p0, np.float64), np.ascontiguousarray(p1, np.float64),
-                              cv2.RANSAC, BACKGROUND_STILL_PX, maxIters=BACKGROUND_RANSAC_ITERS)
+    p0, p1 = np.ascontiguousarray(p0, np.float64), np.ascontiguousarray(p1, np.float64)
+    if robust:
+        h, _ = cv2.findHomography(p0, p1, cv2.RANSAC, BACKGROUND_STILL_PX, maxIters=BACKGROUND_RANSAC_ITERS)
+    else:
+        h, _ = cv2.findHomography(p0, p1, 0)
     det = np.linalg.det(h) if h is not None else np.nan
     if not np.isfinite(det) or det <= 0:
         return None
@@ -212,13 +216,22 @@ def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarr
         hs[t] = h
         if t == w - 1 and (np.abs(map_through(h[None], uv[:, 0])[0][:, 0] - uv[:, t]).max(axis=1) <= limit).sum() < need:
             return None
-    mapped, log_ratio = map_through(hs, uv[:, 0])
+    mapped, _ = map_through(hs, uv[:, 0])
     inl = np.flatnonzero(np.abs(mapped - uv).max(axis=(1, 2)) <= limit)       # Chebyshev, px
     if inl.size < need:
         return None
+    # every frame fitted again to the same supports, those mapped in every frame: each frame's own
+    # RANSAC inliers differ, and so would the ratios' fitting error from frame to frame
+    for t in range(1, w):
+        h = fit_homography(uv[inl, 0], uv[inl, t], robust=False)
+        if h is None:
+            return None
+        hs[t] = h
+    log_ratio = map_through(hs, uv[inl, 0])[1]
+    keep = np.arange(inl.size)
     if inl.size > BACKGROUND_MAX:
-        inl = inl[np.linspace(0, inl.size - 1, BACKGROUND_MAX).round().astype(np.int64)]
-    return seen[inl], log_ratio[inl].astype(np.float32), hs
+        keep = np.linspace(0, inl.size - 1, BACKGROUND_MAX).round().astype(np.int64)
+    return seen[inl[keep]], log_ratio[keep].astype(np.float32), hs
 
 
 def background_offsets(q_uv0: np.ndarray, b_uv0: np.ndarray, b_lr: np.ndarray,

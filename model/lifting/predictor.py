@@ -127,12 +127,23 @@ def jitter_px(uv: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0))
 
 
+def still_limit(uv: np.ndarray) -> float:
+    """How far (px) a background track of uv (K, W, 2) may stray from where the background takes
+    it: BACKGROUND_STILL_PX, or BACKGROUND_STILL_SIGMA times their jitter (`jitter_px`) if more."""
+    return max(BACKGROUND_STILL_PX, BACKGROUND_STILL_SIGMA * jitter_px(uv))
+
+
+def evenly_spaced(idx: np.ndarray, most: int = BACKGROUND_MAX) -> np.ndarray:
+    """At most `most` of the indices idx (K,), evenly spaced in their order."""
+    if idx.size <= most:
+        return idx
+    return idx[np.linspace(0, idx.size - 1, most).round().astype(np.int64)]
+
+
 def still_tracks(s_uv: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """(M,) bool: the tracks s_uv (M, W, 2) px that stay within BACKGROUND_STILL_PX of their
-    frame-0 position in every frame, or BACKGROUND_STILL_SIGMA times the jitter of the tracks
-    `seen` (M,) in every frame (`jitter_px`) if that is more: a noisy tracker's still points."""
-    limit = max(BACKGROUND_STILL_PX, BACKGROUND_STILL_SIGMA * jitter_px(s_uv[seen]))
-    return np.abs(s_uv - s_uv[:, :1]).max(axis=(1, 2)) <= limit                    # Chebyshev, px
+    """(M,) bool: the tracks s_uv (M, W, 2) px that stay within `still_limit` of the tracks `seen`
+    (M,) of their frame-0 position in every frame: a noisy tracker's still points."""
+    return np.abs(s_uv - s_uv[:, :1]).max(axis=(1, 2)) <= still_limit(s_uv[seen])   # Chebyshev, px
 
 
 def still_background(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: int) -> np.ndarray | None:
@@ -145,9 +156,7 @@ def still_background(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: in
         return None
     if camera_motion(s_uv, s_vis, height, width, seen) > max(BACKGROUND_FLOW * max(height, width), BACKGROUND_FLOW_PX):
         return None
-    if still.size > BACKGROUND_MAX:
-        still = still[np.linspace(0, still.size - 1, BACKGROUND_MAX).round().astype(np.int64)]
-    return still
+    return evenly_spaced(still)
 
 
 #: `background_reference` under a camera that turns: where one homography maps the supports seen in
@@ -205,7 +214,7 @@ def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarr
     if seen.size < need:
         return None
     uv = np.asarray(s_uv[seen], np.float64)                                    # (K0, W, 2)
-    limit = max(BACKGROUND_STILL_PX, BACKGROUND_STILL_SIGMA * jitter_px(uv))
+    limit = still_limit(uv)
     w = uv.shape[1]
     hs = np.zeros((w, 3, 3))
     hs[0] = np.eye(3)
@@ -227,17 +236,14 @@ def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarr
         if h is None:
             return None
         hs[t] = h
-    log_ratio = map_through(hs, uv[inl, 0])[1]
-    keep = np.arange(inl.size)
-    if inl.size > BACKGROUND_MAX:
-        keep = np.linspace(0, inl.size - 1, BACKGROUND_MAX).round().astype(np.int64)
-    return seen[inl[keep]], log_ratio[keep].astype(np.float32), hs
+    keep = evenly_spaced(inl)
+    return seen[keep], map_through(hs, uv[keep, 0])[1].astype(np.float32), hs
 
 
 def background_offsets(q_uv0: np.ndarray, b_uv0: np.ndarray, b_lr: np.ndarray,
                        k: int = BACKGROUND_NEIGHBOURS) -> np.ndarray:
-    """Each query's reference: the median log ratios of its k nearest still supports.
-    q_uv0 (N, 2), b_uv0 (K, 2) first-frame positions, b_lr (K, W) the supports' log ratios -> (N, W)."""
+    """Each query's reference: the median log ratios of its k nearest background supports (the
+    network's error on them). q_uv0 (N, 2), b_uv0 (K, 2) first-frame positions, b_lr (K, W) -> (N, W)."""
     k = min(int(k), b_uv0.shape[0])
     d2 = np.square(q_uv0[:, None, :] - b_uv0[None]).sum(-1)                     # (N, K)
     near = np.argpartition(d2, k - 1, axis=1)[:, :k]                            # (N, k)

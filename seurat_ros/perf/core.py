@@ -264,8 +264,9 @@ def load_model_under_test(checkpoint: str | None, workdir: Path) -> ModelUnderTe
 
 def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: int,
                    background_reference: bool = DEFAULTS.background_reference) -> Any:
-    """The predictor of a latency row, with the node's `background_reference` (it costs nothing on
-    the windows of `synthetic_window`, which no still camera made)."""
+    """The predictor of a latency row, with the node's `background_reference`: on the windows of
+    `synthetic_window`, which no still or turning camera made, it costs its two tests (the
+    homography fit of the last frame: ~1-6 ms), not its extra queries."""
     from seurat_ros.model.lifting.predictor import WindowPredictor
 
     bf16 = dtype == "bfloat16"

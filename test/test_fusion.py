@@ -18,8 +18,8 @@ from seurat_ros.model.lifting.fusion import (
     load_presets,
     lookahead_init,
 )
-from seurat_ros.model.lifting.fusion_fitting import (FitSample, fit_fusion_params, load_fit_samples, save_fit_samples,
-                                                    tune_fusion_params)
+from seurat_ros.model.lifting.fusion_fitting import (FitSample, failure_mixture, fit_fusion_params, load_fit_samples,
+                                                    save_fit_samples, tune_fusion_params)
 
 def scalar_filter(**kw) -> FusionParams:
     """The scalar filter these tests were written for: no publish-ahead, no adaptive noise, the
@@ -125,6 +125,53 @@ def test_adaptive_ratio_noise_follows_how_good_the_ratios_are():
     e_fixed, _ = run(p, 0.0, 5)
     e_adapt, k_adapt = run(pa, 0.0, 5)
     assert k_adapt < 1 and e_adapt <= 1.05 * e_fixed
+
+
+def failing_world(seed=0, t=30, n=200, noise=0.01, fail=20, rate=0.12):
+    """Exact ratios, a precise source (a depth camera), except that the last `fail` tracks move
+    away at `rate` per frame in log depth from frame 5 on while their ratios say they stand
+    still (an overtaking car the ratios miss)."""
+    rng = np.random.default_rng(seed)
+    ld = np.repeat(rng.uniform(np.log(2.0), np.log(10.0), n)[None], t, axis=0)
+    lr = np.zeros((t, n))
+    ld[5:, n - fail:] += rate * np.arange(1, t - 4)[:, None]
+    src = np.exp(ld + rng.normal(0.0, noise, (t, n)))
+    return np.exp(ld), np.exp(lr), np.ones((t, n), bool), src
+
+
+def test_failing_ratios_are_told_apart_from_outlier_samples():
+    """A track whose samples keep disagreeing with its ratios on one side takes the failure state
+    and follows its depth source within a few frames; one broken frame of samples does not make
+    the others follow it; with `fault_noise` 0 the failing tracks keep their wrong ratios."""
+    p = scalar_filter(ratio_noise=1e-5, ratio_noise_occluded=1e-4, depth_noise=0.01 ** 2, depth_noise_z2=0.0,
+                     flicker=0.0, smoothing=1.0)
+    d, r, vis, src = failing_world()
+    off = fuse_tracks(r, vis, src, p)
+    on = fuse_tracks(r, vis, src, replace(p, fault_noise=0.01, fault_prob=1e-3))
+    err_off, err_on = np.abs(log_err(off, d)), np.abs(log_err(on, d))
+    assert np.median(err_off[-1, -20:]) > 1.0                   # the gate kept rejecting the samples
+    assert np.median(err_on[12:, -20:]) < 0.05                  # followed the source a few frames in
+    # the tracks whose ratios hold keep them: as close as without the failure state
+    assert np.median(err_on[:, :-20]) <= 1.2 * np.median(err_off[:, :-20]) + 1e-4
+    # one broken frame (every sample 5x): an outlier, not a failure of the ratios
+    bad = src.copy()
+    bad[15, :-20] *= 5.0
+    out = fuse_tracks(r, vis, bad, replace(p, fault_noise=0.01, fault_prob=1e-3))
+    assert np.median(np.abs(log_err(out[15:18, :-20], d[15:18, :-20]))) < 0.05
+    # a failing track's published level (smoothing < 1) follows the filter, not the ratios
+    sm = fuse_tracks(r, vis, src, replace(p, fault_noise=0.01, fault_prob=1e-3, smoothing=0.01))
+    assert np.median(np.abs(log_err(sm[20:, -20:], d[20:, -20:]))) < 0.1
+
+
+def test_failure_mixture_recovers_a_heavy_tail():
+    rng = np.random.default_rng(1)
+    n = 200_000
+    tail = rng.random(n) < 0.03
+    e = np.where(tail, rng.normal(0.0, 0.1, n), rng.normal(0.0, 0.005, n))
+    p, v = failure_mixture(e, 0.005 ** 2)
+    assert p == pytest.approx(0.03, rel=0.1) and v == pytest.approx(0.1 ** 2, rel=0.1)
+    assert failure_mixture(rng.normal(0.0, 0.005, n), 0.005 ** 2)[0] < 0.005      # no tail
+    assert failure_mixture(np.zeros(3), 1e-4) == (0.0, 0.0)
 
 
 def test_no_estimate_before_the_first_valid_sample_and_holes_keep_prediction():

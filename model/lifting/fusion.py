@@ -32,6 +32,19 @@ frame, in log depth:
    expected value (the chi-square median), at rate `ADAPT_RATE` in log, within `ADAPT_RANGE`.
    Where the model's ratios are worse than on the training world (a scene unlike it), the filter
    leans on the depth source; where they are better, on the ratios.
+   **Failing ratios** (`fault_noise` > 0). The gate assumes the prediction is right and the sample
+   wrong; when a track's ratios miss its depth change (a car overtaking fast, which the model
+   sees as standing still), that keeps the track on its wrong ratios however far the samples
+   say it has gone. So each track also has a probability that its ratios fail, a two-state
+   Markov chain (start `fault_prob` per frame, end `FAULT_END`): failing, the depth moves by
+   `fault_noise` per frame more than the ratios say. Each innovation updates it by its
+   likelihood in either state; not failing, a sample may still be an isolated outlier
+   (`OUTLIER_PROB`), so one broken frame does not make a failure, a run of samples on one
+   side does. The prediction's variance grows by that probability times `fault_noise` before
+   the gate, and the published level's low-pass (`smoothing`) lets the filter's corrections
+   through as far as the ratios fail.
+   Both are measured on the training world: the tail of the ratio increments' errors
+   (`fusion_fitting.failure_mixture`).
 4. **Start.** A track's state starts at its first frame with a valid sample (global-scale
    corrected): x = log s', b = 0, with the covariance of that one sample (Var x =
    `depth_bias` + `depth_noise`, Cov(x, b) = -`depth_bias`). Until then it has no estimate:
@@ -71,6 +84,9 @@ MEDIAN_VAR = np.pi / 2
 CHI2_1_MEDIAN = 0.4549364
 #: per-frame rate and range of the adaptive factor on the ratio noise
 ADAPT_RATE, ADAPT_RANGE = 0.1, (0.1, 1000.0)
+#: the ratio-failure state (`fault_noise`): probability per frame that a failure ends, and the
+#: isolated outlier sample it is told apart from (prior probability, variance in log depth)
+FAULT_END, OUTLIER_PROB, OUTLIER_VAR = 0.1, 0.05, 1.0
 
 
 @dataclass(frozen=True)
@@ -94,6 +110,9 @@ class FusionParams:
     adaptive: bool = True                # scale the ratio noise by how the stream's innovations fit it
     huber: float = 2.5                   # outlier gate, in standard deviations of the innovation
     min_tracks: int = 8                  # tracks needed to estimate a frame's global scale
+    fault_noise: float = 0.0             # per-frame variance of the depth change a track's ratios miss
+                                         # while they fail (a fast independent motion; 0: no such state)
+    fault_prob: float = 0.01             # prior probability per frame that a track's ratios start to fail
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -112,6 +131,8 @@ class FusionParams:
             raise ConfigError(f"huber={self.huber} must be > 0")
         if int(self.min_tracks) < 1:
             raise ConfigError(f"min_tracks={self.min_tracks} must be >= 1")
+        if self.fault_prob > 1:
+            raise ConfigError(f"fault_prob={self.fault_prob} must be in [0, 1]")
 
     @classmethod
     def preset(cls, kind: str = "mono", path: str | Path | None = None, **overrides) -> "FusionParams":
@@ -166,6 +187,7 @@ class CausalFusion:
         self._lr = np.zeros(0)                # (C,) log ratio at the last step
         self._has = np.zeros(0, bool)         # (C,) the track has a depth estimate
         self._y = np.zeros(0)                 # (C,) published log depth
+        self._pf = np.zeros(0)                # (C,) probability that the track's ratios fail (`fault_noise`)
         self._c = 0.0                         # common offset source - states (log)
         self._pc = float(self.params.flicker)  # its variance
         self.ratio_scale = 1.0                # the adaptive factor on the ratio noise (1 unless `adaptive`)
@@ -186,9 +208,12 @@ class CausalFusion:
         self._lr = np.concatenate([self._lr, np.zeros(extra)])
         self._has = np.concatenate([self._has, np.zeros(extra, bool)])
         self._y = np.concatenate([self._y, np.zeros(extra)])
+        self._pf = np.concatenate([self._pf, np.zeros(extra)])
 
     def clear(self, slots: np.ndarray) -> None:
-        self._has[np.asarray(slots, dtype=np.int64)] = False
+        slots = np.asarray(slots, dtype=np.int64)
+        self._has[slots] = False
+        self._pf[slots] = 0.0
 
     def has(self, slots: np.ndarray) -> np.ndarray:
         """(K,) bool: the tracks in `slots` have a depth estimate."""
@@ -263,6 +288,11 @@ class CausalFusion:
             fit = float(np.median(v[meas] ** 2 / s[meas])) / CHI2_1_MEDIAN
             if np.isfinite(fit) and fit > 0:
                 self.ratio_scale = float(np.clip(self.ratio_scale * fit ** ADAPT_RATE, *ADAPT_RANGE))
+        pf = np.zeros_like(v)
+        if prm.fault_noise > 0:
+            pf = self._fault_posterior(self._pf[slots], v, s, meas)
+            pxx = pxx + pf * prm.fault_noise
+            s = s + pf * prm.fault_noise
         sd = np.sqrt(s)
         big = meas & (np.abs(v) > prm.huber * sd)
         w = np.ones_like(v)
@@ -295,6 +325,7 @@ class CausalFusion:
         pxb = np.where(new, -vb, pxb)
         pbb = np.where(new, vb, pbb)
         has = has | new
+        pf = np.where(new, 0.0, pf)
         # what is published: the state, with the look-ahead's samples when there are any
         xp = x
         if prm.publish_ahead and ahead is not None:
@@ -308,13 +339,36 @@ class CausalFusion:
                 va = np.where(far, (pxx + va) * np.abs(d) / (prm.huber * sd_a) - pxx, va)
                 xp = np.where(a_ok, x + pxx / (pxx + va) * d, x)
         # the published level follows that through a first-order low-pass (ratio changes pass
-        # at once): corrections become ramps instead of steps
-        y = np.where(new, x, y + prm.smoothing * (xp - y))
+        # at once): corrections become ramps instead of steps; as far as the track's ratios
+        # fail, it follows the filter
+        a = prm.smoothing + pf * (1.0 - prm.smoothing)
+        y = np.where(new, x, y + a * (xp - y))
         self._x[slots], self._b[slots], self._has[slots], self._y[slots] = x, b, has, y
+        self._pf[slots] = np.where(has, pf, 0.0)
         self._p[slots] = np.stack([pxx, pxb, pbb], axis=1)
         with np.errstate(over="ignore"):
             out = np.where(has, np.exp(np.clip(y, -30.0, 30.0)), np.nan)
         return out
+
+    def _fault_posterior(self, prev: np.ndarray, v: np.ndarray, s: np.ndarray, meas: np.ndarray) -> np.ndarray:
+        """(K,) probability that each track's ratios fail at this frame: a two-state Markov chain
+        (start `fault_prob`, end `FAULT_END` per frame) updated by the innovation v (K,) of
+        predicted variance s (K,) where `meas`. Failing, the depth moves by `fault_noise` more
+        than the ratios say (v ~ N(0, s + fault_noise)); not failing, v ~ N(0, s), or with
+        probability `OUTLIER_PROB` a sample is an isolated outlier (N(0, s + `OUTLIER_VAR`)). One
+        outlier looks alike in both; a failure persists, so a run of them tells it apart."""
+        prm = self.params
+        prior = prev * (1.0 - FAULT_END) + (1.0 - prev) * prm.fault_prob
+
+        def log_normal(var):
+            return -0.5 * (np.log(2.0 * np.pi * var) + v * v / var)
+
+        l_ok = np.logaddexp(np.log1p(-OUTLIER_PROB) + log_normal(s), np.log(OUTLIER_PROB) + log_normal(s + OUTLIER_VAR))
+        with np.errstate(divide="ignore"):
+            l_fail = np.log(prior) + log_normal(s + prm.fault_noise)
+            l_ok = np.log1p(-prior) + l_ok
+        post = np.exp(l_fail - np.logaddexp(l_fail, l_ok))
+        return np.where(meas, post, prior)
 
 
 def lookahead_init(ratio: np.ndarray, vis: np.ndarray, samples: np.ndarray, t: int, hi: int,

@@ -55,7 +55,9 @@ def preset_table_rows(presets: dict) -> list[str]:
         noise = f"{_sci(p['depth_noise'])} + {_sci(p['depth_noise_z2'])} z²" if p["depth_noise_z2"] else _sci(p["depth_noise"])
         cells = [f"`{kind}`", _sci(p["ratio_noise"]), _sci(p["ratio_noise_occluded"]), noise,
                  _sci(p["flicker"]) if p["flicker"] else "0", "every track" if p["lookahead"] else "holes only",
-                 "yes" if p["publish_ahead"] else "no", "yes" if p["adaptive"] else "no", f"{p['smoothing']:g}"]
+                 "yes" if p["publish_ahead"] else "no", "yes" if p["adaptive"] else "no",
+                 f"{_sci(p['fault_noise'])} ({_sci(p['fault_prob'])})" if p.get("fault_noise", 0.0) > 0 else "no",
+                 f"{p['smoothing']:g}"]
         rows.append("| " + " | ".join(cells) + " |")
     return rows
 

@@ -13,7 +13,7 @@ from typing import Iterable
 import numpy as np
 
 from seurat_ros.config import DEFAULTS
-from seurat_ros.model.lifting.fusion import MEDIAN_VAR, FusionParams, fuse_tracks
+from seurat_ros.model.lifting.fusion import FAULT_END, MEDIAN_VAR, FusionParams, fuse_tracks
 
 
 def _robust_var(x: np.ndarray) -> float:
@@ -24,6 +24,30 @@ def _robust_var(x: np.ndarray) -> float:
         return float("nan")
     mad = np.median(np.abs(x - np.median(x)))
     return float((1.4826 * mad) ** 2)
+
+
+def failure_mixture(e: np.ndarray, core: float, iters: int = 200) -> tuple[float, float]:
+    """(fraction, variance) of the tail of the one-frame ratio increment errors e: e ~ (1 - p)
+    N(0, core) + p N(0, core + v) with the core variance fixed (the robust one), fitted by EM.
+    The tail is the frames where a track's ratios miss its depth change (a fast independent
+    motion, the fusion's `fault_noise`). (0, 0) when there is no tail."""
+    e = np.asarray(e, np.float64)
+    e = e[np.isfinite(e)]
+    if e.size < 10 or not core > 0:
+        return 0.0, 0.0
+    e2 = e * e
+    p, v = 0.05, 100.0 * core
+    for _ in range(iters):
+        la = -0.5 * (np.log(core) + e2 / core) + np.log1p(-p)
+        lb = -0.5 * (np.log(core + v) + e2 / (core + v)) + np.log(p)
+        w = np.exp(lb - np.logaddexp(la, lb))            # responsibility of the tail
+        p_new = float(np.clip(w.mean(), 1e-6, 0.5))
+        v_new = max(float((w * e2).sum() / max(w.sum(), 1e-12)) - core, 0.0)
+        done = abs(p_new - p) < 1e-7 and abs(v_new - v) <= 1e-6 * v
+        p, v = p_new, v_new
+        if done or v <= 0.0:
+            break
+    return (p, v) if v > core else (0.0, 0.0)
 
 
 @dataclass
@@ -112,6 +136,10 @@ def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = Non
       frame's samples has without any flicker (pi/2 Var / n); 0 when that explains it all (a
       depth camera: the global-scale step is then off and cannot take a common drift of the
       ratios for flicker);
+    - fault_noise, fault_prob: the tail of the one-frame increment errors at visible frames
+      (`failure_mixture`: fraction p, variance v beyond the core): fault_noise v, and the start
+      probability that gives the failure state the stationary fraction p when it ends at
+      `FAULT_END` per frame, p FAULT_END / (1 - p);
     - depth_noise: robust variance of a sample's log error after the frame's median is
       removed. The error's semivariogram along the track, gamma(k) = white + bias (1 - corr^k),
       k = 1..`max_lag`, is fitted too and returned in stats["source_error"]; the presets keep
@@ -170,12 +198,15 @@ def fit_fusion_params(data: Iterable[FitSample], base: FusionParams | None = Non
     else:
         white, bias, corr = _robust_var(resid), 0.0, 0.0
     r0, r2, bins = depth_noise_vs_depth(resid, resid_d)
+    tail, tail_var = failure_mixture(inc1_v, q1)
     params = replace(base, ratio_noise=max(q, 1e-8), ratio_noise_occluded=max(q_occ, q, 1e-8),
                      depth_noise=max(_robust_var(resid), 1e-8), depth_bias=0.0, depth_bias_corr=0.0,
                      flicker=max(float(np.var(flick)) - float(np.nanmean(med_var)), 0.0) if flick.size >= 2 else 0.0,
-                     common_drift=float(np.var(common)) if common.size >= 2 else 0.0)
+                     common_drift=float(np.var(common)) if common.size >= 2 else 0.0,
+                     fault_noise=tail_var, fault_prob=tail * FAULT_END / (1.0 - tail) if tail_var > 0 else base.fault_prob)
     stats = {"increments_visible": int(inc1_v.size), "increments_occluded": int(inc1_o.size),
              "frames": int(flick.size), "samples": int(resid.size),
+             "increment_tail": {"fraction": tail, "variance": tail_var, "core": q1},
              "depth_noise_vs_depth": {"at_0m": r0, "per_m2": r2, "bins": bins},
              "source_error": {"white": white, "bias": bias, "corr": corr,
                               "semivariogram": {int(k): float(v) for k, v in zip(lags, gam)}}}
@@ -211,13 +242,14 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
                        stride: int = DEFAULTS.stride,
                        smoothing=(1.0, 0.5, 0.25, 0.1, 0.05, 0.02, 0.01, 0.005, 0.002, 0.001), ratio_scale=(1.0, 2.0, 4.0),
                        lookahead=(True, False), publish_ahead=(False, True), adaptive: bool = True,
-                       depth_model: dict | None = None,
+                       failure=(False, True), depth_model: dict | None = None,
                        max_tc_ratio: float | None = None) -> tuple[FusionParams, list[dict]]:
     """The choices that the noise levels do not settle, by the training scenes' `proxy_scores`:
     the published level's `smoothing`, a factor on the measured ratio noise (the increments'
     errors are heavy-tailed: their robust variance understates them), and whether every track
     starts from the look-ahead, whether the published level weighs the look-ahead's samples, whether
-    the ratio noise adapts to the stream (`adaptive`, tried when `adaptive`); with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
+    the ratio noise adapts to the stream (`adaptive`, tried when `adaptive`), whether a track's
+    ratios may fail (the measured `fault_noise`, or 0; tried when it is > 0); with `depth_model` {"at_0m": c0, "per_m2": c1} (the fit's
     `depth_noise_vs_depth`) also whether the sample noise grows with depth (depth_noise c0,
     depth_noise_z2 c1) or is one variance. Picks the highest mean of the two APD-like scores;
     with `max_tc_ratio`, among the candidates whose proxy TC is at most that fraction of the
@@ -231,18 +263,20 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
         noise_models.append((max(float(depth_model["at_0m"]), 1e-8), float(depth_model["per_m2"])))
     # the adaptive filter finds its own factor on the ratio noise: it starts from the measured one
     noise = [(False, qs) for qs in ratio_scale] + [(True, 1.0)] * bool(adaptive)
-    grid = [(a, qs, ad, la, pa, nm) for a in smoothing for ad, qs in noise for la in lookahead for pa in publish_ahead
-            for nm in noise_models]
+    fails = [f for f in failure if not f or params.fault_noise > 0] or [False]
+    grid = [(a, qs, ad, la, pa, nm, fl) for a in smoothing for ad, qs in noise for la in lookahead
+            for pa in publish_ahead for nm in noise_models for fl in fails]
     cands = [replace(params, smoothing=float(a), ratio_noise=params.ratio_noise * qs,
                      ratio_noise_occluded=params.ratio_noise_occluded * qs, lookahead=bool(la),
-                     publish_ahead=bool(pa), adaptive=bool(ad), depth_noise=r0, depth_noise_z2=r2)
-             for a, qs, ad, la, pa, (r0, r2) in grid]
-    for p, (a, qs, ad, la, pa, (r0, r2)) in zip(cands, grid):
+                     publish_ahead=bool(pa), adaptive=bool(ad), depth_noise=r0, depth_noise_z2=r2,
+                     fault_noise=params.fault_noise if fl else 0.0)
+             for a, qs, ad, la, pa, (r0, r2), fl in grid]
+    for p, (a, qs, ad, la, pa, (r0, r2), fl) in zip(cands, grid):
         sc = np.array([proxy_scores(fuse_tracks(d.ratio, d.vis, d.samples, p, window=window, stride=stride), d)
                        for d in data])
         pt, md, tc = np.nanmean(sc, axis=0)
         rows.append({"smoothing": float(a), "ratio_scale": float(qs), "adaptive": bool(ad), "lookahead": bool(la),
-                     "publish_ahead": bool(pa), "depth_noise": r0, "depth_noise_z2": r2,
+                     "publish_ahead": bool(pa), "depth_noise": r0, "depth_noise_z2": r2, "failure": bool(fl),
                      "apd_traj": float(pt), "apd_median": float(md), "tc_log": float(tc),
                      "tc_ratio": float(tc / tc_source)})
         ok = max_tc_ratio is None or tc / tc_source <= max_tc_ratio   # NaN (no triples) never is

@@ -10,6 +10,8 @@ Methods (paper Sec. 4 / supplementary):
 - `constant`   ratio 1: the mono depth at the query frame, held;
 - `per_frame`  per-frame lift: mono depth sampled bilinearly at the tracked uv at every frame
                (held at the last valid value while occluded or outside the image);
+- `per_frame_causal`  the same without holding a track's first valid value back to its start
+               (NaN until then: what a live reader of the depth source alone has);
 - `per_frame_smooth`  the per-frame lift smoothed in time with a Gaussian (Table 8);
 - `density`    the hand-crafted Eq. 4 baseline (Table 6): per window the k nearest supporting
                tracks fixed at the window's first frame, a Gaussian kernel density per frame,
@@ -92,18 +94,19 @@ def sample_mono_tracks(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     return d, ok
 
 
-def hold_last_valid(values: np.ndarray, valid: np.ndarray, start: np.ndarray) -> np.ndarray:
+def hold_last_valid(values: np.ndarray, valid: np.ndarray, start: np.ndarray, backward: bool = True) -> np.ndarray:
     """(T, N): values where valid, else the last valid value since the track's start.
 
     Before the first valid frame of a track (from its start) the first valid value is used
-    (held backwards); a track with no valid frame at all is NaN; before start NaN.
+    (held backwards; with backward=False NaN there: what a causal reader has); a track with no
+    valid frame at all is NaN; before start NaN.
     """
     T, N = values.shape
     t = np.arange(T)[:, None]
     idx = np.where(valid, t, -1)  # (T, N)
     last = np.maximum.accumulate(idx, axis=0)  # last valid frame index so far
     first_valid = np.where(valid.any(axis=0), np.argmax(valid, axis=0), -1)  # (N,)
-    src = np.where(last >= 0, last, first_valid[None, :])
+    src = np.where(last >= 0, last, first_valid[None, :] if backward else -1)
     out = np.where(src >= 0, np.take_along_axis(values, np.maximum(src, 0), axis=0), np.nan)
     return np.where(started_mask(T, start), out, np.nan)
 
@@ -301,6 +304,13 @@ def per_frame_depth(scene: Scene) -> np.ndarray:
     return hold_last_valid(d, ok, track_start(scene))
 
 
+def per_frame_causal_depth(scene: Scene) -> np.ndarray:
+    """The per-frame lift as a causal reader has it: no depth before a track's first valid sample
+    (`per_frame` holds that sample back to the track's start)."""
+    d, ok = sample_mono_tracks(scene)
+    return hold_last_valid(d, ok, track_start(scene), backward=False)
+
+
 def per_frame_smooth_depth(scene: Scene, sigma: float = 2.0, iters: int = 1) -> np.ndarray:
     """Per-frame lift with Gaussian temporal smoothing (sigma in frames)."""
     return gaussian_smooth_tracks(per_frame_depth(scene), track_start(scene), sigma, iters)
@@ -329,6 +339,7 @@ def depth_to_ratio(depth: np.ndarray, start: np.ndarray) -> np.ndarray:
 
 register_method("constant", constant_depth)
 register_method("per_frame", per_frame_depth)
+register_method("per_frame_causal", per_frame_causal_depth)
 register_method("per_frame_smooth", per_frame_smooth_depth)
 register_method("density", density_depth)
 register_method("oracle", oracle_depth)

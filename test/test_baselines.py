@@ -70,6 +70,9 @@ def test_hold_last_valid_by_hand():
     assert out[:, 0].tolist() == [2.0, 2.0, 2.0, 2.0, 5.0]
     out = B.hold_last_valid(v, ok, np.array([2]))
     assert np.isnan(out[:2, 0]).all() and out[2:, 0].tolist() == [2.0, 2.0, 5.0]
+    # causal: nothing before the first valid value
+    out = B.hold_last_valid(v, ok, np.array([0]), backward=False)
+    assert np.isnan(out[0, 0]) and out[1:, 0].tolist() == [2.0, 2.0, 2.0, 5.0]
 
 
 def test_oracle_and_per_frame_are_exact_with_perfect_mono_depth():
@@ -77,6 +80,7 @@ def test_oracle_and_per_frame_are_exact_with_perfect_mono_depth():
     z = s.query_depth.astype(np.float64)
     np.testing.assert_allclose(B.oracle_depth(s), z)
     np.testing.assert_allclose(B.per_frame_depth(s), z, rtol=1e-6)
+    np.testing.assert_allclose(B.per_frame_causal_depth(s), z, rtol=1e-6)
     const = B.constant_depth(s)
     np.testing.assert_allclose(const, np.broadcast_to(z[:1], z.shape), rtol=1e-6)
 

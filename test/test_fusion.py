@@ -11,6 +11,7 @@ import pytest
 
 from seurat_ros.model.depth_sources import DepthCameraModel, depth_camera, scene_with_depth, to_16uc1
 from seurat_ros.model.lifting.fusion import (
+    FAULT_END,
     FUSION_FILE,
     CausalFusion,
     FusionParams,
@@ -158,6 +159,19 @@ def test_failing_ratios_are_told_apart_from_outlier_samples():
     bad[15, :-20] *= 5.0
     out = fuse_tracks(r, vis, bad, replace(p, fault_noise=0.01, fault_prob=1e-3))
     assert np.median(np.abs(log_err(out[15:18, :-20], d[15:18, :-20]))) < 0.05
+    # without a sample (occluded) a track's probability follows the chain's prior alone
+    q = replace(p, fault_noise=0.01, fault_prob=1e-3)
+    fu = CausalFusion(q)
+    fu.ensure(r.shape[1])
+    cols = np.arange(r.shape[1])
+    for t in range(15):
+        fu.step(cols, r[t], vis[t], src[t])
+    prev = fu.fault_probability(cols)
+    assert prev[-20:].min() > 0.5 and prev[:-20].max() < 0.1
+    hidden = vis[15].copy()
+    hidden[-20:] = False
+    fu.step(cols, r[15], hidden, src[15])
+    np.testing.assert_allclose(fu.fault_probability(cols)[-20:], prev[-20:] * (1 - FAULT_END) + (1 - prev[-20:]) * 1e-3)
     # a failing track's published level (smoothing < 1) follows the filter, not the ratios
     sm = fuse_tracks(r, vis, src, replace(p, fault_noise=0.01, fault_prob=1e-3, smoothing=0.01))
     assert np.median(np.abs(log_err(sm[20:, -20:], d[20:, -20:]))) < 0.1
@@ -169,7 +183,11 @@ def test_failure_mixture_recovers_a_heavy_tail():
     tail = rng.random(n) < 0.03
     e = np.where(tail, rng.normal(0.0, 0.1, n), rng.normal(0.0, 0.005, n))
     p, v = failure_mixture(e, 0.005 ** 2)
-    assert p == pytest.approx(0.03, rel=0.1) and v == pytest.approx(0.1 ** 2, rel=0.1)
+    assert p == pytest.approx(0.03, rel=0.1) and v == pytest.approx(0.1 ** 2 - 0.005 ** 2, rel=0.05)
+    # a tail close to the core: its variance is what it adds to the core
+    e = np.where(tail, rng.normal(0.0, 0.012, n), rng.normal(0.0, 0.005, n))
+    p, v = failure_mixture(e, 0.005 ** 2)
+    assert v == pytest.approx(0.012 ** 2 - 0.005 ** 2, rel=0.15)
     assert failure_mixture(rng.normal(0.0, 0.005, n), 0.005 ** 2)[0] < 0.005      # no tail
     assert failure_mixture(np.zeros(3), 1e-4) == (0.0, 0.0)
 
@@ -217,6 +235,7 @@ def test_outliers_are_down_weighted_and_nothing_non_finite_comes_out():
     bad = src.copy()
     bad[15, :] *= 5.0                                # a broken frame
     bad[20, :3] = [np.inf, -1.0, 0.0]                # invalid samples
+    bad[21, 3] = 1e300                               # a claimed depth whose variance would overflow
     p = replace(MONO, flicker=0.0, depth_noise=1e-4)
     fu = CausalFusion(p)
     z = fuse_tracks(r, vis, bad, p)

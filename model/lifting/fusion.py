@@ -82,6 +82,8 @@ BOOL_PARAMS = ("lookahead", "publish_ahead", "adaptive")
 MEDIAN_VAR = np.pi / 2
 #: median of a chi-square variable of one degree of freedom: that of v^2 / S when S is right
 CHI2_1_MEDIAN = 0.4549364
+#: depth samples at or beyond this (metres) are invalid (their variance would overflow)
+MAX_SAMPLE = 1e12
 #: per-frame rate and range of the adaptive factor on the ratio noise
 ADAPT_RATE, ADAPT_RANGE = 0.1, (0.1, 1000.0)
 #: the ratio-failure state (`fault_noise`): probability per frame that a failure ends, and the
@@ -93,7 +95,7 @@ FAULT_END, OUTLIER_PROB, OUTLIER_VAR = 0.1, 0.05, 1.0
 class FusionParams:
     """Noise levels of the fusion (variances in log depth, per frame)."""
 
-    # defaults: the fitted "mono" preset (model/weights/fusion.json), rounded
+    # defaults: a monocular-like filter; the fitted presets (`preset`) are in model/weights/fusion.json
     ratio_noise: float = 3.2e-5          # q: one frame's log-ratio increment error, visible track
     ratio_noise_occluded: float = 6.0e-4  # q while the track is occluded
     depth_noise: float = 6.5e-3          # R: a sample's log error (after the global scale) ...
@@ -215,6 +217,10 @@ class CausalFusion:
         self._has[slots] = False
         self._pf[slots] = 0.0
 
+    def fault_probability(self, slots: np.ndarray) -> np.ndarray:
+        """(K,) probability that the ratios of the tracks in `slots` fail (0 without `fault_noise`)."""
+        return self._pf[np.asarray(slots, dtype=np.int64)].copy()
+
     def has(self, slots: np.ndarray) -> np.ndarray:
         """(K,) bool: the tracks in `slots` have a depth estimate."""
         return self._has[np.asarray(slots, dtype=np.int64)].copy()
@@ -243,7 +249,7 @@ class CausalFusion:
         with np.errstate(invalid="ignore", divide="ignore"):
             lr_ok = np.isfinite(ratio) & (ratio > 0)
             lr = np.where(lr_ok, np.log(np.where(lr_ok, ratio, 1.0)), 0.0)
-            z_ok = vis & np.isfinite(samples) & (samples > 0)
+            z_ok = vis & np.isfinite(samples) & (samples > 0) & (samples < MAX_SAMPLE)
             z = np.where(z_ok, np.log(np.where(z_ok, samples, 1.0)), 0.0)
         has = self._has[slots]
         rho, vb = prm.depth_bias_corr, prm.depth_bias

@@ -29,8 +29,9 @@ def _robust_var(x: np.ndarray) -> float:
 def failure_mixture(e: np.ndarray, core: float, iters: int = 200) -> tuple[float, float]:
     """(fraction, variance) of the tail of the one-frame ratio increment errors e: e ~ (1 - p)
     N(0, core) + p N(0, core + v) with the core variance fixed (the robust one), fitted by EM.
-    The tail is the frames where a track's ratios miss its depth change (a fast independent
-    motion, the fusion's `fault_noise`). (0, 0) when there is no tail."""
+    The tail stands for the frames where a track's ratios miss its depth change (a fast
+    independent motion, the fusion's `fault_noise`), though any heavier-than-normal tail shows as
+    one. (0, 0) when there is no tail: EM leaves none wider than the core (normal errors)."""
     e = np.asarray(e, np.float64)
     e = e[np.isfinite(e)]
     if e.size < 10 or not core > 0:

@@ -213,12 +213,11 @@ class CausalFusion:
         self._pf = np.concatenate([self._pf, np.zeros(extra)])
 
     def clear(self, slots: np.ndarray) -> None:
-        slots = np.asarray(slots, dtype=np.int64)
-        self._has[slots] = False
-        self._pf[slots] = 0.0
+        self._has[np.asarray(slots, dtype=np.int64)] = False
 
     def fault_probability(self, slots: np.ndarray) -> np.ndarray:
-        """(K,) probability that the ratios of the tracks in `slots` fail (0 without `fault_noise`)."""
+        """(K,) probability that the ratios of the tracks in `slots` fail (0 without `fault_noise`; a
+        track is reset when it starts, so a cleared slot keeps its last value until reused)."""
         return self._pf[np.asarray(slots, dtype=np.int64)].copy()
 
     def has(self, slots: np.ndarray) -> np.ndarray:

@@ -101,7 +101,7 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.win
 
 #: options of a bench row that configure the `WindowPredictor` (the rest configure the lifter)
 PREDICTOR_OPTIONS = ("precision", "iters", "symmetric", "still_reference", "background_reference",
-                     "background_homography")
+                     "background_homography", "background_queries")
 
 
 class CachedPredictor:
@@ -146,7 +146,7 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
                 still_reference: bool | None = None, supports: str = "scene", anchor: int = DEFAULTS.chain_anchor,
                 fusion: str | Path | None = None, background_reference: bool = False,
-                background_homography: bool = True):
+                background_homography: bool = True, background_queries: bool = True):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
@@ -167,12 +167,13 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
         if "p" not in cache:
             still = None if still_reference is None else bool(still_reference)
             key = (str(checkpoint), device, precision, iters, bool(symmetric), still, bool(background_reference),
-                   bool(background_homography))
+                   bool(background_homography), bool(background_queries))
             if key not in _PREDICTORS:
                 _PREDICTORS[key] = CachedPredictor(WindowPredictor.from_checkpoint(
                     checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
                     still_reference=still, background_reference=bool(background_reference),
-                    background_homography=bool(background_homography)))
+                    background_homography=bool(background_homography),
+                    background_queries=bool(background_queries)))
             cache["p"] = _PREDICTORS[key]
         params = None if presets is None else presets[str(scene.meta.get("depth_kind", "mono"))]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,

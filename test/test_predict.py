@@ -272,7 +272,7 @@ def test_window_predictor_background_reference():
     rng = np.random.default_rng(3)
     net = _tiny_net()
     plain = WindowPredictor(net)
-    p = WindowPredictor(net, background_reference=True, chunk=4)
+    p = WindowPredictor(net, background_reference=True, background_queries=False, chunk=4)
     q_uv, q_vis, s_uv, s_vis = _still_camera_window(rng)
     got = p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
     assert p.background_windows == 1 and got.shape == (6, 8) and np.all(got[:, 0] == 0)
@@ -367,7 +367,7 @@ def test_window_predictor_background_reference_under_a_turning_camera():
     rng = np.random.default_rng(9)
     net = _tiny_net()
     plain = WindowPredictor(net)
-    p = WindowPredictor(net, background_reference=True, chunk=4)
+    p = WindowPredictor(net, background_reference=True, background_queries=False, chunk=4)
     q_uv, q_vis, s_uv, s_vis, _lr = _turning_camera_window(rng, m=64)
     got = p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
     assert p.background_windows == p.homography_windows == 1 and np.all(got[:, 0] == 0)
@@ -382,10 +382,51 @@ def test_window_predictor_background_reference_under_a_turning_camera():
         np.testing.assert_allclose(p.predict(q_uv[i:i + 1], q_vis[i:i + 1], s_uv, s_vis, H, W_IMG), got[i:i + 1],
                                    atol=1e-5)
     # its turning-camera part off: the window is a moving camera's, untouched
-    off = WindowPredictor(net, background_reference=True, background_homography=False, chunk=4)
+    off = WindowPredictor(net, background_reference=True, background_homography=False, background_queries=False,
+                          chunk=4)
     np.testing.assert_array_equal(off.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG),
                                   WindowPredictor(net, chunk=4).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG))
     assert off.background_windows == 0
+
+
+def test_background_queries_take_the_backgrounds_depth_ratio():
+    """A query that passes the background's own test (visible throughout, within the still-track
+    limit of where the background takes it) gets the geometry's depth ratio: none under a still
+    camera, the homographies' under a turning one; a query that moves by itself, or is occluded,
+    keeps the network's answer less the reference; queries stay independent."""
+    from seurat_ros.model.lifting.predictor import background_queries, homography_background, map_through
+
+    rng = np.random.default_rng(11)
+    net = _tiny_net()
+    q_uv, q_vis, s_uv, s_vis = _still_camera_window(rng, n=6)
+    q_uv[1] += np.linspace(0, 10, 8)[:, None].astype(np.float32)          # query 1 walks 10 px
+    bg, lr = background_queries(q_uv, q_vis, s_uv, s_vis, None)
+    assert bg.tolist() == [True, False, True, True, False, False] and lr.shape == (3, 8) and not lr.any()
+    nan = q_uv.copy()
+    nan[0, 3] = np.nan
+    assert not background_queries(nan, q_vis, s_uv, s_vis, None)[0][0]
+    on = WindowPredictor(net, background_reference=True, chunk=4)
+    off = WindowPredictor(net, background_reference=True, background_queries=False, chunk=4)
+    got, ref = on.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG), off.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    assert np.all(got[bg] == 0) and np.abs(ref[bg]).max() > 0 and on.background_query_count == 3
+    np.testing.assert_array_equal(got[~bg], ref[~bg])
+    for i in (0, 1):
+        np.testing.assert_array_equal(on.predict(q_uv[i:i + 1], q_vis[i:i + 1], s_uv, s_vis, H, W_IMG), got[i:i + 1])
+    # a turning camera: the queries it carries get the homographies' ratios (true to the fit's error)
+    q_uv, q_vis, s_uv, s_vis, _lr = _turning_camera_window(np.random.default_rng(12), m=256, n=6)
+    _idx, _geo, hs = homography_background(s_uv, s_vis)
+    bg, lr = background_queries(q_uv, q_vis, s_uv, s_vis, hs)
+    assert bg[:4].all() and not bg[4:].any()
+    np.testing.assert_allclose(lr, map_through(hs, q_uv[:4, 0].astype(np.float64))[1], atol=1e-6)
+    got = on.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
+    np.testing.assert_allclose(got[:4], lr - lr[:, :1], atol=1e-6)
+    assert np.abs(lr).max() > 0.01
+    # no background: nothing is tested, the window is the network's alone
+    qs = _still_camera_window(rng)
+    speed = np.array([2.0, 4.0, 6.0], np.float32)[np.arange(qs[2].shape[0]) % 3]
+    pan = qs[2] + (speed[:, None] * np.arange(8, dtype=np.float32))[:, :, None]
+    np.testing.assert_array_equal(on.predict(qs[0], qs[1], pan, qs[3], H, W_IMG),
+                                  WindowPredictor(net, chunk=4).predict(qs[0], qs[1], pan, qs[3], H, W_IMG))
 
 
 REPO = __import__("pathlib").Path(__file__).resolve().parents[1]

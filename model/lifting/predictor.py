@@ -240,6 +240,29 @@ def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarr
     return seen[keep], map_through(hs, uv[keep, 0])[1].astype(np.float32), hs
 
 
+def background_queries(q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
+                       hs: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """The queries that pass the background's own test in a background window: visible in every
+    frame and within the supports' still-track limit (`still_limit`) of where the background takes
+    them in every frame (their frame-0 position under a still camera; carried by the homographies
+    hs (W, 3, 3) under a turning one). -> ((N,) bool, (B, W) their log depth ratios from the
+    geometry: 0 under a still camera, `map_through`'s under a turning one). q_uv (N, W, 2) px,
+    q_vis (N, W), s_uv (M, W, 2) px, s_vis (M, W). Each query is tested on its own track and the
+    window's supports only (queries stay independent)."""
+    n, w, _ = q_uv.shape
+    seen_s = s_vis.all(axis=1) & np.isfinite(s_uv).all(axis=(1, 2))
+    limit = still_limit(np.asarray(s_uv[seen_s], np.float64))
+    seen = q_vis.all(axis=1) & np.isfinite(q_uv).all(axis=(1, 2))                 # (N,)
+    uv = np.asarray(q_uv, np.float64)
+    if hs is None:
+        where, lr = uv[:, :1], np.zeros((n, w))
+    else:
+        where, lr = map_through(hs, uv[:, 0])
+    with np.errstate(invalid="ignore"):
+        bg = seen & (np.abs(uv - where).max(axis=(1, 2)) <= limit)               # Chebyshev, px
+    return bg, lr[bg].astype(np.float32)
+
+
 def background_offsets(q_uv0: np.ndarray, b_uv0: np.ndarray, b_lr: np.ndarray,
                        k: int = BACKGROUND_NEIGHBOURS) -> np.ndarray:
     """Each query's reference: the median log ratios of its k nearest background supports (the
@@ -291,7 +314,12 @@ class WindowPredictor:
     (`homography_background`): the supports that the window's homographies map are the
     background, their depth ratios are known from the homographies, and what the network answers
     beyond those is its error; an occluded query is carried by the homographies instead of held.
-    Counted in `background_windows` (of them under a turning camera: `homography_windows`).
+    With `background_queries` (default) a query that passes the supports' own test of being
+    background (`background_queries`: visible throughout, within the still-track limit of where
+    the background takes it) is background, and gets the geometry's depth ratio (none under a
+    still camera) instead of the network's answer less the reference.
+    Counted in `background_windows` (of them under a turning camera: `homography_windows`; queries
+    given the background's ratio: `background_query_count`).
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
     The predictor changes no process-wide state: entry points call `keep_freed_memory()`.
     """
@@ -303,7 +331,7 @@ class WindowPredictor:
                  chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
                  precision: "str | Precision | None" = None, symmetric: bool = False,
                  still_reference: bool | None = None, background_reference: bool = False,
-                 background_homography: bool = True):
+                 background_homography: bool = True, background_queries: bool = True):
         import torch
 
         if int(chunk) < 1:
@@ -314,7 +342,8 @@ class WindowPredictor:
         self.symmetric = bool(symmetric)
         self.background_reference = bool(background_reference)
         self.background_homography = bool(background_homography)
-        self.background_windows = self.homography_windows = 0
+        self.background_queries = bool(background_queries)
+        self.background_windows = self.homography_windows = self.background_query_count = 0
         self.fast = bool(fast) and bool(getattr(net.cfg, "two_branch", False))
         if precision is Precision.BF16_WEIGHTS and not self.fast:
             precision = Precision.FP32  # the plain forward keeps float32 weights
@@ -403,7 +432,12 @@ class WindowPredictor:
         # the network's error on the background: its answer less the geometry's (0 under a still camera)
         ref = background_offsets(q_uv[:, 0], s_uv[still, 0], out[n:n + k] - geo)       # (N, W)
         ref[gaps] = out[n + k:] - held_geo
-        return (out[:n] - ref).astype(np.float32)
+        res = out[:n] - ref
+        if self.background_queries:
+            bg, bg_lr = background_queries(q_uv, q_vis, s_uv, s_vis, hs)
+            res[bg] = bg_lr
+            self.background_query_count += int(bg.sum())
+        return res.astype(np.float32)
 
     def _estimate(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
                   height: int, width: int) -> np.ndarray:

@@ -77,8 +77,8 @@ class LifterConfig:
     #: itself held still): a still camera's background keeps its depth; under a camera that only
     #: turns (one homography maps the supports, a rotation's), subtract the model's error on the
     #: supports the homographies map, whose depth ratios are geometry; a track that passes the
-    #: background's own test (visible throughout, within the still-track limit of where the
-    #: background takes it) takes the background's depth ratio; windows of a camera that travels are
+    #: background's own test (within the still-track limit of where the background takes it in every
+    #: frame it is seen, at least two) takes the background's depth ratio; windows of a camera that travels are
     #: untouched (`WindowPredictor`; on pstudio the static points' drift drops ~40-fold,
     #: docs/real_clips.md)
     background_reference: bool = _param(True, "under a still or only turning camera, subtract the model's error on "

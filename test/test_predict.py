@@ -390,36 +390,51 @@ def test_window_predictor_background_reference_under_a_turning_camera():
 
 
 def test_background_queries_take_the_backgrounds_depth_ratio():
-    """A query that passes the background's own test (visible throughout, within the still-track
-    limit of where the background takes it) gets the geometry's depth ratio: none under a still
-    camera, the homographies' under a turning one; a query that moves by itself, or is occluded,
-    keeps the network's answer less the reference; queries stay independent."""
+    """A query that passes the background's own test (within the still-track limit of where the
+    background takes it in every frame it is seen, at least two) gets the geometry's depth ratio:
+    none under a still camera, the homographies' under a turning one; a query that moves by
+    itself, jumps while hidden or is seen once keeps the network's answer less the reference;
+    queries stay independent."""
     from seurat_ros.model.lifting.predictor import background_queries, homography_background, map_through
 
     rng = np.random.default_rng(11)
     net = _tiny_net()
-    q_uv, q_vis, s_uv, s_vis = _still_camera_window(rng, n=6)
+    q_uv, q_vis, s_uv, s_vis = _still_camera_window(rng, n=8)              # the last two hidden in frames 3-5
     q_uv[1] += np.linspace(0, 10, 8)[:, None].astype(np.float32)          # query 1 walks 10 px
+    q_uv[6, 6:] += 6.0                                                     # query 6 jumps 6 px after it is hidden
+    q_vis[5, 1:] = False                                                   # query 5 is seen in frame 0 only
+    q_vis[4, :2] = False                                                   # query 4 is hidden in frames 0-1 too
+    q_uv[4, :2] = q_uv[4, 2]                                               # (filled with its first visible position)
     bg, lr = background_queries(q_uv, q_vis, s_uv, s_vis, None)
-    assert bg.tolist() == [True, False, True, True, False, False] and lr.shape == (3, 8) and not lr.any()
+    assert bg.tolist() == [True, False, True, True, True, False, False, True]
+    assert lr.shape == (5, 8) and not lr.any()
     nan = q_uv.copy()
     nan[0, 3] = np.nan
     assert not background_queries(nan, q_vis, s_uv, s_vis, None)[0][0]
     on = WindowPredictor(net, background_reference=True, chunk=4)
     off = WindowPredictor(net, background_reference=True, background_queries=False, chunk=4)
     got, ref = on.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG), off.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
-    assert np.all(got[bg] == 0) and np.abs(ref[bg]).max() > 0 and on.background_query_count == 3
-    np.testing.assert_array_equal(got[~bg], ref[~bg])
-    for i in (0, 1):
-        np.testing.assert_array_equal(on.predict(q_uv[i:i + 1], q_vis[i:i + 1], s_uv, s_vis, H, W_IMG), got[i:i + 1])
+    assert np.all(got[bg] == 0) and np.abs(ref[bg]).max() > 0 and on.background_query_count == 5
+    np.testing.assert_allclose(got[~bg], ref[~bg], atol=1e-5)          # the others' answers stay
+    for i in (0, 1, 4, 6):
+        np.testing.assert_allclose(on.predict(q_uv[i:i + 1], q_vis[i:i + 1], s_uv, s_vis, H, W_IMG), got[i:i + 1],
+                                   atol=1e-5)
+    # background queries are not decoded: a window of them alone never runs the network
+    def no_network(*_a, **_k):
+        raise AssertionError("the network ran")
+
+    alone = WindowPredictor(net, background_reference=True)
+    alone._estimate = no_network
+    assert not alone.predict(q_uv[bg], q_vis[bg], s_uv, s_vis, H, W_IMG).any()
     # a turning camera: the queries it carries get the homographies' ratios (true to the fit's error)
     q_uv, q_vis, s_uv, s_vis, _lr = _turning_camera_window(np.random.default_rng(12), m=256, n=6)
     _idx, _geo, hs = homography_background(s_uv, s_vis)
+    q_uv[5, 4:] += 8.0                                                     # query 5, hidden in 3-5, reappears 8 px off
     bg, lr = background_queries(q_uv, q_vis, s_uv, s_vis, hs)
-    assert bg[:4].all() and not bg[4:].any()
-    np.testing.assert_allclose(lr, map_through(hs, q_uv[:4, 0].astype(np.float64))[1], atol=1e-6)
+    assert bg.tolist() == [True] * 5 + [False]
+    np.testing.assert_allclose(lr, map_through(hs, q_uv[:5, 0].astype(np.float64))[1], atol=1e-6)
     got = on.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG)
-    np.testing.assert_allclose(got[:4], lr - lr[:, :1], atol=1e-6)
+    np.testing.assert_allclose(got[:5], lr - lr[:, :1], atol=1e-6)
     assert np.abs(lr).max() > 0.01
     # no background: nothing is tested, the window is the network's alone
     qs = _still_camera_window(rng)

@@ -92,6 +92,8 @@ class Precision(enum.StrEnum):
 BACKGROUND_FLOW, BACKGROUND_FLOW_PX, BACKGROUND_FLOW_QUANTILE = 0.01, 2.0, 0.9
 BACKGROUND_FRACTION, BACKGROUND_STILL_PX = 0.4, 3.0
 BACKGROUND_MIN, BACKGROUND_MAX, BACKGROUND_NEIGHBOURS, BACKGROUND_STILL_SIGMA = 16, 128, 8, 4.0
+#: `background_queries`: the frames of the window in which a query must be seen to be tested
+BACKGROUND_QUERY_SEEN = 2
 
 
 def camera_motion(s_uv: np.ndarray, s_vis: np.ndarray, height: int, width: int, at: np.ndarray) -> float:
@@ -242,24 +244,27 @@ def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarr
 
 def background_queries(q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
                        hs: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """The queries that pass the background's own test in a background window: visible in every
-    frame and within the supports' still-track limit (`still_limit`) of where the background takes
-    them in every frame (their frame-0 position under a still camera; carried by the homographies
-    hs (W, 3, 3) under a turning one). -> ((N,) bool, (B, W) their log depth ratios from the
-    geometry: 0 under a still camera, `map_through`'s under a turning one). q_uv (N, W, 2) px,
-    q_vis (N, W), s_uv (M, W, 2) px, s_vis (M, W). Each query is tested on its own track and the
-    window's supports only (queries stay independent)."""
+    """The queries that pass the background's own test in a background window: seen in at least
+    BACKGROUND_QUERY_SEEN frames of it and, in every frame they are seen, within the supports'
+    still-track limit (`still_limit`) of where the background takes their frame-0 position (that
+    position itself under a still camera; carried by the homographies hs (W, 3, 3) under a turning
+    one). A background point hidden for part of the window stays background. -> ((N,) bool,
+    (B, W) their log depth ratios from the geometry: 0 under a still camera, `map_through`'s under
+    a turning one). q_uv (N, W, 2) px (occluded frames filled as the lifter fills them), q_vis (N, W),
+    s_uv (M, W, 2) px, s_vis (M, W). Each query is tested on its own track and the window's
+    supports only (queries stay independent)."""
     n, w, _ = q_uv.shape
     seen_s = s_vis.all(axis=1) & np.isfinite(s_uv).all(axis=(1, 2))
     limit = still_limit(np.asarray(s_uv[seen_s], np.float64))
-    seen = q_vis.all(axis=1) & np.isfinite(q_uv).all(axis=(1, 2))                 # (N,)
+    ok = (q_vis.sum(axis=1) >= min(BACKGROUND_QUERY_SEEN, w)) & np.isfinite(q_uv).all(axis=(1, 2))   # (N,)
     uv = np.asarray(q_uv, np.float64)
     if hs is None:
         where, lr = uv[:, :1], np.zeros((n, w))
     else:
         where, lr = map_through(hs, uv[:, 0])
     with np.errstate(invalid="ignore"):
-        bg = seen & (np.abs(uv - where).max(axis=(1, 2)) <= limit)               # Chebyshev, px
+        off = np.where(q_vis[..., None], np.abs(uv - where), 0.0).max(axis=(1, 2))   # Chebyshev, px
+    bg = ok & (off <= limit)
     return bg, lr[bg].astype(np.float32)
 
 
@@ -315,9 +320,9 @@ class WindowPredictor:
     background, their depth ratios are known from the homographies, and what the network answers
     beyond those is its error; an occluded query is carried by the homographies instead of held.
     With `background_queries` (default) a query that passes the supports' own test of being
-    background (`background_queries`: visible throughout, within the still-track limit of where
-    the background takes it) is background, and gets the geometry's depth ratio (none under a
-    still camera) instead of the network's answer less the reference.
+    background (`background_queries`: within the still-track limit of where the background takes
+    it in every frame it is seen, at least two) is background, and gets the geometry's depth ratio
+    (none under a still camera) instead of the network's answer less the reference.
     Counted in `background_windows` (of them under a turning camera: `homography_windows`; queries
     given the background's ratio: `background_query_count`).
     Non-finite outputs are replaced by 0 (no depth change) and counted in `nonfinite`.
@@ -416,28 +421,35 @@ class WindowPredictor:
         if still is None:
             return self._estimate(q_uv, q_vis, s_uv, s_vis, height, width).astype(np.float32)
         self.background_windows += 1
-        # K background supports, then each query not visible in every frame as the background would
-        # move it (held at its frame-0 position; under a turning camera carried by the homographies),
-        # same visibility, ride along as more queries of the same window (queries are independent)
-        gaps = np.flatnonzero(~q_vis.all(axis=1))                                      # (G,)
+        res = np.zeros((n, w), np.float32)
+        rest = np.arange(n)
+        if self.background_queries:
+            # the queries that are background themselves take the geometry's ratio, undecoded
+            bg, res[bg] = background_queries(q_uv, q_vis, s_uv, s_vis, hs)
+            self.background_query_count += int(bg.sum())
+            rest = np.flatnonzero(~bg)
+        if rest.size == 0:
+            return res
+        # K background supports, then each remaining query not visible in every frame as the
+        # background would move it (held at its frame-0 position; under a turning camera carried by
+        # the homographies), same visibility, ride along as more queries of the same window
+        # (queries are independent)
+        r_uv, r_vis = q_uv[rest], q_vis[rest]
+        gaps = np.flatnonzero(~r_vis.all(axis=1))                                      # (G,) of rest
         if hs is None:
-            held = np.ascontiguousarray(np.broadcast_to(q_uv[gaps, :1], (gaps.size, w, 2)))
+            held = np.ascontiguousarray(np.broadcast_to(r_uv[gaps, :1], (gaps.size, w, 2)))
             geo = held_geo = np.float32(0.0)
         else:
-            held, held_geo = map_through(hs, q_uv[gaps, 0].astype(np.float64))
+            held, held_geo = map_through(hs, r_uv[gaps, 0].astype(np.float64))
             held = held.astype(np.float32)
-        k = still.size
-        out = self._estimate(np.concatenate([q_uv, s_uv[still], held]),
-                             np.concatenate([q_vis, s_vis[still], q_vis[gaps]]), s_uv, s_vis, height, width)
+        k, m = still.size, rest.size
+        out = self._estimate(np.concatenate([r_uv, s_uv[still], held]),
+                             np.concatenate([r_vis, s_vis[still], r_vis[gaps]]), s_uv, s_vis, height, width)
         # the network's error on the background: its answer less the geometry's (0 under a still camera)
-        ref = background_offsets(q_uv[:, 0], s_uv[still, 0], out[n:n + k] - geo)       # (N, W)
-        ref[gaps] = out[n + k:] - held_geo
-        res = out[:n] - ref
-        if self.background_queries:
-            bg, bg_lr = background_queries(q_uv, q_vis, s_uv, s_vis, hs)
-            res[bg] = bg_lr
-            self.background_query_count += int(bg.sum())
-        return res.astype(np.float32)
+        ref = background_offsets(r_uv[:, 0], s_uv[still, 0], out[m:m + k] - geo)       # (R, W)
+        ref[gaps] = out[m + k:] - held_geo
+        res[rest] = out[:m] - ref
+        return res
 
     def _estimate(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
                   height: int, width: int) -> np.ndarray:

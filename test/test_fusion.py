@@ -288,6 +288,11 @@ def test_tune_keeps_to_the_tc_bound_and_the_fit_samples_round_trip(tmp_path):
     none, rows = tune_fusion_params(back, measured, max_tc_ratio=0.0, **grid)
     smooth = min(rows, key=lambda r: r["tc_log"])
     assert choice(none) == (smooth["smoothing"], smooth["ratio_scale"])
+    # without a depth model every candidate has one sample variance at every depth; with one, the
+    # candidates that grow with depth are offered beside them
+    assert all(r["depth_noise_z2"] == 0.0 and free.depth_noise_z2 == 0.0 for r in rows)
+    _p, rows = tune_fusion_params(back, measured, depth_model={"at_0m": 1e-3, "per_m2": 2e-5}, **grid)
+    assert {(r["depth_noise"], r["depth_noise_z2"]) for r in rows} == {(1e-3, 2e-5), (measured.depth_noise, 0.0)}
 
 
 def test_each_kind_is_fitted_on_the_first_frames_of_the_clips():

@@ -259,7 +259,7 @@ def tune_fusion_params(data: list[FitSample], params: FusionParams, window: int 
     Returns (params, one row per candidate)."""
     tc_source = float(np.nanmean([proxy_scores(d.samples, d)[2] for d in data]))
     rows, best, best_score, feasible = [], params, -1.0, False
-    noise_models = [(params.depth_noise, params.depth_noise_z2)]
+    noise_models = [(params.depth_noise, 0.0)]                          # one variance at every depth
     if depth_model is not None and depth_model.get("per_m2", 0.0) > 0:
         noise_models.append((max(float(depth_model["at_0m"]), 1e-8), float(depth_model["per_m2"])))
     # the adaptive filter finds its own factor on the ratio noise: it starts from the measured one

@@ -33,6 +33,19 @@ def _net(cfg: ModelConfig, seed: int = 0) -> SeuratNet:
     return net
 
 
+def test_still_camera_window_is_the_background_references_most_expensive() -> None:
+    """`seurat perf`'s still-camera rows: a window that passes the still-camera gate and whose
+    queries all move by themselves, so every query is decoded, with the still supports and the
+    occluded queries held still."""
+    from seurat_ros.model.lifting.predictor import background_queries, still_background
+    from seurat_ros.perf.core import still_camera_window
+
+    q_uv, q_vis, s_uv, s_vis = still_camera_window(200, 256, 8, 256, 256)
+    assert still_background(s_uv, s_vis, 256, 256) is not None
+    assert not background_queries(q_uv, q_vis, s_uv, s_vis, None)[0].any()
+    assert (~q_vis.all(axis=1)).mean() > 0.3
+
+
 @pytest.mark.parametrize("bf16", [False, True])
 @pytest.mark.parametrize("layers,iters", [(1, 1), (2, 3)])
 def test_fast_predictor_equals_shipped(bf16: bool, layers: int, iters: int) -> None:

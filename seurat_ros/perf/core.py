@@ -154,16 +154,16 @@ def synthetic_window(n: int, m: int, w: int, height: int, width: int, seed: int 
 
 def still_camera_window(n: int, m: int, w: int, height: int, width: int, seed: int = 0
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """A still camera's window: the tracks of `synthetic_window` held at their first position with
-    0.6 px of jitter (so the node's `background_reference` decodes its still supports, and every
-    query occluded in some frame held still, as extra queries: its most expensive window)."""
+    """A still camera's window: the supporting tracks of `synthetic_window` held at their first
+    position with 0.6 px of jitter, its queries on things that move in front of the camera (their
+    walk plus 1.5 px a frame), so that the node's `background_reference` decodes its still
+    supports, every query (none moves as the background does) and every query occluded in some
+    frame held still, as extra queries: its most expensive window."""
     q_uv, q_vis, s_uv, s_vis = synthetic_window(n, m, w, height, width, seed)
     rng = np.random.default_rng(seed + 1)
-
-    def still(uv: np.ndarray) -> np.ndarray:
-        return (uv[:, :1] + rng.normal(0.0, 0.6, uv.shape)).astype(np.float32)
-
-    return still(q_uv), q_vis, still(s_uv), np.ones_like(s_vis)
+    s_still = (s_uv[:, :1] + rng.normal(0.0, 0.6, s_uv.shape)).astype(np.float32)
+    q_moving = (q_uv + 1.5 * np.arange(w, dtype=np.float32)[None, :, None]).astype(np.float32)
+    return q_moving, q_vis, s_still, np.ones_like(s_vis)
 
 
 def load_average() -> list[float]:

@@ -425,7 +425,8 @@ class WindowPredictor:
         rest = np.arange(n)
         if self.background_queries:
             # the queries that are background themselves take the geometry's ratio, undecoded
-            bg, res[bg] = background_queries(q_uv, q_vis, s_uv, s_vis, hs)
+            bg, bg_lr = background_queries(q_uv, q_vis, s_uv, s_vis, hs)
+            res[bg] = bg_lr
             self.background_query_count += int(bg.sum())
             rest = np.flatnonzero(~bg)
         if rest.size == 0:

@@ -91,6 +91,11 @@ ADAPT_RATE, ADAPT_RANGE = 0.1, (0.1, 1000.0)
 FAULT_END, OUTLIER_PROB, OUTLIER_VAR = 0.1, 0.05, 1.0
 
 
+def log_normal(x2: np.ndarray, var) -> np.ndarray:
+    """Log density of a zero-mean normal of variance var at values whose squares are x2."""
+    return -0.5 * (np.log(2.0 * np.pi * var) + x2 / var)
+
+
 @dataclass(frozen=True)
 class FusionParams:
     """Noise levels of the fusion (variances in log depth, per frame)."""
@@ -365,12 +370,11 @@ class CausalFusion:
         prm = self.params
         prior = prev * (1.0 - FAULT_END) + (1.0 - prev) * prm.fault_prob
 
-        def log_normal(var):
-            return -0.5 * (np.log(2.0 * np.pi * var) + v * v / var)
-
-        l_ok = np.logaddexp(np.log1p(-OUTLIER_PROB) + log_normal(s), np.log(OUTLIER_PROB) + log_normal(s + OUTLIER_VAR))
+        v2 = v * v
+        l_ok = np.logaddexp(np.log1p(-OUTLIER_PROB) + log_normal(v2, s),
+                            np.log(OUTLIER_PROB) + log_normal(v2, s + OUTLIER_VAR))
         with np.errstate(divide="ignore"):
-            l_fail = np.log(prior) + log_normal(s + prm.fault_noise)
+            l_fail = np.log(prior) + log_normal(v2, s + prm.fault_noise)
             l_ok = np.log1p(-prior) + l_ok
         post = np.exp(l_fail - np.logaddexp(l_fail, l_ok))
         return np.where(meas, post, prior)

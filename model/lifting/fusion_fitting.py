@@ -13,7 +13,7 @@ from typing import Iterable
 import numpy as np
 
 from seurat_ros.config import DEFAULTS
-from seurat_ros.model.lifting.fusion import FAULT_END, MEDIAN_VAR, FusionParams, fuse_tracks
+from seurat_ros.model.lifting.fusion import FAULT_END, MEDIAN_VAR, FusionParams, fuse_tracks, log_normal
 
 
 def _robust_var(x: np.ndarray) -> float:
@@ -39,8 +39,8 @@ def failure_mixture(e: np.ndarray, core: float, iters: int = 200) -> tuple[float
     e2 = e * e
     p, v = 0.05, 100.0 * core
     for _ in range(iters):
-        la = -0.5 * (np.log(core) + e2 / core) + np.log1p(-p)
-        lb = -0.5 * (np.log(core + v) + e2 / (core + v)) + np.log(p)
+        la = log_normal(e2, core) + np.log1p(-p)
+        lb = log_normal(e2, core + v) + np.log(p)
         w = np.exp(lb - np.logaddexp(la, lb))            # responsibility of the tail
         p_new = float(np.clip(w.mean(), 1e-6, 0.5))
         v_new = max(float((w * e2).sum() / max(w.sum(), 1e-12)) - core, 0.0)

@@ -135,6 +135,11 @@ def still_limit(uv: np.ndarray) -> float:
     return max(BACKGROUND_STILL_PX, BACKGROUND_STILL_SIGMA * jitter_px(uv))
 
 
+def seen_throughout(uv: np.ndarray, vis: np.ndarray) -> np.ndarray:
+    """(M,) bool: the tracks uv (M, W, 2), vis (M, W) visible in every frame, at finite positions."""
+    return vis.all(axis=1) & np.isfinite(uv).all(axis=(1, 2))
+
+
 def evenly_spaced(idx: np.ndarray, most: int = BACKGROUND_MAX) -> np.ndarray:
     """At most `most` of the indices idx (K,), evenly spaced in their order."""
     if idx.size <= most:
@@ -211,7 +216,7 @@ def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarr
     window's homographies map, at most `BACKGROUND_MAX` evenly spaced; their log depth ratios
     (K, W) to frame 0; the homographies (W, 3, 3) from frame 0); else None. s_uv (M, W, 2) px,
     s_vis (M, W). The last frame is tried first: most windows of a travelling camera fail there."""
-    seen = np.flatnonzero(s_vis.all(axis=1) & np.isfinite(s_uv).all(axis=(1, 2)))
+    seen = np.flatnonzero(seen_throughout(s_uv, s_vis))
     need = max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.size)
     if seen.size < need:
         return None
@@ -254,8 +259,7 @@ def background_queries(q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_
     s_uv (M, W, 2) px, s_vis (M, W). Each query is tested on its own track and the window's
     supports only (queries stay independent)."""
     n, w, _ = q_uv.shape
-    seen_s = s_vis.all(axis=1) & np.isfinite(s_uv).all(axis=(1, 2))
-    limit = still_limit(np.asarray(s_uv[seen_s], np.float64))
+    limit = still_limit(np.asarray(s_uv[seen_throughout(s_uv, s_vis)], np.float64))
     ok = (q_vis.sum(axis=1) >= min(BACKGROUND_QUERY_SEEN, w)) & np.isfinite(q_uv).all(axis=(1, 2))   # (N,)
     uv = np.asarray(q_uv, np.float64)
     if hs is None:

@@ -23,7 +23,7 @@
     symmetric: false
     # subtract the model's answer for the window held still (nothing moves: no depth change): auto (as the checkpoint was trained), on or off; on costs twice the model time [auto | on | off] (dynamic)
     still_reference: "auto"
-    # under a still or only turning camera, subtract the model's error on the background near each track (still: no depth change; turning: the homography's), and give a track that moves as the background does the background's depth ratio; decodes up to 128 supports, and each track occluded in the window as the background would move it, as extra queries (dynamic)
+    # under a still or only turning camera, subtract the model's error on the background near each track (still: no depth change; turning: the rotation's, fitted with the camera's intrinsics), and give a track that moves as the background does the background's depth ratio; decodes up to 128 supports, and each track occluded in the window as the background would move it, as extra queries (dynamic)
     background_reference: true
     # torch CPU threads; 0: torch's default [0..256]
     threads: 0

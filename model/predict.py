@@ -101,7 +101,7 @@ def predict_scene(scene: Scene, predictor: Predictor, window: int = DEFAULTS.win
 
 #: options of a bench row that configure the `WindowPredictor` (the rest configure the lifter)
 PREDICTOR_OPTIONS = ("precision", "iters", "symmetric", "still_reference", "background_reference",
-                     "background_homography", "background_queries")
+                     "background_homography", "background_queries", "background_rotation")
 
 
 class CachedPredictor:
@@ -115,11 +115,11 @@ class CachedPredictor:
         self._cache: dict[bytes, np.ndarray] = {}
         self.hits = self.misses = 0
 
-    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width) -> np.ndarray:
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width, K=None) -> np.ndarray:
         import hashlib
 
         h = hashlib.blake2b(digest_size=20)
-        for a in (q_uv, q_vis, s_uv, s_vis):
+        for a in (q_uv, q_vis, s_uv, s_vis) + (() if K is None else (np.asarray(K, np.float64),)):
             a = np.ascontiguousarray(a)
             h.update(str((a.dtype.str, a.shape)).encode())
             h.update(a.tobytes())
@@ -129,7 +129,7 @@ class CachedPredictor:
             self.hits += 1
             return self._cache[key].copy()
         self.misses += 1
-        out = np.asarray(self.predictor.predict(q_uv, q_vis, s_uv, s_vis, height, width), dtype=np.float32)
+        out = np.asarray(self.predictor.predict(q_uv, q_vis, s_uv, s_vis, height, width, K=K), dtype=np.float32)
         if len(self._cache) >= self.size:
             self._cache.pop(next(iter(self._cache)))
         self._cache[key] = out.copy()
@@ -137,7 +137,7 @@ class CachedPredictor:
 
 
 #: shared predictors of the registered rows: {(checkpoint, device, precision, iters, symmetric, still_reference,
-#: background_reference, background_homography): predictor}
+#: background_reference, background_homography, background_queries, background_rotation): predictor}
 _PREDICTORS: dict[tuple, Predictor] = {}
 
 
@@ -146,13 +146,14 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
                 precision: str = "fp32", iters: int | None = None, symmetric: bool = False,
                 still_reference: bool | None = None, supports: str = "scene", anchor: int = DEFAULTS.chain_anchor,
                 fusion: str | Path | None = None, background_reference: bool = False,
-                background_homography: bool = True, background_queries: bool = True):
+                background_homography: bool = True, background_queries: bool = True,
+                background_rotation: bool = True):
     """A `seurat_ros.model.baselines` method (Scene -> (T, N) depth) running Seurat with the given weights.
 
     window <= 0: the whole sequence as one window (stride = window; Table 5's "no sliding
     window" ablation). anchor: the window frame the chain passes through. precision / iters /
     symmetric / still_reference (None: the checkpoint's) / background_reference /
-    background_homography configure the
+    background_homography / background_queries / background_rotation configure the
     `WindowPredictor`. fusion:
     a fusion JSON whose preset for the scene's kind of depth source the causal metric uses
     (default: the shipped presets). The checkpoint is loaded on first use and kept."""
@@ -167,13 +168,13 @@ def make_method(checkpoint: str | Path | None = None, window: int = DEFAULTS.win
         if "p" not in cache:
             still = None if still_reference is None else bool(still_reference)
             key = (str(checkpoint), device, precision, iters, bool(symmetric), still, bool(background_reference),
-                   bool(background_homography), bool(background_queries))
+                   bool(background_homography), bool(background_queries), bool(background_rotation))
             if key not in _PREDICTORS:
                 _PREDICTORS[key] = CachedPredictor(WindowPredictor.from_checkpoint(
                     checkpoint, device=device, precision=precision, iters=iters, symmetric=bool(symmetric),
                     still_reference=still, background_reference=bool(background_reference),
                     background_homography=bool(background_homography),
-                    background_queries=bool(background_queries)))
+                    background_queries=bool(background_queries), background_rotation=bool(background_rotation)))
             cache["p"] = _PREDICTORS[key]
         params = None if presets is None else presets[str(scene.meta.get("depth_kind", "mono"))]
         return predict_scene(scene, cache["p"], window=window, stride=stride, metric=metric, grid=grid,

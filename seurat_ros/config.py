@@ -75,15 +75,16 @@ class LifterConfig:
     #: in a window whose supporting tracks show no camera motion, subtract from each query the depth
     #: change the model gives the still supports near it (or, for a query occluded in the window,
     #: itself held still): a still camera's background keeps its depth; under a camera that only
-    #: turns (one homography maps the supports, a rotation's), subtract the model's error on the
-    #: supports the homographies map, whose depth ratios are geometry; a track that passes the
+    #: turns (one rotation per frame, fitted with the camera's intrinsics, maps the supports),
+    #: subtract the model's error on the supports the rotations map, whose depth ratios are
+    #: geometry; a track that passes the
     #: background's own test (within the still-track limit of where the background takes it in every
     #: frame it is seen, at least two) takes the background's depth ratio; windows of a camera that travels are
     #: untouched (`WindowPredictor`; on pstudio the static points' drift drops ~40-fold,
     #: docs/real_clips.md)
     background_reference: bool = _param(True, "under a still or only turning camera, subtract the model's error on "
                                               "the background near each track (still: no depth change; turning: the "
-                                              "homography's), and give a track that moves as the background does the "
+                                              "rotation's, fitted with the camera's intrinsics), and give a track that moves as the background does the "
                                               "background's depth ratio; decodes up to 128 supports, and each track "
                                               "occluded in the window as the background would move it, as extra queries",
                                               dynamic=True)

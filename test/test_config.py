@@ -221,7 +221,7 @@ def test_the_core_does_not_import_the_node():
 
 # ------------------------------------------------------------------------------ per-frame meta
 class _ZeroPredictor:
-    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width, K=None):
         return np.zeros(q_uv.shape[:2], np.float32)
 
 
@@ -279,7 +279,7 @@ def test_queries_serve_as_support_by_one_rule():
     seen = []
 
     class Spy(_ZeroPredictor):
-        def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+        def predict(self, q_uv, q_vis, s_uv, s_vis, height, width, K=None):
             seen.append(s_uv.shape[0])
             return super().predict(q_uv, q_vis, s_uv, s_vis, height, width)
 

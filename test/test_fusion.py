@@ -436,7 +436,7 @@ def test_scene_with_depth_is_deterministic_and_keeps_the_scene():
 class StaticPredictor:
     """No depth change in any window."""
 
-    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width, K=None):
         return np.zeros(q_uv.shape[:2], np.float32)
 
 

@@ -15,7 +15,7 @@ from seurat_ros.model.predict import predict_scene
 class _Zero:
     """A predictor that returns zero log ratios (the windows' inputs are what is compared)."""
 
-    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width, K=None):
         return np.zeros(q_vis.shape, np.float32)
 
 

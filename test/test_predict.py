@@ -23,7 +23,7 @@ def true_depth(uv):
 
 
 class OraclePredictor:
-    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width, K=None):
         g = np.log(true_depth(q_uv))
         return (g - g[:, :1]).astype(np.float32)
 
@@ -72,6 +72,31 @@ def test_predict_scene_with_oracle_recovers_metric_depth(metric):
     lrs = window_log_ratios(OraclePredictor(), np.nan_to_num(scene.query.uv), vis, present, H, W_IMG, 8, 4)
     ref = chain_windows(lrs, first, known_mask(present, 10_000), 8, 4)
     np.testing.assert_array_equal(res["ratio"], ref)
+
+
+def test_the_lifter_hands_the_predictor_the_cameras_intrinsics():
+    seen = []
+
+    class Spy(OraclePredictor):
+        def predict(self, *a, K=None):
+            seen.append(K)
+            return super().predict(*a)
+
+    scene = hand_scene(t=12)
+    predict_scene(scene, Spy(), window=8, stride=4, metric="none")
+    assert len(seen) == 2 and all(np.array_equal(k, scene.K) for k in seen)
+    # and so does the offline reference path, and a cached predictor, whose cache tells them apart
+    from seurat_ros.model.predict import CachedPredictor
+
+    seen.clear()
+    present = scene.query.alive
+    window_log_ratios(Spy(), np.nan_to_num(scene.query.uv), scene.query.vis, present, H, W_IMG, 8, 4, K=scene.K)
+    assert len(seen) == 2 and all(np.array_equal(k, scene.K) for k in seen)
+    cached, win = CachedPredictor(Spy()), (np.zeros((2, 8, 2), np.float32), np.ones((2, 8), bool),
+                                           np.zeros((3, 8, 2), np.float32), np.ones((3, 8), bool), H, W_IMG)
+    for k in (scene.K, scene.K, None, 2 * scene.K):
+        cached.predict(*win, K=k)
+    assert (cached.hits, cached.misses) == (1, 3)
 
 
 def test_predict_scene_whole_sequence_and_none():
@@ -387,6 +412,125 @@ def test_window_predictor_background_reference_under_a_turning_camera():
     np.testing.assert_array_equal(off.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG),
                                   WindowPredictor(net, chunk=4).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG))
     assert off.background_windows == 0
+
+
+def _turning_k() -> np.ndarray:
+    """The intrinsics of `_turning_camera_window`."""
+    return np.array([[100.0, 0, W_IMG / 2], [0, 100.0, H / 2], [0, 0, 1]])
+
+
+def test_kabsch_and_plane_translation_recover_the_motion():
+    from seurat_ros.model.lifting import rotation as R
+
+    rng = np.random.default_rng(20)
+    a, b = 0.07, -0.03
+    r = (np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+         @ np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]]))
+    b0 = rng.normal(size=(40, 3))
+    b0 /= np.linalg.norm(b0, axis=1, keepdims=True)
+    np.testing.assert_allclose(R.kabsch(b0, b0 @ r.T), r, atol=1e-12)
+    # a plane facing the camera at depth 5 m, the camera moved by t: the parallax says t / 5
+    k = _turning_k()
+    uv0 = np.stack([rng.uniform(5, W_IMG - 5, 200), rng.uniform(5, H - 5, 200)], -1)
+    xyz = np.c_[uv0, np.ones(200)] @ np.linalg.inv(k).T * 5.0
+    t = np.array([0.01, -0.005, 0.02])
+    p1 = R.project(xyz + t, k)
+    np.testing.assert_allclose(R.plane_translation(uv0, p1, k), t / 5.0, rtol=0.05, atol=2e-5)
+
+
+def test_rotation_background_fits_a_turning_camera_with_its_intrinsics():
+    """With the intrinsics, one rotation per frame: the depth ratios are exact without tracker
+    jitter and closer to the truth than the homographies' with it; a camera that travels is not a
+    turning one, one that moves by millimetres is; things that move by themselves are left out."""
+    from seurat_ros.model.lifting import predictor as P
+    from seurat_ros.model.lifting.rotation import rotation_background
+
+    k = _turning_k()
+    _q, _qv, s_uv, s_vis, lr = _turning_camera_window(np.random.default_rng(8), jitter=0.0)
+    idx, geo, hs = rotation_background(s_uv, s_vis, k)
+    assert idx.size == P.BACKGROUND_MAX and hs.shape == (8, 3, 3) and geo.shape == (idx.size, 8)
+    assert np.abs(geo - lr[idx]).max() < 1e-6
+    np.testing.assert_allclose(np.linalg.det(hs), 1.0, atol=1e-9)
+    # 0.6 px of jitter: a tenth of the homographies' error; at 1 px their eigenvalue test fails
+    for seed in range(3):
+        _q, _qv, s_uv, s_vis, lr = _turning_camera_window(np.random.default_rng(30 + seed), jitter=0.6)
+        err = [np.median(np.abs(got[1] - lr[got[0]])) for got in (rotation_background(s_uv, s_vis, k),
+                                                                    P.homography_background(s_uv, s_vis))]
+        assert err[0] < 0.3 * err[1], err
+        assert rotation_background(s_uv, s_vis, k)[1].tobytes() == rotation_background(s_uv, s_vis, k)[1].tobytes()
+        _q, _qv, s_uv, s_vis, lr = _turning_camera_window(np.random.default_rng(30 + seed), jitter=1.0)
+        idx, geo, _hs = rotation_background(s_uv, s_vis, k)
+        assert np.median(np.abs(geo - lr[idx])) < 5e-4 and P.homography_background(s_uv, s_vis) is None
+    # 5 cm a frame forward is a travelling camera; 1 mm a frame at 2-10 m is not
+    rng = np.random.default_rng(9)
+    _q, _qv, s_uv, s_vis, _lr = _turning_camera_window(rng, move=(0.0, 0.0, 0.05))
+    assert rotation_background(s_uv, s_vis, k) is None
+    _q, _qv, s_uv, s_vis, lr = _turning_camera_window(rng, move=(0.0, 0.0, 0.001))
+    idx, geo, _hs = rotation_background(s_uv, s_vis, k)
+    assert np.median(np.abs(geo - lr[idx])) < 2e-3
+    # sideways, a translation looks like a turn: only the supports whose parallax stays within the
+    # still-track limit are background, so the error it leaves stays that small
+    for move in (0.01, 0.05):
+        _q, _qv, s_uv, s_vis, lr = _turning_camera_window(rng, move=(move, 0.0, 0.0))
+        got = rotation_background(s_uv, s_vis, k)
+        assert got is None or np.median(np.abs(got[1] - lr[got[0]])) < 0.15 * move
+    # a quarter of the supports moving by themselves are left out
+    walk = s_uv.copy()
+    walk[::4] += np.linspace(0, 12, 8)[None, :, None].astype(np.float32)
+    idx, _geo, _hs = rotation_background(walk, s_vis, k)
+    assert not np.isin(idx, np.arange(0, 256, 4)).any()
+    # too few supports seen in every frame, or with finite positions
+    gaps = s_vis.copy()
+    gaps[P.BACKGROUND_MIN - 1:, 4] = False
+    assert rotation_background(s_uv, gaps, k) is None
+    s_uv = s_uv.copy()
+    s_uv[P.BACKGROUND_MIN - 1:, 4] = np.nan
+    assert rotation_background(s_uv, s_vis, k) is None
+
+
+def test_window_predictor_fits_rotations_where_it_has_the_intrinsics():
+    """K given: the turning camera's background is the rotations'; without K, with
+    background_rotation off, or where no rotation maps the supports, the homographies'; a
+    malformed K is refused."""
+    from seurat_ros.model.lifting.predictor import background_queries, homography_background
+    from seurat_ros.model.lifting.rotation import rotation_background
+
+    net = _tiny_net()
+    k = _turning_k()
+    q_uv, q_vis, s_uv, s_vis, _lr = _turning_camera_window(np.random.default_rng(12), m=64, jitter=0.6)
+    for p, kk, fit in ((WindowPredictor(net, background_reference=True), k, rotation_background(s_uv, s_vis, k)),
+                       (WindowPredictor(net, background_reference=True), None, homography_background(s_uv, s_vis)),
+                       (WindowPredictor(net, background_reference=True, background_rotation=False), k,
+                        homography_background(s_uv, s_vis))):
+        got = p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG, K=kk)
+        assert p.homography_windows == 1
+        bg, bg_lr = background_queries(q_uv, q_vis, s_uv, s_vis, fit[2])
+        assert bg.any()
+        np.testing.assert_allclose(got[bg], bg_lr, atol=1e-6)
+    for bad in (np.eye(2), np.full((3, 3), np.nan), np.zeros((3, 3))):
+        with pytest.raises(ValueError, match="intrinsics"):
+            WindowPredictor(net, background_reference=True).predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG, K=bad)
+    # a camera passing a wall (2 cm a frame along a plane at 30 degrees) is no rotation's, but the
+    # plane's homography maps it, exactly: the predictor falls back to it
+    from seurat_ros.model.lifting.rotation import project
+
+    rng = np.random.default_rng(5)
+    uv0 = np.stack([rng.uniform(5, W_IMG - 5, 262), rng.uniform(5, H - 5, 262)], -1)
+    b = np.c_[uv0, np.ones(262)] @ np.linalg.inv(k).T
+    n = np.array([np.sin(np.pi / 6), 0.0, np.cos(np.pi / 6)])
+    xyz = b * (5.0 / (b @ n))[:, None]                                  # on the plane n . X = 5 m
+    step = 0.02 * np.array([np.cos(np.pi / 6), 0.0, -np.sin(np.pi / 6)])
+    uv = np.stack([project(xyz - t * step, k) for t in range(8)], 1) + rng.normal(0, 0.3, (262, 8, 2))
+    s_uv, q_uv = uv[:256].astype(np.float32), uv[256:].astype(np.float32)
+    s_vis, q_vis = np.ones((256, 8), bool), np.ones((6, 8), bool)
+    assert rotation_background(s_uv, s_vis, k) is None
+    p = WindowPredictor(net, background_reference=True)
+    got = p.predict(q_uv, q_vis, s_uv, s_vis, H, W_IMG, K=k)
+    bg, bg_lr = background_queries(q_uv, q_vis, s_uv, s_vis, homography_background(s_uv, s_vis)[2])
+    assert p.homography_windows == 1 and bg.all()
+    np.testing.assert_allclose(got, bg_lr, atol=1e-6)
+    true_lr = np.log((xyz[256:, None] - np.arange(8)[None, :, None] * step)[..., 2] / xyz[256:, None, 2])
+    assert np.abs(got - true_lr).max() < 0.2 * np.abs(true_lr).max()
 
 
 def test_background_queries_take_the_backgrounds_depth_ratio():

@@ -103,7 +103,7 @@ class OraclePredictor:
     def __init__(self):
         self.calls = []
 
-    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width):
+    def predict(self, q_uv, q_vis, s_uv, s_vis, height, width, K=None):
         assert q_uv.dtype == np.float32 and np.isfinite(q_uv).all() and np.isfinite(s_uv).all()
         assert s_uv.shape[0] > 0 and s_uv.shape[1] == q_uv.shape[1]
         self.calls.append((q_uv.copy(), q_vis.copy(), s_uv.copy(), s_vis.copy()))
@@ -203,7 +203,7 @@ class FirstFrameBiased(OraclePredictor):
         super().__init__()
         self.bias = bias
 
-    def predict(self, *args):
+    def predict(self, *args, **kw):
         lr = super().predict(*args).copy()
         lr[:, 1:] += self.bias
         return lr
@@ -598,7 +598,7 @@ def test_predictor_failure_does_not_wedge_the_stream():
     class Flaky(OraclePredictor):
         fail = True
 
-        def predict(self, *a):
+        def predict(self, *a, **kw):
             if self.fail:
                 self.fail = False
                 raise RuntimeError("boom")

@@ -22,12 +22,13 @@ def window_log_ratios(
     stride: int = DEFAULTS.stride,
     support: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     grid: int = PAPER_SUPPORT_GRID,
+    K: np.ndarray | None = None,
 ) -> list[np.ndarray]:
     """Run every window of a whole sequence on dense arrays (what `StreamingLifter` runs).
 
     uv (T, N, 2), vis (T, N), present (T, N): the query tracks as the frames' inputs hold
     them. support: (uv (T, M, 2), vis (T, M), present (T, M)) dense tracks, or None (the query
-    tracks serve). Returns [(N, W) float32] for the `num_windows(T, W, S)` windows (feed to
+    tracks serve). K (3, 3): the camera's intrinsics, passed to the predictor (None: unknown). Returns [(N, W) float32] for the `num_windows(T, W, S)` windows (feed to
     `chain_windows`).
     """
     window, stride = check_window_stride(window, stride)
@@ -56,7 +57,7 @@ def window_log_ratios(
         if n == 0:
             out.append(np.zeros((0, window), np.float32))
             continue
-        out.append(np.asarray(predictor.predict(q_uv, q_vis, s_uv, s_vis, height, width), dtype=np.float32))
+        out.append(np.asarray(predictor.predict(q_uv, q_vis, s_uv, s_vis, height, width, K=K), dtype=np.float32))
     return out
 
 

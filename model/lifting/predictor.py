@@ -11,10 +11,16 @@ from typing import Protocol
 
 import numpy as np
 
+from seurat_ros.model.lifting.rotation import rotation_background
+
 
 class Predictor(Protocol):
+    """(N, W) log depth ratios to frame 0 of a window of N query and M supporting tracks; K (3, 3),
+    the camera's intrinsics where the caller has them (None: unknown; only the geometric tests of
+    the background read them, the network never does)."""
+
     def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
-                height: int, width: int) -> np.ndarray: ...
+                height: int, width: int, K: np.ndarray | None = None) -> np.ndarray: ...
 
 
 #: glibc mallopt parameters (malloc.h)
@@ -323,6 +329,10 @@ class WindowPredictor:
     (`homography_background`): the supports that the window's homographies map are the
     background, their depth ratios are known from the homographies, and what the network answers
     beyond those is its error; an occluded query is carried by the homographies instead of held.
+    With `background_rotation` (default) and the intrinsics K passed to `predict`, the turning
+    camera is first fitted as one rotation per frame (`rotation.rotation_background`: 3 parameters
+    instead of a homography's 8, and a bound on the translation left); where that fails, the
+    homographies are tried as before (they also map a plane that a travelling camera passes).
     With `background_queries` (default) a query that passes the supports' own test of being
     background (`background_queries`: within the still-track limit of where the background takes
     it in every frame it is seen, at least two) is background, and gets the geometry's depth ratio
@@ -340,7 +350,8 @@ class WindowPredictor:
                  chunk: int = 4096, fast: bool = True, pure_bf16: bool = False,
                  precision: "str | Precision | None" = None, symmetric: bool = False,
                  still_reference: bool | None = None, background_reference: bool = False,
-                 background_homography: bool = True, background_queries: bool = True):
+                 background_homography: bool = True, background_queries: bool = True,
+                 background_rotation: bool = True):
         import torch
 
         if int(chunk) < 1:
@@ -352,6 +363,7 @@ class WindowPredictor:
         self.background_reference = bool(background_reference)
         self.background_homography = bool(background_homography)
         self.background_queries = bool(background_queries)
+        self.background_rotation = bool(background_rotation)
         self.background_windows = self.homography_windows = self.background_query_count = 0
         self.fast = bool(fast) and bool(getattr(net.cfg, "two_branch", False))
         if precision is Precision.BF16_WEIGHTS and not self.fast:
@@ -399,8 +411,9 @@ class WindowPredictor:
         return cls(net, device=device, precision=precision, **kw)
 
     def predict(self, q_uv: np.ndarray, q_vis: np.ndarray, s_uv: np.ndarray, s_vis: np.ndarray,
-                height: int, width: int) -> np.ndarray:
-        """q_uv (N, W, 2), q_vis (N, W), s_uv (M, W, 2), s_vis (M, W) -> (N, W) float32 log ratios."""
+                height: int, width: int, K: np.ndarray | None = None) -> np.ndarray:
+        """q_uv (N, W, 2), q_vis (N, W), s_uv (M, W, 2), s_vis (M, W) -> (N, W) float32 log ratios;
+        K (3, 3) the intrinsics of the window's camera, or None."""
         q_uv = np.ascontiguousarray(q_uv, dtype=np.float32)
         s_uv = np.ascontiguousarray(s_uv, dtype=np.float32)
         if q_uv.ndim != 3 or q_uv.shape[-1] != 2:
@@ -412,13 +425,20 @@ class WindowPredictor:
         s_vis = np.ascontiguousarray(s_vis, dtype=bool)
         if q_vis.shape != (n, w) or s_vis.shape != s_uv.shape[:2]:
             raise ValueError(f"q_vis {q_vis.shape} / s_vis {s_vis.shape} do not match the positions")
+        if K is not None:
+            K = np.asarray(K, dtype=np.float64)
+            if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] == 0 or K[1, 1] == 0:
+                raise ValueError("K must be a finite (3, 3) intrinsics matrix with non-zero fx, fy")
         if n == 0:
             return np.zeros((0, w), np.float32)
         self.calls += 1
         still = still_background(s_uv, s_vis, height, width) if self.background_reference else None
         hs = geo = None
         if still is None and self.background_reference and self.background_homography:
-            turn = homography_background(s_uv, s_vis)
+            turn = rotation_background(s_uv, s_vis, K) if K is not None and self.background_rotation else None
+            if turn is None:
+                # no rotation's: a plane's homography (a camera passing a wall) may still map the supports
+                turn = homography_background(s_uv, s_vis)
             if turn is not None:
                 still, geo, hs = turn
                 self.homography_windows += 1

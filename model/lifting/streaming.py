@@ -438,7 +438,7 @@ class StreamingLifter:
         q, q_uv, q_vis, s_uv, s_vis, uv, vis, present = self._window_inputs(frames)
         f0 = frames[0]
         if q.size:
-            lr = np.asarray(self.predictor.predict(q_uv, q_vis, s_uv, s_vis, f0.height, f0.width),
+            lr = np.asarray(self.predictor.predict(q_uv, q_vis, s_uv, s_vis, f0.height, f0.width, K=f0.K),
                             dtype=np.float32)
             if lr.shape != (q.size, self.window):
                 raise ValueError(f"predictor returned {lr.shape}, expected {(q.size, self.window)}")

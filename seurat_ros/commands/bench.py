@@ -52,7 +52,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "still_reference=0|1: the held-still reference off/on, background_reference=0|1: the "
                         "background reference (still or turning camera) off/on, background_homography=0|1: its turning-"
                         "camera part off/on, background_queries=0|1: tracks that move as the background does "
-                        "given its depth ratio off/on, supports=lk: the supporting grid "
+                        "given its depth ratio off/on, background_rotation=0|1: the turning camera fitted as "
+                        "rotations with the intrinsics (1) or as homographies (0), supports=lk: the supporting grid "
                         "tracked by Lucas-Kanade on the images, as the node does from /image, anchor=A: the window "
                         "frame the chain passes through, 0 the paper's, fusion=FILE: the causal fusion's presets from "
                         "this JSON, as `python -m seurat_ros.model.lifting.fusion_fit --out FILE` writes it) "
@@ -82,7 +83,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 #: options of an --extra row: the lifter's, then the predictor's (seurat_ros.model.predict.PREDICTOR_OPTIONS)
 EXTRA_KEYS = ("window", "stride", "anchor", "grid", "metric", "precision", "iters", "symmetric", "still_reference",
-              "background_reference", "background_homography", "background_queries", "supports", "fusion")
+              "background_reference", "background_homography", "background_queries", "background_rotation", "supports",
+              "fusion")
 
 
 def parse_extra(specs: list[str]) -> dict[str, dict]:

@@ -152,6 +152,13 @@ def synthetic_window(n: int, m: int, w: int, height: int, width: int, seed: int 
     return q_uv, q_vis, s_uv, s_vis
 
 
+def perf_intrinsics(height: int, width: int) -> np.ndarray:
+    """The intrinsics (3, 3) the latency rows pass with their windows, as the node passes its
+    camera's: focal length the image's longer side (a 53 degree field of view), centred."""
+    f = float(max(height, width))
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
 def still_camera_window(n: int, m: int, w: int, height: int, width: int, seed: int = 0
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A still camera's window: the supporting tracks of `synthetic_window` held at their first
@@ -266,7 +273,8 @@ def make_predictor(kind: str, net: Any, dtype: str, iters: int | None, chunk: in
                    background_reference: bool = DEFAULTS.background_reference) -> Any:
     """The predictor of a latency row, with the node's `background_reference`: on the windows of
     `synthetic_window`, which no still or turning camera made, it costs its two tests (the
-    homography fit of the last frame: ~1-6 ms), not its extra queries."""
+    rotation fit of the last frame with the intrinsics `perf_intrinsics`: ~1 ms), not its extra
+    queries."""
     from seurat_ros.model.lifting.predictor import WindowPredictor
 
     bf16 = dtype == "bfloat16"

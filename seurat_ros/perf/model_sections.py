@@ -11,7 +11,7 @@ from typing import Any, Callable
 import numpy as np
 
 from seurat_ros.model.flops import counted_flops, window_flops
-from seurat_ros.perf.core import ModelUnderTest, PerfOptions, _repeats, _sweep_rows, default_variant, make_predictor, percentile_stats, still_camera_window, synthetic_window, time_calls, time_round_robin, variants
+from seurat_ros.perf.core import ModelUnderTest, PerfOptions, _repeats, _sweep_rows, default_variant, make_predictor, perf_intrinsics, percentile_stats, still_camera_window, synthetic_window, time_calls, time_round_robin, variants
 
 def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> dict[str, Any]:
     """Per-window latency rows for every (predictor, dtype, N), the support-only cost of the fast
@@ -19,6 +19,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
     import torch
 
     h = w_img = opt.image_size
+    k = perf_intrinsics(h, w_img)
     m = opt.grid * opt.grid
     rows: list[dict[str, Any]] = []
     fits: dict[str, dict[str, float]] = {}
@@ -35,7 +36,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
         ref_windows = {n: synthetic_window(n, ref_grid * ref_grid, opt.window, h, w_img, seed=n) for n in opt.queries}
         pred = make_predictor(ref_variant[0], mut.net, ref_variant[1], opt.iters, opt.chunk)
         for n in opt.queries:
-            fns[("paper",) + ref_variant + (n,)] = lambda pred=pred, win=ref_windows[n]: pred.predict(*win, h, w_img)
+            fns[("paper",) + ref_variant + (n,)] = lambda pred=pred, win=ref_windows[n]: pred.predict(*win, h, w_img, K=k)
             reps[("paper",) + ref_variant + (n,)] = _repeats(opt, n)
     # the node's default configuration on a still camera's windows (background_reference at work)
     still_variant = ref_variant if ref_variant in variants(opt) else None
@@ -43,7 +44,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
         still_windows = {n: still_camera_window(n, m, opt.window, h, w_img, seed=n) for n in opt.queries}
         pred = make_predictor(still_variant[0], mut.net, still_variant[1], opt.iters, opt.chunk)
         for n in opt.queries:
-            fns[("still",) + still_variant + (n,)] = lambda pred=pred, win=still_windows[n]: pred.predict(*win, h, w_img)
+            fns[("still",) + still_variant + (n,)] = lambda pred=pred, win=still_windows[n]: pred.predict(*win, h, w_img, K=k)
             reps[("still",) + still_variant + (n,)] = _repeats(opt, n)
     for dtype in opt.dtypes:
         if "fast" in opt.predictors and mut.cfg.two_branch:
@@ -61,7 +62,7 @@ def latency_section(mut: ModelUnderTest, opt: PerfOptions, bar: Any = None) -> d
             pred = make_predictor(kind, mut.net, dtype, opt.iters, opt.chunk)
             configs.append((kind, dtype))
             for n in opt.queries:
-                fns[(kind, dtype, n)] = lambda pred=pred, win=windows[n]: pred.predict(*win, h, w_img)
+                fns[(kind, dtype, n)] = lambda pred=pred, win=windows[n]: pred.predict(*win, h, w_img, K=k)
                 reps[(kind, dtype, n)] = _repeats(opt, n)
     if bar is not None:
         bar.set_postfix_str(f"{len(fns)} configurations, round-robin")

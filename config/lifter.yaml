@@ -25,6 +25,8 @@
     still_reference: "auto"
     # under a still or only turning camera, subtract the model's error on the background near each track (still: no depth change; turning: the rotation's, fitted with the camera's intrinsics), and give a track that moves as the background does the background's depth ratio; decodes up to 128 supports, and each track occluded in the window as the background would move it, as extra queries (dynamic)
     background_reference: true
+    # under a turning camera, fit one rotation per frame with camera_info's intrinsics before a homography: far less noisy, but it trusts K; turn off when camera_info is not calibrated (an assumed field of view) (dynamic)
+    background_rotation: true
     # torch CPU threads; 0: torch's default [0..256]
     threads: 0
     # model checkpoint path; empty: the weights shipped in the package

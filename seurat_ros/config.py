@@ -88,6 +88,14 @@ class LifterConfig:
                                               "background's depth ratio; decodes up to 128 supports, and each track "
                                               "occluded in the window as the background would move it, as extra queries",
                                               dynamic=True)
+    #: under a camera that only turns, the rotations are fitted through camera_info's K: 3 parameters
+    #: instead of a homography's 8, so far less noisy, but only as right as K (an assumed field of
+    #: view can be far off; a window whose turn another focal length explains better falls back to
+    #: the homographies, a small turn may not tell: `rotation.intrinsics_fit`)
+    background_rotation: bool = _param(True, "under a turning camera, fit one rotation per frame with camera_info's "
+                                             "intrinsics before a homography: far less noisy, but it trusts K; turn "
+                                             "off when camera_info is not calibrated (an assumed field of view)",
+                                       dynamic=True)
     threads: int = _param(0, "torch CPU threads; 0: torch's default", (0, 256))
     checkpoint: str = _param("", "model checkpoint path; empty: the weights shipped in the package")
     metric: str = _param("causal", "metric depth from `depth`: causal (the ratios fused frame by frame with the "

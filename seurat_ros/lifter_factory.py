@@ -80,7 +80,8 @@ def build_lifter(config: LifterConfig) -> LifterFactory:
                                                     precision=resolve_precision(config.precision, config.device),
                                                     symmetric=config.symmetric, iters=config.iterations or None,
                                                     still_reference=config.still_reference_flag(),
-                                                    background_reference=config.background_reference)
+                                                    background_reference=config.background_reference,
+                                                    background_rotation=config.background_rotation)
     except CheckpointError as exc:
         raise LifterBuildError("checkpoint_bad", str(exc), checkpoint) from None
     except Exception as exc:  # noqa: BLE001 - any unusable checkpoint is a one-line error

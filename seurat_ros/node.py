@@ -269,6 +269,8 @@ class LifterNode:
             self._make_lifter.predictor.symmetric = bool(changes["symmetric"])
         if "background_reference" in changes:
             self._make_lifter.predictor.background_reference = bool(changes["background_reference"])
+        if "background_rotation" in changes:
+            self._make_lifter.predictor.background_rotation = bool(changes["background_rotation"])
         if "still_reference" in changes:
             self._make_lifter.predictor.set_still_reference(
                 self.params.replace(still_reference=changes["still_reference"]).still_reference_flag())

@@ -23,8 +23,8 @@ def test_spec_defaults_are_the_documented_ones():
     d = C.DEFAULTS
     assert (d.window, d.stride, d.support_grid, d.iterations, d.device, d.precision, d.metric) == \
         (8, 4, 16, 1, "cpu", "auto", "causal")
-    assert C.DYNAMIC == ("symmetric", "still_reference", "background_reference", "max_tracks", "queue_size", "diagnostics_period",
-                         "strict_frame_id", "points_filter")
+    assert C.DYNAMIC == ("symmetric", "still_reference", "background_reference", "background_rotation", "max_tracks",
+                         "queue_size", "diagnostics_period", "strict_frame_id", "points_filter")
     for p in C.PARAMS.values():
         assert type(p.default) is p.type and p.text, p.name
         assert C.check_value(p.name, p.default) is None, p.name

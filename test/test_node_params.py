@@ -126,8 +126,8 @@ def _run_dynamic(g, lp, scene, stamps, debug) -> None:
             "window": 8, "queue_size": 64, "points_filter": "all", "max_tracks": 4096}
         # accepted, and in effect for the frames that follow
         assert set_parameters(g, "/lifter", {"points_filter": "visible", "symmetric": True, "still_reference": "on",
-                                             "background_reference": False, "diagnostics_period": 0.1}) == \
-            [(True, "")] * 5
+                                             "background_reference": False, "background_rotation": False,
+                                             "diagnostics_period": 0.1}) == [(True, "")] * 6
         _publish(g, scene, range(8), image=True)
         counts = [ma.read_tracks(dict(rh.scene_frame_messages(ma.ROSBAGS, scene, t))["tracks"]).ids.size
                   for t in range(scene.num_frames)]

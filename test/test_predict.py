@@ -474,6 +474,15 @@ def test_rotation_background_fits_a_turning_camera_with_its_intrinsics():
         _q, _qv, s_uv, s_vis, lr = _turning_camera_window(rng, move=(move, 0.0, 0.0))
         got = rotation_background(s_uv, s_vis, k)
         assert got is None or np.median(np.abs(got[1] - lr[got[0]])) < 0.15 * move
+    # intrinsics that are not the camera's (half or twice its focal length) do not explain a turn of 8
+    # degrees: no rotation background (the predictor falls back to the homographies)
+    _q, _qv, s_uv2, s_vis2, _lr = _turning_camera_window(np.random.default_rng(1), jitter=0.6, yaw=0.02)
+    assert rotation_background(s_uv2, s_vis2, k) is not None
+    for scale in (0.5, 2.0):
+        wrong = k.copy()
+        wrong[0, 0] *= scale
+        wrong[1, 1] *= scale
+        assert rotation_background(s_uv2, s_vis2, wrong) is None
     # a quarter of the supports moving by themselves are left out
     walk = s_uv.copy()
     walk[::4] += np.linspace(0, 12, 8)[None, :, None].astype(np.float32)

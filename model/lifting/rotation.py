@@ -12,7 +12,10 @@ left in the ratios, so a window is a turning camera's only when the translation 
 show is small against the scene's depth: the parallax left after the rotation, read as that of
 a plane facing the camera at the scene's depth (`plane_translation`: t / d, three parameters
 fitted to every support), within `predictor.BACKGROUND_HOMOGRAPHY_TOL` (1 %, the same bound the
-homography's eigenvalue test puts on |t| / d) in every frame.
+homography's eigenvalue test puts on |t| / d) in every frame, and when K's focal length explains
+the turn as well as any other (`intrinsics_fit`: an assumed field of view may be far off, and the
+ratios would be scaled by its error squared). Where any test fails, the caller falls back to the
+homographies.
 
 Shapes: M supporting tracks, W window length; positions in pixels.
 """
@@ -25,6 +28,9 @@ import numpy as np
 ROTATION_RANSAC_ITERS = 32
 #: refits on the inliers after RANSAC
 ROTATION_REFITS = 2
+#: `intrinsics_fit`: the focal lengths, as multiples of K's, tried against K's, and the RMS residual
+#: (as a fraction of K's) below which another one says K is not the camera's
+FOCAL_SCALES, FOCAL_FIT = (0.5, 0.63, 0.8, 1.25, 1.6, 2.0), 0.8
 
 
 def bearings(uv: np.ndarray, k_inv: np.ndarray) -> np.ndarray:
@@ -87,6 +93,24 @@ def plane_translation(mapped: np.ndarray, p1: np.ndarray, k: np.ndarray) -> np.n
     return np.linalg.lstsq(a.reshape(-1, 3), (p1 - mapped).reshape(-1), rcond=None)[0]
 
 
+def intrinsics_fit(p0: np.ndarray, p1: np.ndarray, k: np.ndarray) -> bool:
+    """Whether K's focal length explains a turn from p0 (K, 2) to p1 (K, 2) px (the supports a
+    rotation maps) as well as any of `FOCAL_SCALES` times it: no other fits them with an RMS
+    residual under `FOCAL_FIT` of K's. An assumed field of view (a video's) can be far off, and a
+    rotation fitted through the wrong focal length f' scales the depth ratios' change by about
+    (f / f')^2; the homographies need no K."""
+    def rms(scale: float) -> float:
+        ks = k.copy()
+        ks[0, 0] *= scale
+        ks[1, 1] *= scale
+        k_inv = np.linalg.inv(ks)
+        b0 = bearings(p0, k_inv)
+        return float(np.sqrt(np.mean(np.square(project(b0 @ kabsch(b0, bearings(p1, k_inv)).T, ks) - p1))))
+
+    own = rms(1.0)
+    return all(rms(s) >= FOCAL_FIT * own for s in FOCAL_SCALES)
+
+
 def rotation_background(s_uv: np.ndarray, s_vis: np.ndarray, k: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """`predictor.homography_background` with the intrinsics k (3, 3): under a turning camera
@@ -129,5 +153,7 @@ def rotation_background(s_uv: np.ndarray, s_vis: np.ndarray, k: np.ndarray
     for t in range(1, w):
         if np.abs(plane_translation(mapped[inl, t], uv[inl, t], k)).max() > BACKGROUND_HOMOGRAPHY_TOL:
             return None
+    if not intrinsics_fit(uv[inl, 0], uv[inl, -1], k):
+        return None                                                         # K is not this camera's
     keep = evenly_spaced(inl)
     return seen[keep], map_through(hs, uv[keep, 0])[1].astype(np.float32), hs

@@ -21,7 +21,7 @@ from seurat_ros.errors import SeuratError
 #: the lifter's parameters (seurat_ros.config.LifterConfig) that are options of `seurat replay`
 #: (each `--<name>`, a boolean that is true by default `--no-<name>`; see `seurat_ros.config.add_arguments`)
 LIFTER_OPTIONS = ("window", "stride", "chain_anchor", "checkpoint", "device", "precision", "iterations", "symmetric",
-                  "still_reference", "background_reference", "support_grid",
+                  "still_reference", "background_reference", "background_rotation", "support_grid",
                   "metric", "depth_source", "depth_noise", "ratio_noise", "max_tracks", "sync_slop",
                   "use_image_support", "intrinsics", "strict_frame_id", "threads")
 #: replay's `metric`: the node's and the lifter's others, for comparison

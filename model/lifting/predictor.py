@@ -217,17 +217,27 @@ def map_through(hs: np.ndarray, uv0: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.transpose(uv, (1, 0, 2)), np.log(np.maximum(np.abs(z), 1e-9)).T
 
 
+def turning_supports(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarray, float, np.ndarray, float] | None:
+    """What a turning-camera test reads of a window's supports s_uv (M, W, 2) px, s_vis (M, W):
+    (indices (K0,) of those seen throughout, how many of them the background must hold, their
+    positions (K0, W, 2) float64, the still-track limit px); None when too few are seen throughout."""
+    seen = np.flatnonzero(seen_throughout(s_uv, s_vis))
+    need = max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.size)
+    if seen.size < need:
+        return None
+    uv = np.asarray(s_uv[seen], np.float64)
+    return seen, need, uv, still_limit(uv)
+
+
 def homography_background(s_uv: np.ndarray, s_vis: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Under a turning camera (see BACKGROUND_HOMOGRAPHY_TOL): (indices (K,) of the supports the
     window's homographies map, at most `BACKGROUND_MAX` evenly spaced; their log depth ratios
     (K, W) to frame 0; the homographies (W, 3, 3) from frame 0); else None. s_uv (M, W, 2) px,
     s_vis (M, W). The last frame is tried first: most windows of a travelling camera fail there."""
-    seen = np.flatnonzero(seen_throughout(s_uv, s_vis))
-    need = max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.size)
-    if seen.size < need:
+    sup = turning_supports(s_uv, s_vis)
+    if sup is None:
         return None
-    uv = np.asarray(s_uv[seen], np.float64)                                    # (K0, W, 2)
-    limit = still_limit(uv)
+    seen, need, uv, limit = sup                                                # uv (K0, W, 2)
     w = uv.shape[1]
     hs = np.zeros((w, 3, 3))
     hs[0] = np.eye(3)

@@ -118,16 +118,14 @@ def rotation_background(s_uv: np.ndarray, s_vis: np.ndarray, k: np.ndarray
     `BACKGROUND_MAX` evenly spaced; their log depth ratios (K, W) to frame 0; the homographies
     K R_t K^-1 (W, 3, 3) from frame 0), else None. s_uv (M, W, 2) px, s_vis (M, W). The last
     frame is tried first: most windows of a travelling camera fail there. Deterministic."""
-    from seurat_ros.model.lifting.predictor import (BACKGROUND_FRACTION, BACKGROUND_HOMOGRAPHY_TOL, BACKGROUND_MIN,
-                                                    evenly_spaced, map_through, seen_throughout, still_limit)
+    from seurat_ros.model.lifting.predictor import (BACKGROUND_HOMOGRAPHY_TOL, evenly_spaced, map_through,
+                                                    turning_supports)
 
     k = np.asarray(k, np.float64)
-    seen = np.flatnonzero(seen_throughout(s_uv, s_vis))
-    need = max(BACKGROUND_MIN, BACKGROUND_FRACTION * seen.size)
-    if seen.size < need:
+    sup = turning_supports(s_uv, s_vis)
+    if sup is None:
         return None
-    uv = np.asarray(s_uv[seen], np.float64)                                    # (K0, W, 2)
-    limit = still_limit(uv)
+    seen, need, uv, limit = sup                                                # uv (K0, W, 2)
     w = uv.shape[1]
     k_inv = np.linalg.inv(k)
     rng = np.random.default_rng(0)

@@ -84,7 +84,8 @@ class LifterConfig:
     #: docs/real_clips.md)
     background_reference: bool = _param(True, "under a still or only turning camera, subtract the model's error on "
                                               "the background near each track (still: no depth change; turning: the "
-                                              "rotation's, fitted with the camera's intrinsics), and give a track that moves as the background does the "
+                                              "rotation's, fitted with the camera's intrinsics), and give a track "
+                                              "that moves as the background does the "
                                               "background's depth ratio; decodes up to 128 supports, and each track "
                                               "occluded in the window as the background would move it, as extra queries",
                                               dynamic=True)

@@ -28,8 +28,8 @@ def window_log_ratios(
 
     uv (T, N, 2), vis (T, N), present (T, N): the query tracks as the frames' inputs hold
     them. support: (uv (T, M, 2), vis (T, M), present (T, M)) dense tracks, or None (the query
-    tracks serve). K (3, 3): the camera's intrinsics, passed to the predictor (None: unknown). Returns [(N, W) float32] for the `num_windows(T, W, S)` windows (feed to
-    `chain_windows`).
+    tracks serve). K (3, 3): the camera's intrinsics, passed to the predictor (None: unknown).
+    Returns [(N, W) float32] for the `num_windows(T, W, S)` windows (feed to `chain_windows`).
     """
     window, stride = check_window_stride(window, stride)
     uv = np.asarray(uv, dtype=np.float32)

@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from seurat_ros.model.lifting.rotation import rotation_background
+from seurat_ros.model.lifting.rotation import check_intrinsics, rotation_background
 
 
 class Predictor(Protocol):
@@ -436,9 +436,7 @@ class WindowPredictor:
         if q_vis.shape != (n, w) or s_vis.shape != s_uv.shape[:2]:
             raise ValueError(f"q_vis {q_vis.shape} / s_vis {s_vis.shape} do not match the positions")
         if K is not None:
-            K = np.asarray(K, dtype=np.float64)
-            if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] == 0 or K[1, 1] == 0:
-                raise ValueError("K must be a finite (3, 3) intrinsics matrix with non-zero fx, fy")
+            K = check_intrinsics(K)
         if n == 0:
             return np.zeros((0, w), np.float32)
         self.calls += 1

@@ -33,6 +33,16 @@ ROTATION_REFITS = 2
 FOCAL_SCALES, FOCAL_FIT = (0.5, 0.63, 0.8, 1.25, 1.6, 2.0), 0.8
 
 
+def check_intrinsics(k) -> np.ndarray:
+    """K as a float64 (3, 3) array; ValueError unless it is a finite numeric (3, 3) matrix with
+    non-zero fx, fy (a frame's camera_info, a caller's intrinsics)."""
+    a = np.asarray(k)
+    kk = a.astype(np.float64) if a.dtype.kind in "fiu" else None
+    if kk is None or kk.shape != (3, 3) or not np.isfinite(kk).all() or kk[0, 0] == 0 or kk[1, 1] == 0:
+        raise ValueError("K must be a finite (3, 3) intrinsics matrix with non-zero fx, fy")
+    return kk
+
+
 def bearings(uv: np.ndarray, k_inv: np.ndarray) -> np.ndarray:
     """Unit bearing vectors (..., 3) of pixel positions uv (..., 2) through K^-1."""
     x = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1) @ k_inv.T

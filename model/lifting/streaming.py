@@ -13,6 +13,7 @@ from seurat_ros.model.geometry import bilinear_sample, lift_points
 from seurat_ros.model.lifting.chaining import (advance_chain, check_anchor, check_window_stride, link_index,
                                                ratio_at, rereference, start_chain)
 from seurat_ros.model.lifting.predictor import Predictor
+from seurat_ros.model.lifting.rotation import check_intrinsics
 from seurat_ros.model.lifting.scale import CausalScaler, scale_offline
 from seurat_ros.model.lifting.support import (fill_empty_cells, prepare_window, queries_as_support,
                                               select_support_grid, sorted_unique)
@@ -120,9 +121,7 @@ def validate_frame(f: FrameInput) -> FrameInput:
         raise ValueError(f"stamp_ns, height and width must be integers: {exc}") from None
     if not (0 < height <= 1 << 16 and 0 < width <= 1 << 16):
         raise ValueError(f"image size {width}x{height} out of range")
-    K = np.asarray(f.K, dtype=np.float64) if np.asarray(f.K).dtype.kind in "fiu" else None
-    if K is None or K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] == 0 or K[1, 1] == 0:
-        raise ValueError("K must be a finite (3, 3) intrinsics matrix with non-zero fx, fy")
+    K = check_intrinsics(f.K)
     ids = _as_ids(f.ids, "ids")
     n = ids.size
     if n > MAX_TRACKS:
